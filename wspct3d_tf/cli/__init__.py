@@ -1,0 +1,1 @@
+"""Command-line entry points. `tools/*.py` and the `wspct3d` console script both call these."""

@@ -1,0 +1,356 @@
+"""Typed configs: YAML files under `configs/` loaded into dataclasses, validated on load.
+
+A config file may name a parent with `_base_: other.yaml` (relative to itself);
+the child's keys override the parent's, section by section. Unknown keys and
+values of the wrong type are errors that name the key and the file.
+
+Every constant has VS3D's (or the WSPCT3D paper's) default, with its origin in a
+comment. Models never see config objects: builders unpack them into arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from wspct3d_tf.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+@dataclasses.dataclass
+class DataConfig:
+    root: str = "data/synthetic"          # KITTI object folder (holds training/, ImageSets/)
+    train_split: str = "train"            # ImageSets/train.txt (3712 frames on KITTI)
+    val_split: str = "val"                # ImageSets/val.txt (3769 frames on KITTI)
+    cache_dir: str = ""                   # derived data (XYZ maps, planes, proposals); "" = ROOT/cache
+    classes: list = dataclasses.field(default_factory=lambda: ["Car"])  # classes the model is trained for
+
+
+@dataclasses.dataclass
+class XYZMapConfig:
+    height: int = 64                      # VS3D map rows
+    width: int = 512                      # VS3D map columns
+    h_res: float = 1.0 / 400.0            # rad per column (VS3D)
+    v_res: float = 7.5e-3                 # rad per row (VS3D)
+    center_col: int = 256                 # column of azimuth 0 (straight ahead)
+    zero_row: int = 8                     # row of elevation 0; rows grow downwards
+    max_azimuth: float = 0.64             # |azimuth| < 0.64 rad (VS3D)
+    min_elevation: float = -0.42          # elevation in (-0.42, 0.06) rad (VS3D)
+    max_elevation: float = 0.06
+    max_x: float = 74.0                   # keep points with 0 < x < 74 m (VS3D)
+    channels: list = dataclasses.field(default_factory=lambda: ["x", "y", "z", "range", "reflectance"])
+    # ^ VS3D's five; the paper's three are ["height", "range", "reflectance"]
+    dense_fill: bool = True               # interpolate empty cells down each column (VS3D)
+
+
+@dataclasses.dataclass
+class PlaneConfig:
+    ransac_iterations: int = 200          # RANSAC trials on low points
+    inlier_threshold: float = 0.15        # m, point-to-plane distance counted as inlier
+    low_point_height: float = -1.2        # velodyne z below which points are ground candidates
+    min_inlier_ratio: float = 0.3         # below: fit is poor -> fallback plane with a warning
+    max_tilt_deg: float = 10.0            # plane normals tilted further than this are rejected
+    fallback_height: float = 1.73         # m, sensor height: fallback plane y = 1.73 (KITTI mount)
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class UPMConfig:
+    x_range: list = dataclasses.field(default_factory=lambda: [-35.0, 35.0])  # camera x, m (VS3D)
+    z_range: list = dataclasses.field(default_factory=lambda: [0.0, 70.0])    # camera z, m (VS3D)
+    grid_step: float = 0.2                # m; 350 x 350 = 122,500 anchors (VS3D)
+    anchor_lift: float = 0.4              # m above the road where the anchor is probed (VS3D)
+    lift_jitter: float = 0.2              # also probe +-0.2 m, take the max (VS3D)
+    range_offset: float = 1.5             # m, visible surface ~1.5 m closer than anchor (VS3D)
+    range_sigma: float = 0.5              # m, width of the density score Gaussian (VS3D)
+    train_score_threshold: float = 0.9    # keep anchors scoring > 0.9 in training (VS3D)
+    test_score_threshold: float = 0.8     # ... and > 0.8 at test (VS3D)
+    box_size: list = dataclasses.field(default_factory=lambda: [1.45, 1.55, 4.00])  # h, w, l car (VS3D)
+    first_crop_size: list = dataclasses.field(default_factory=lambda: [1.5, 2.5, 2.5])  # h, w, l (VS3D)
+    patch_size: int = 32                  # front-view patch side for D_c (VS3D crop)
+    density_threshold: float = 0.1        # delta: anchors with D_c < delta removed (VS3D final density)
+    wholeness_epsilon: float = 0.2        # enlarge survivors by (1 + epsilon) (paper; value ours)
+    wholeness_ratio: float = 1.5          # enlarged box with > ratio x points = partial object (ours)
+    rotation_step: float = 0.03           # rad; try r + k * 0.03, k in -4..4 (VS3D rotation_align)
+    rotation_steps: int = 4
+    normal_cos: float = 0.8               # normals within cos > 0.8 of a face normal count (VS3D)
+    nms_iou: float = 0.3                  # image-box NMS IoU (VS3D)
+    max_proposals: int = 128              # per frame after NMS (VS3D)
+    min_score: float = 0.05               # final detections: score >= 0.05 (VS3D)
+    min_density: float = 0.1              # final detections: density >= 0.1 (VS3D)
+
+
+@dataclasses.dataclass
+class UVPMConfig:
+    num_input_points: int = 4096          # anchors fed to PointNet++ (padded / sampled)
+    feature_channels: int = 58            # per-anchor features (paper)
+    sa_npoints: list = dataclasses.field(default_factory=lambda: [2048, 1024, 512, 256])
+    sa_radii: list = dataclasses.field(default_factory=lambda: [0.2, 0.4, 0.8, 1.2])  # m (paper)
+    sa_nsamples: list = dataclasses.field(default_factory=lambda: [64, 32, 16, 16])
+    sa_mlp: list = dataclasses.field(default_factory=lambda: [64, 64, 128])  # each SA MLP (paper)
+    fp_mlps: list = dataclasses.field(default_factory=lambda: [[128, 128], [256, 256]])  # (paper)
+    num_seeds: int = 2048                 # M seed anchors; voting output (2048, 4) (paper)
+    num_clusters: int = 128               # K vote clusters
+    cluster_radius: float = 1.0           # m, vote grouping radius
+    rotation_bins: int = 16
+    learning_rate: float = 1e-3
+    objectness_threshold: float = 0.5
+    positive_distance: float = 1.0        # m; seeds within this of a pseudo target centre vote for it
+
+
+@dataclasses.dataclass
+class TeacherConfig:
+    architecture: str = "vgg16"           # "vgg16" (WSPCT3D) or "vs3d" (VS3D's own teacher)
+    crop_size: int = 64                   # 64 x 64 crops (VS3D)
+    viewpoint_bins: int = 16              # bins over [-pi, pi) in steps of pi/8 (VS3D)
+    viewpoint_variance: float = 0.1       # soft target Gaussian variance (VS3D)
+    imagenet_weights: str = ""            # local notop .h5; "" = random init (never downloads)
+    learning_rate: float = 1e-4
+    batch_size: int = 64
+    epochs: int = 10
+    dropout: float = 0.5
+
+
+@dataclasses.dataclass
+class StudentConfig:
+    variant: int = 5                      # 0 = VS3D student, 1..5 = WSPCT3D Table 1/2 rows
+    proposals: str = "uvpm"               # "upm" or "uvpm" (DESIGN.md section 8)
+    backbone: str = "resnet50"            # "resnet50" or "resnet53"
+    num_sa_blocks: int = 4                # N in {0, 2, 4}
+    crop_size: int = 128                  # per-proposal XYZ-map crop (paper); tests use smaller
+    roi_size: int = 4                     # RoIAlign output side
+    attention_heads: int = 1              # paper: one head
+    attention_dropout: float = 0.5        # paper
+    ffn_filters: int = 4                  # paper: 1x1 Conv1D to 4 filters and back
+    sa_channels: int = 64                 # channels entering the SA / Conv2D blocks (ours)
+    fc_units: int = 256                   # two FC layers per head (VS3D)
+    rotation_bins: int = 16
+    mask_size: int = 32                   # per-proposal foreground mask side (VS3D)
+
+
+@dataclasses.dataclass
+class DistillConfig:
+    score_mu: float = 0.70                # rectification centre (VS3D)
+    score_sigma: float = 0.15             # rectification width (VS3D)
+    ambiguous_low: float = 0.4            # teacher scores in (0.4, 0.7) give no class loss (paper)
+    ambiguous_high: float = 0.7
+    class_weight: float = 1.0             # VS3D loss weights 1 / 5 / 2
+    rotation_weight: float = 5.0
+    mask_weight: float = 2.0
+    l2: float = 1e-5                      # VS3D weight decay
+    rotation_variance: float = 0.1        # soft rotation target (VS3D)
+    max_anchors: int = 1024               # keep up to 1024 anchors with score > 0.9 (VS3D)
+    num_positives: int = 64               # teacher > 0.7 (VS3D)
+    num_negatives: int = 64               # teacher < 0.4 (VS3D)
+    learning_rate: float = 1e-4           # Adam (VS3D)
+    decay_rate: float = 0.2               # x0.2 ... (VS3D)
+    decay_steps: int = 120000             # ... per 120k steps (VS3D)
+    steps: int = 160000                   # VS3D trained 160k steps
+    batch_frames: int = 1                 # frames per step
+    eval_every_epochs: int = 1
+    steps_per_epoch: int = 1000
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    iou_thresholds: list = dataclasses.field(default_factory=lambda: [0.3, 0.5])  # paper, Car
+    metrics: list = dataclasses.field(default_factory=lambda: ["R11", "R40"])    # R11 like-for-like
+    classes: list = dataclasses.field(default_factory=lambda: ["Car"])
+
+
+@dataclasses.dataclass
+class SyntheticConfig:
+    frames: int = 40
+    val_fraction: float = 0.5
+    seed: int = 0
+    image_width: int = 1242               # KITTI image size
+    image_height: int = 375
+    num_beams: int = 64                   # HDL-64E
+    azimuth_step_deg: float = 0.17
+    vertical_fov: list = dataclasses.field(default_factory=lambda: [2.0, -24.9])  # deg (HDL-64E)
+    range_noise: float = 0.02             # m, 2 cm
+    dropout: float = 0.05                 # random ray drop-outs
+    sensor_height: float = 1.73           # m (KITTI mount)
+    cars_per_frame: list = dataclasses.field(default_factory=lambda: [3, 9])
+
+
+@dataclasses.dataclass
+class Config:
+    name: str = "base"
+    seed: int = 0                         # every run's randomness comes from here
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    xyz_map: XYZMapConfig = dataclasses.field(default_factory=XYZMapConfig)
+    plane: PlaneConfig = dataclasses.field(default_factory=PlaneConfig)
+    upm: UPMConfig = dataclasses.field(default_factory=UPMConfig)
+    uvpm: UVPMConfig = dataclasses.field(default_factory=UVPMConfig)
+    teacher: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
+    student: StudentConfig = dataclasses.field(default_factory=StudentConfig)
+    distill: DistillConfig = dataclasses.field(default_factory=DistillConfig)
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    synthetic: SyntheticConfig = dataclasses.field(default_factory=SyntheticConfig)
+
+    def validate(self, source: str = "<config>") -> "Config":
+        """Cross-field checks that types alone cannot express."""
+        from wspct3d_tf.variants import VARIANTS
+
+        s = self.student
+        if s.variant not in VARIANTS:
+            raise ConfigError(f"{source}: student.variant: unknown variant {s.variant!r}; "
+                              f"known: {sorted(VARIANTS)}")
+        if s.proposals not in ("upm", "uvpm"):
+            raise ConfigError(f"{source}: student.proposals must be 'upm' or 'uvpm', got {s.proposals!r}")
+        if s.backbone not in ("resnet50", "resnet53", "vs3d"):
+            raise ConfigError(f"{source}: student.backbone must be resnet50, resnet53 or vs3d, "
+                              f"got {s.backbone!r}")
+        if s.num_sa_blocks not in (0, 2, 4):
+            raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
+        if self.teacher.architecture not in ("vgg16", "vs3d"):
+            raise ConfigError(f"{source}: teacher.architecture must be 'vgg16' or 'vs3d', "
+                              f"got {self.teacher.architecture!r}")
+        unknown_ch = set(self.xyz_map.channels) - {"x", "y", "z", "range", "reflectance", "height"}
+        if unknown_ch:
+            raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
+        return self
+
+
+# --------------------------------------------------------------------------- loading
+
+def _check_type(value: Any, tp: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            try:
+                return _check_type(value, arg, key, source)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{source}: {key}: value {value!r} does not match {tp}")
+    if tp is type(None):
+        if value is None:
+            return None
+        raise ConfigError(f"{source}: {key}: expected null, got {value!r}")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{source}: {key}: expected a boolean, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{source}: {key}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{source}: {key}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{source}: {key}: expected a string, got {value!r}")
+    if tp is list or origin is list:
+        if isinstance(value, (list, tuple)):
+            return list(value)
+        raise ConfigError(f"{source}: {key}: expected a list, got {value!r}")
+    return value
+
+
+def _merge_into(obj: Any, data: dict, source: str, prefix: str = "") -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {prefix.rstrip('.') or 'top level'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(type(obj))
+    fields = {f.name for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown key '{full}' (known: {', '.join(sorted(fields))})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _merge_into(current, value, source, f"{full}.")
+        else:
+            setattr(obj, key, _check_type(value, hints[key], full, source))
+
+
+def _load_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    return data
+
+
+def _apply_file(cfg: Config, path: Path, seen: tuple = ()) -> None:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: _base_ cycle")
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    data = _load_yaml(path)
+    base = data.pop("_base_", None)
+    if base is not None:
+        _apply_file(cfg, (path.parent / base), seen + (path,))
+    _merge_into(cfg, data, str(path))
+
+
+def resolve_config_path(path_or_name: str | Path) -> Path:
+    """A path as given, or a bare name looked up in the project's `configs/`."""
+    p = Path(path_or_name)
+    if p.is_file():
+        return p
+    for cand in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
+        if cand.is_file():
+            return cand
+    raise ConfigError(f"config file not found: {path_or_name} (also looked in {CONFIG_DIR})")
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:
+    """Load a config file (with its `_base_` chain) and optional dotted overrides.
+
+    Args:
+        path: YAML path or a name under `configs/` (e.g. "variant5"); None = defaults.
+        overrides: {"student.crop_size": 32, ...} applied last.
+
+    Raises:
+        ConfigError: unknown key, wrong type, unknown variant, missing file.
+    """
+    cfg = Config()
+    source = "<defaults>"
+    if path is not None:
+        p = resolve_config_path(path)
+        _apply_file(cfg, p)
+        source = str(p)
+    if overrides:
+        nested: dict = {}
+        for dotted, value in overrides.items():
+            node = nested
+            *parents, leaf = dotted.split(".")
+            for part in parents:
+                node = node.setdefault(part, {})
+            node[leaf] = value
+        _merge_into(cfg, nested, "<overrides>")
+    return cfg.validate(source)
+
+
+def config_to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write the resolved config (atomically) so a run folder says what it ran."""
+    from wspct3d_tf.utils.io import atomic_write_text
+
+    atomic_write_text(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'student.crop_size=32' -> ('student.crop_size', 32) (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key.sub=value")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value)

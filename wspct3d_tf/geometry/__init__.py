@@ -1,0 +1,1 @@
+"""Box geometry, IoU and NMS (vectorised numpy; TF where a graph needs it)."""

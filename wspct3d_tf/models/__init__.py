@@ -1,0 +1,1 @@
+"""Keras models: teacher, student, UVPM, and their layers."""

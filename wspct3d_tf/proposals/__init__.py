@@ -1,0 +1,1 @@
+"""Front-view XYZ map, ground planes and the proposal modules (UPM, UVPM)."""

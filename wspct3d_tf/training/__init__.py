@@ -1,0 +1,1 @@
+"""Distillation training: data pipeline, losses, the teacher-student model, callbacks."""

@@ -1,0 +1,1 @@
+"""Headless pictures: BEV, image overlays, PR curves (written to files)."""
