@@ -1,0 +1,110 @@
+"""Config loading: base + variant files, validation naming key and file, overrides."""
+
+import dataclasses
+
+import pytest
+import yaml
+
+from wspct3d_tf.config import CONFIG_DIR, Config, load_config, parse_override, save_config
+from wspct3d_tf.errors import ConfigError
+from wspct3d_tf.variants import VARIANTS, variant_spec
+
+
+def test_defaults_are_vs3d_constants():
+    cfg = load_config()
+    assert (cfg.xyz_map.height, cfg.xyz_map.width) == (64, 512)
+    assert cfg.upm.grid_step == 0.2
+    n = round((cfg.upm.x_range[1] - cfg.upm.x_range[0]) / cfg.upm.grid_step) * round(
+        (cfg.upm.z_range[1] - cfg.upm.z_range[0]) / cfg.upm.grid_step)
+    assert n == 122_500
+    assert (cfg.distill.class_weight, cfg.distill.rotation_weight, cfg.distill.mask_weight) == (1, 5, 2)
+    assert cfg.distill.score_mu == 0.70 and cfg.distill.score_sigma == 0.15
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variant_files_agree_with_table(variant):
+    cfg = load_config(f"variant{variant}")
+    spec = variant_spec(variant)
+    assert cfg.student.variant == variant
+    assert (cfg.student.proposals, cfg.student.backbone, cfg.student.num_sa_blocks) == (
+        spec.proposals, spec.backbone, spec.num_sa_blocks)
+    assert cfg.name == f"variant{variant}"
+
+
+def test_paper_table_rows():
+    assert variant_spec(3).num_sa_blocks == 0 and variant_spec(3).backbone == "resnet53"
+    assert variant_spec(5).proposals == "uvpm" and variant_spec(5).num_sa_blocks == 4
+    assert [variant_spec(v).backbone for v in (1, 2, 3, 4, 5)] == [
+        "resnet53", "resnet50", "resnet53", "resnet50", "resnet50"]
+
+
+def test_unknown_key_names_key_and_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("student:\n  num_sa_blockz: 2\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*student\.num_sa_blockz"):
+        load_config(p)
+
+
+def test_mistyped_value_names_key_and_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("upm:\n  grid_step: fast\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*upm\.grid_step"):
+        load_config(p)
+
+
+def test_bool_is_not_an_int(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("seed: true\n")
+    with pytest.raises(ConfigError, match="seed"):
+        load_config(p)
+
+
+def test_unknown_variant_is_an_error(tmp_path):
+    p = tmp_path / "v9.yaml"
+    p.write_text(f"_base_: {CONFIG_DIR / 'base.yaml'}\nstudent:\n  variant: 9\n")
+    with pytest.raises(ConfigError, match="unknown variant 9"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="unknown variant"):
+        variant_spec("seven")
+
+
+def test_base_chain_and_overrides(tmp_path):
+    parent = tmp_path / "parent.yaml"
+    parent.write_text("seed: 7\nstudent:\n  crop_size: 64\n")
+    child = tmp_path / "child.yaml"
+    child.write_text("_base_: parent.yaml\nstudent:\n  mask_size: 16\n")
+    cfg = load_config(child, overrides={"student.crop_size": 32})
+    assert cfg.seed == 7 and cfg.student.mask_size == 16 and cfg.student.crop_size == 32
+
+
+def test_base_cycle_is_an_error(tmp_path):
+    (tmp_path / "a.yaml").write_text("_base_: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("_base_: a.yaml\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "a.yaml")
+
+
+def test_missing_file_is_an_error():
+    with pytest.raises(ConfigError, match="not found"):
+        load_config("no_such_config_anywhere")
+
+
+def test_save_and_reload_round_trip(tmp_path):
+    cfg = load_config("variant4", overrides={"seed": 11})
+    out = tmp_path / "run" / "config.yaml"
+    save_config(cfg, out)
+    again = load_config(out)
+    assert dataclasses.asdict(again) == dataclasses.asdict(cfg)
+    assert yaml.safe_load(out.read_text())["seed"] == 11
+
+
+def test_parse_override():
+    assert parse_override("student.crop_size=32") == ("student.crop_size", 32)
+    assert parse_override("data.root=/x/y") == ("data.root", "/x/y")
+    with pytest.raises(ConfigError):
+        parse_override("nonsense")
+
+
+def test_every_config_file_loads():
+    for p in sorted(CONFIG_DIR.glob("*.yaml")):
+        assert isinstance(load_config(p), Config)
