@@ -153,8 +153,12 @@ class DistillConfig:
     decay_steps: int = 120000             # ... per 120k steps (VS3D)
     steps: int = 160000                   # VS3D trained 160k steps
     batch_frames: int = 1                 # frames per step
-    eval_every_epochs: int = 1
+    eval_every_epochs: int = 1            # KITTI val AP every N epochs (0 = never; needs label_2)
     steps_per_epoch: int = 1000
+    lr_staircase: bool = True             # decay in steps of x0.2 every 120k (ours: VS3D is silent)
+    teacher_mode: str = "cached"          # "cached": teacher outputs precomputed once (frozen); "online"
+    teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
+    shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
 
 
 @dataclasses.dataclass
