@@ -1,0 +1,123 @@
+"""Distillation losses against hand-computed values and numpy references."""
+
+from __future__ import annotations
+
+import math
+
+import keras
+import numpy as np
+import pytest
+
+from wspct3d_tf.config import DistillConfig
+from wspct3d_tf.geometry.angles import local_to_rotation_y as np_local_to_ry
+from wspct3d_tf.geometry.angles import soft_bin_target as np_soft_bin_target
+from wspct3d_tf.geometry.boxes import points_in_boxes
+from wspct3d_tf.training import losses
+from wspct3d_tf.training.schedule import make_lr_schedule
+
+
+def _np(x):
+    return keras.ops.convert_to_numpy(x)
+
+
+def test_rectified_score_hand_values():
+    mu, sigma = 0.7, 0.15
+    alpha = math.exp(-(1 - mu) / sigma) + 1  # = 1 + e^-2
+    s = np.array([1.0, 0.7, 0.4, 0.0], np.float32)
+    got = _np(losses.rectify_score(s, mu, sigma))
+    want = alpha / (np.exp(-(s - mu) / sigma) + 1)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert got[0] == pytest.approx(1.0, abs=1e-6)  # s = 1 -> 1 (DESIGN 7)
+    assert got[1] == pytest.approx(alpha / 2, abs=1e-6)
+    assert np.all(np.diff(got[::-1]) > 0)  # monotone
+
+
+def test_class_loss_excludes_ambiguous_and_padding():
+    s = np.array([0.95, 0.5, 0.1, 0.9], np.float32)  # second is ambiguous, fourth is padding
+    p = np.array([0.8, 0.01, 0.3, 0.0001], np.float32)
+    valid = np.array([1, 1, 1, 0], np.float32)
+    got = float(_np(losses.class_loss(p, s, valid)))
+    t = _np(losses.rectify_score(s[[0, 2]]))
+    q = p[[0, 2]]
+    want = np.mean(-(t * np.log(q) + (1 - t) * np.log(1 - q)))
+    assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_class_loss_empty_is_zero_not_nan():
+    got = float(_np(losses.class_loss(np.array([0.5], np.float32), np.array([0.5], np.float32),
+                                      np.array([1.0], np.float32))))
+    assert got == 0.0
+
+
+def test_soft_bin_target_matches_numpy_reference():
+    angles = np.array([0.0, 3.1, -3.1, 1.234, -math.pi], np.float32)
+    got = _np(losses.soft_bin_target(angles, 16, 0.1))
+    want = np_soft_bin_target(angles, 16, 0.1)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(got.sum(-1), 1.0, atol=1e-5)
+    assert got[1].argmax() == 0  # 3.1 rad wraps to the bin at -pi
+
+
+def test_rotation_loss_weighted_mean():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(3, 16))
+    prob = (np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)).astype(np.float32)
+    ang = np.array([0.3, -2.0, 1.0], np.float32)
+    w = np.array([1.0, 0.5, 0.2], np.float32)
+    valid = np.array([1, 1, 0], np.float32)
+    got = float(_np(losses.rotation_loss(prob, ang, w, valid, 0.1)))
+    t = np_soft_bin_target(ang, 16, 0.1)
+    ce = -(t * np.log(prob)).sum(-1)
+    want = (ce[0] * 1.0 + ce[1] * 0.5) / 2
+    assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_rotation_loss_is_minimal_at_target():
+    ang = np.array([0.7], np.float32)
+    t = np_soft_bin_target(ang, 16, 0.1).astype(np.float32)
+    at_target = float(_np(losses.rotation_loss(t, ang, [1.0], [1.0])))
+    shifted = float(_np(losses.rotation_loss(np.roll(t, 3, -1), ang, [1.0], [1.0])))
+    assert at_target < shifted
+
+
+def test_mask_loss_hand_value():
+    prob = np.array([[[0.9, 0.1], [0.5, 0.5]]], np.float32)  # [1, 2, 2]
+    target = np.array([[[1, 0], [1, 0]]], np.float32)
+    got = float(_np(losses.mask_loss(prob, target, [0.5], [1.0])))
+    want = 0.5 * np.mean([-np.log(0.9), -np.log(0.9), -np.log(0.5), -np.log(0.5)])
+    assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_inside_box_mask_matches_points_in_boxes(rng):
+    boxes = np.array([[1.0, 1.6, 10.0, 1.45, 1.55, 4.0, 0.4],
+                      [-3.0, 1.7, 20.0, 1.45, 1.55, 4.0, -1.2]])
+    pts = boxes[:, None, :3] + rng.uniform(-3, 3, size=(2, 200, 3))  # [2, 200, 3]
+    got = _np(losses.inside_box_mask(pts.astype(np.float32), boxes[:, :3].astype(np.float32),
+                                     boxes[:, 3:6].astype(np.float32), boxes[:, 6].astype(np.float32)))
+    want = np.stack([points_in_boxes(pts[i], boxes[i:i + 1])[0] for i in range(2)])
+    assert want.sum() > 10  # the test exercises both outcomes
+    np.testing.assert_array_equal(got.astype(bool), want)
+
+
+def test_local_to_rotation_y_matches_numpy():
+    local = np.array([0.1, -2.5, 3.0], np.float32)
+    x = np.array([2.0, -5.0, 0.5], np.float32)
+    z = np.array([10.0, 30.0, 5.0], np.float32)
+    got = _np(losses.local_to_rotation_y(local, x, z))
+    np.testing.assert_allclose(got, np_local_to_ry(local, x, z), atol=1e-5)
+
+
+def test_l2_penalty_counts_kernels_only():
+    layer = keras.layers.Dense(2, kernel_initializer="ones", bias_initializer="ones")
+    layer.build((None, 3))
+    got = float(_np(losses.l2_penalty(layer.weights, 1e-5)))
+    assert got == pytest.approx(1e-5 * 0.5 * 6.0)
+
+
+def test_lr_schedule_staircase():
+    cfg = DistillConfig(learning_rate=1e-4, decay_steps=10, decay_rate=0.2, lr_staircase=True)
+    sched = make_lr_schedule(cfg)
+    assert float(sched(9)) == pytest.approx(1e-4)
+    assert float(sched(10)) == pytest.approx(2e-5)
+    cfg.lr_staircase = False
+    assert float(make_lr_schedule(cfg)(5)) == pytest.approx(1e-4 * 0.2 ** 0.5)

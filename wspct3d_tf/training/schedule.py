@@ -1,0 +1,29 @@
+"""Learning-rate schedule and optimizer of the student (VS3D: Adam, lr 1e-4, x0.2 per 120k steps)."""
+
+from __future__ import annotations
+
+import keras
+
+from wspct3d_tf.config import DistillConfig
+
+
+def make_lr_schedule(cfg: DistillConfig) -> keras.optimizers.schedules.ExponentialDecay:
+    """`lr(step) = learning_rate * decay_rate ** (step / decay_steps)`, floor()ed when staircase.
+
+    The schedule is a function of `optimizer.iterations`, which BackupAndRestore
+    restores, so a resumed run continues on the same curve.
+    """
+    return keras.optimizers.schedules.ExponentialDecay(
+        initial_learning_rate=cfg.learning_rate, decay_steps=cfg.decay_steps,
+        decay_rate=cfg.decay_rate, staircase=cfg.lr_staircase)
+
+
+def make_optimizer(cfg: DistillConfig) -> keras.optimizers.Adam:
+    """Adam on the decaying schedule (VS3D). L2 is added to the loss, not to the optimizer."""
+    return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg))
+
+
+def current_learning_rate(optimizer: keras.optimizers.Optimizer) -> float:
+    """The learning rate the optimizer uses at its current `iterations`."""
+    lr = optimizer.learning_rate
+    return float(keras.ops.convert_to_numpy(lr))
