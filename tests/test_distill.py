@@ -1,0 +1,136 @@
+"""DistillationModel: sampling, loss terms, fit, resume with BackupAndRestore (stand-in models)."""
+
+from __future__ import annotations
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from distill_stubs import batch_dataset, synthetic_batch, tiny_student, tiny_teacher
+from wspct3d_tf.config import Config
+from wspct3d_tf.training import losses
+from wspct3d_tf.training.distill_model import DistillationModel, sample_proposals
+from wspct3d_tf.training.schedule import make_optimizer
+
+
+def _model(cfg=None, teacher=None, num=4):
+    cfg = cfg or Config()
+    cfg.distill.num_positives = num
+    cfg.distill.num_negatives = num
+    model = DistillationModel.from_cfg(tiny_student(), cfg, teacher=teacher)
+    model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+    return model
+
+
+def test_sample_proposals_respects_thresholds_and_padding():
+    score = np.array([[0.9, 0.95, 0.1, 0.5, 0.2, 0.99, 0.05, 0.8]], np.float32)
+    valid = np.array([[1, 1, 1, 1, 1, 1, 1, 0]], np.float32)  # the last (0.8) is padding
+    idx, sel = sample_proposals(score, valid, tf.constant([1, 2], tf.int32), num_positives=4,
+                                num_negatives=2)
+    idx, sel = idx.numpy()[0], sel.numpy()[0]
+    pos = set(idx[:4][sel[:4] > 0].tolist())
+    assert pos == {0, 1, 5}  # all three real positives, none of the padding
+    assert sel[:4].sum() == 3
+    neg = idx[4:][sel[4:] > 0]
+    assert len(neg) == 2 and set(neg.tolist()) <= {2, 4, 6}
+    assert 3 not in idx[sel > 0]  # ambiguous never drawn
+
+
+def test_sampling_is_seeded():
+    score = np.random.default_rng(0).uniform(size=(2, 50)).astype(np.float32)
+    valid = np.ones_like(score)
+    a = sample_proposals(score, valid, tf.constant([0, 7]), 5, 5)[0].numpy()
+    b = sample_proposals(score, valid, tf.constant([0, 7]), 5, 5)[0].numpy()
+    c = sample_proposals(score, valid, tf.constant([0, 8]), 5, 5)[0].numpy()
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_loss_terms_match_manual_computation(rng):
+    batch = synthetic_batch(rng)
+    model = _model(num=20)  # more slots than anchors: every positive / negative is drawn
+    terms = model.compute_losses({k: tf.constant(v) for k, v in batch.items()})
+    # Recompute the class loss by hand over all drawn anchors (order does not matter for a mean).
+    s = batch["teacher_score"]
+    drawn = (batch["valid"] > 0) & ((s > 0.7) | (s < 0.4))
+    out = model.student({"xyz_map": batch["xyz_map"], "boxes": batch["map_boxes"].reshape(-1, 4),
+                         "box_indices": np.repeat(np.arange(2), 12).astype(np.int32),
+                         "bottom_centers": batch["bottom_centers"].reshape(-1, 3)})
+    p = np.clip(out["class_prob"].numpy().reshape(2, 12)[drawn], 1e-7, 1 - 1e-7)
+    t = keras.ops.convert_to_numpy(losses.rectify_score(s[drawn]))
+    want = np.mean(-(t * np.log(p) + (1 - t) * np.log(1 - p)))
+    assert float(terms["class_loss"]) == pytest.approx(want, rel=1e-4)
+    total = terms["class_loss"] + 5 * terms["rotation_loss"] + 2 * terms["mask_loss"] + terms["l2_loss"]
+    assert float(terms["loss"]) == pytest.approx(float(total), rel=1e-6)
+    assert float(terms["positives"]) == pytest.approx(((batch["valid"] > 0) & (s > 0.7)).sum() / 2)
+
+
+def test_fit_reduces_loss_and_freezes_teacher(rng):
+    teacher = tiny_teacher(8)
+    before = [w.copy() for w in teacher.get_weights()]
+    cfg = Config()
+    cfg.distill.learning_rate = 1e-2
+    model = _model(cfg, teacher=teacher)
+    ds = batch_dataset(synthetic_batch(rng, online_crop=8))
+    hist = model.fit(ds, steps_per_epoch=15, epochs=2, verbose=0, shuffle=False)
+    losses_ = hist.history["loss"]
+    assert losses_[-1] < losses_[0]
+    assert int(model.optimizer.iterations.numpy()) == 30
+    for a, b in zip(before, teacher.get_weights()):
+        np.testing.assert_array_equal(a, b)
+    assert all("tiny_teacher" not in v.path for v in model.trainable_variables)
+
+
+class _Crash(keras.callbacks.Callback):
+    def __init__(self, at_step):
+        super().__init__()
+        self.at_step = at_step
+
+    def on_train_batch_end(self, batch, logs=None):
+        if int(self.model.optimizer.iterations.numpy()) == self.at_step:
+            raise RuntimeError("simulated kill")
+
+
+class _LR(keras.callbacks.Callback):
+    def __init__(self):
+        super().__init__()
+        self.seen = {}
+
+    def on_train_batch_end(self, batch, logs=None):
+        opt = self.model.optimizer
+        self.seen[int(opt.iterations.numpy())] = float(opt.learning_rate.numpy())
+
+
+def test_resume_continues_step_and_learning_rate(rng, tmp_path):
+    cfg = Config()
+    cfg.distill.decay_steps = 3  # the LR changes within the run
+    cfg.distill.lr_staircase = True
+    batch = synthetic_batch(rng)
+    spe, epochs = 2, 4
+
+    def run(backup, callbacks):
+        keras.utils.set_random_seed(0)
+        model = _model(cfg)
+        lr = _LR()
+        model.fit(batch_dataset(batch), steps_per_epoch=spe, epochs=epochs, verbose=0, shuffle=False,
+                  callbacks=[keras.callbacks.BackupAndRestore(str(backup))] + callbacks + [lr])
+        return model, lr.seen
+
+    ref, ref_lr = run(tmp_path / "ref", [])
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        run(tmp_path / "b", [_Crash(at_step=5)])  # dies in epoch 3, after the epoch-2 backup
+    resumed, res_lr = run(tmp_path / "b", [])
+    assert int(resumed.optimizer.iterations.numpy()) == int(ref.optimizer.iterations.numpy()) == spe * epochs
+    assert min(res_lr) == 2 * spe + 1  # resumed at step 5, not at step 1
+    for step, value in res_lr.items():
+        assert value == pytest.approx(ref_lr[step])
+    assert res_lr[spe * epochs] < res_lr[2 * spe + 1]  # and the schedule did decay
+
+
+def test_model_config_round_trip():
+    model = _model()
+    clone = DistillationModel.from_config(model.get_config())
+    assert clone.num_positives == model.num_positives
+    assert clone.xyz_channels == [0, 1, 2]
+    assert len(clone.student.weights) == len(model.student.weights)

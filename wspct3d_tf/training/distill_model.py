@@ -1,0 +1,268 @@
+"""`DistillationModel`: the frozen teacher and the trainable student (DESIGN.md section 7).
+
+One training step on a batch of B frames, each with up to A anchors (padded, `valid` mask):
+
+1. Teacher outputs per anchor: read from the batch (`teacher_score`, `teacher_viewpoint`,
+   precomputed once because the teacher is frozen; the default) or computed here from
+   `teacher_crops` (online mode).
+2. Sampling per frame (VS3D): up to 64 positives (teacher > 0.7) and 64 negatives
+   (teacher < 0.4), drawn uniformly with `tf.random.stateless_uniform`, seeded by
+   (config seed, `optimizer.iterations`, replica id): reproducible and resumable.
+3. Student forward on the sampled boxes; mask targets from the XYZ map: the
+   x, y, z channels are cropped at the mask resolution (nearest cell), moved to the
+   camera frame and tested against the proposal box turned to the teacher's rotation.
+4. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step.
+
+Batch layout (what `pipeline.make_train_dataset` yields)::
+
+    xyz_map          [B, H, W, C] float32   front-view map (velodyne xyz channels inside)
+    map_boxes        [B, A, 4]    float32   normalised y1, x1, y2, x2 in the map
+    bottom_centers   [B, A, 3]    float32   velodyne frame
+    boxes            [B, A, 7]    float32   proposal boxes, camera frame (Box3D layout)
+    valid            [B, A]       float32   1 for real anchors, 0 for padding
+    velo_to_rect     [B, 4, 4]    float32   homogeneous velodyne -> rectified camera
+    teacher_score    [B, A]       float32   (cached mode) min(class, full) probability
+    teacher_viewpoint[B, A]       float32   (cached mode) local angle, radians
+    teacher_crops    [B, A, S, S, 3]        (online mode) RGB 0..255 crops
+"""
+
+from __future__ import annotations
+
+import keras
+import tensorflow as tf
+from keras import ops
+
+from wspct3d_tf.geometry.boxes import Box3D
+from wspct3d_tf.training import losses
+
+LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
+
+
+def sample_proposals(score, valid, seed, num_positives: int = 64, num_negatives: int = 64,
+                     positive_threshold: float = 0.7, negative_threshold: float = 0.4):
+    """Draw up to `num_positives` positives and `num_negatives` negatives per frame.
+
+    Args:
+        score: [B, A] teacher scores.
+        valid: [B, A] 1 for real anchors.
+        seed: [2] int32 stateless seed.
+
+    Returns:
+        index: [B, S] int32 anchor indices, S = num_positives + num_negatives
+            (positives first; unused slots point at anchor 0).
+        selected: [B, S] float32, 1 where the slot holds a drawn anchor.
+    """
+    score = ops.cast(score, "float32")
+    real = ops.cast(valid, "bool")
+    u = tf.random.stateless_uniform(ops.shape(score), seed=seed)  # [B, A] in [0, 1)
+    a = score.shape[1]
+    picks, flags = [], []
+    for mask, k in ((real & (score > positive_threshold), num_positives),
+                    (real & (score < negative_threshold), num_negatives)):
+        k_eff = min(k, a) if a is not None else k
+        priority = ops.where(mask, u, -1.0)  # [B, A]
+        top, idx = ops.top_k(priority, k_eff)  # [B, k]
+        sel = ops.cast(top >= 0.0, "float32")
+        if k_eff < k:  # fewer anchors than slots: pad the slots
+            pad = k - k_eff
+            idx = ops.pad(idx, [[0, 0], [0, pad]])
+            sel = ops.pad(sel, [[0, 0], [0, pad]])
+        picks.append(ops.where(sel > 0, idx, 0))
+        flags.append(sel)
+    return ops.cast(ops.concatenate(picks, 1), "int32"), ops.concatenate(flags, 1)
+
+
+def _flatten(x):
+    """[B, S, ...] -> [B * S, ...]."""
+    return ops.reshape(x, (-1,) + tuple(x.shape[2:]))
+
+
+def _gather(x, idx):
+    """x [B, A, ...], idx [B, S] -> [B, S, ...]."""
+    return tf.gather(x, idx, batch_dims=1)
+
+
+@keras.saving.register_keras_serializable(package="wspct3d")
+class DistillationModel(keras.Model):
+    """Frozen teacher + student, trained with the VS3D distillation losses.
+
+    Args:
+        student: keras.Model, inputs {"xyz_map", "boxes", "box_indices", "bottom_centers"},
+            outputs {"class_prob" [N], "rotation_prob" [N, n], "rotation" [N], "mask_prob" [N, m, m]}.
+        teacher: keras.Model on [B, S, S, 3] RGB crops -> {"class_prob", "full_prob",
+            "viewpoint_prob", "viewpoint"}; None when teacher outputs come with the batch.
+        xyz_channels: indices of the velodyne x, y, z channels in the XYZ map.
+        seed: sampling seed (config `seed`).
+        Remaining arguments: DistillConfig fields (DESIGN.md section 7).
+    """
+
+    def __init__(self, student, teacher=None, xyz_channels=(0, 1, 2), seed: int = 0,
+                 score_mu: float = 0.70, score_sigma: float = 0.15, ambiguous_low: float = 0.4,
+                 ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
+                 mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
+                 num_positives: int = 64, num_negatives: int = 64, **kwargs):
+        super().__init__(**kwargs)
+        self.student = student
+        self.teacher = teacher
+        if teacher is not None:
+            teacher.trainable = False
+        self.xyz_channels = [int(c) for c in xyz_channels]
+        self.seed = int(seed)
+        self.score_mu = score_mu
+        self.score_sigma = score_sigma
+        self.ambiguous_low = ambiguous_low
+        self.ambiguous_high = ambiguous_high
+        self.class_weight = class_weight
+        self.rotation_weight = rotation_weight
+        self.mask_weight = mask_weight
+        self.l2 = l2
+        self.rotation_variance = rotation_variance
+        self.num_positives = int(num_positives)
+        self.num_negatives = int(num_negatives)
+        self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
+        self.positives_tracker = keras.metrics.Mean(name="positives")
+        self.built = True  # sub-models are built; BackupAndRestore needs a built model
+
+    @classmethod
+    def from_cfg(cls, student, cfg, teacher=None) -> "DistillationModel":
+        """Build from a full `Config` (distill section + xyz_map channels + seed)."""
+        from wspct3d_tf.errors import ConfigError
+
+        d = cfg.distill
+        ch = list(cfg.xyz_map.channels)
+        missing = [c for c in ("x", "y", "z") if c not in ch]
+        if missing:
+            raise ConfigError(f"xyz_map.channels {ch} lack {missing}: the mask target needs the "
+                              "velodyne x, y, z channels")
+        return cls(student, teacher, xyz_channels=[ch.index(c) for c in ("x", "y", "z")], seed=cfg.seed,
+                   score_mu=d.score_mu, score_sigma=d.score_sigma, ambiguous_low=d.ambiguous_low,
+                   ambiguous_high=d.ambiguous_high, class_weight=d.class_weight,
+                   rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
+                   rotation_variance=d.rotation_variance, num_positives=d.num_positives,
+                   num_negatives=d.num_negatives)
+
+    # ------------------------------------------------------------------ keras API
+
+    def call(self, inputs, training=False):
+        """Inference is the student's: student inputs dict -> student outputs dict."""
+        return self.student(inputs, training=training)
+
+    @property
+    def metrics(self):
+        return list(self.trackers.values()) + [self.positives_tracker]
+
+    def get_config(self):
+        config = super().get_config()
+        config.update({
+            "student": keras.saving.serialize_keras_object(self.student),
+            "teacher": (keras.saving.serialize_keras_object(self.teacher)
+                        if self.teacher is not None else None),
+            "xyz_channels": self.xyz_channels, "seed": self.seed, "score_mu": self.score_mu,
+            "score_sigma": self.score_sigma, "ambiguous_low": self.ambiguous_low,
+            "ambiguous_high": self.ambiguous_high, "class_weight": self.class_weight,
+            "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
+            "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
+            "num_negatives": self.num_negatives})
+        return config
+
+    @classmethod
+    def from_config(cls, config):
+        config = dict(config)
+        config["student"] = keras.saving.deserialize_keras_object(config["student"])
+        if config.get("teacher") is not None:
+            config["teacher"] = keras.saving.deserialize_keras_object(config["teacher"])
+        return cls(**config)
+
+    # ------------------------------------------------------------------ steps
+
+    def teacher_outputs(self, data):
+        """[B, A] teacher score and viewpoint, from the batch or from the teacher."""
+        if "teacher_score" in data:
+            return ops.cast(data["teacher_score"], "float32"), ops.cast(data["teacher_viewpoint"], "float32")
+        if self.teacher is None:
+            raise ValueError("batch has no teacher_score and the model holds no teacher")
+        crops = data["teacher_crops"]  # [B, A, S, S, 3]
+        b, a = ops.shape(crops)[0], ops.shape(crops)[1]
+        flat = ops.reshape(crops, (-1,) + tuple(crops.shape[2:]))  # [B*A, S, S, 3]
+        out = self.teacher(ops.cast(flat, "float32"), training=False)
+        score = ops.minimum(out["class_prob"][:, 1], out["full_prob"][:, 1])
+        return (ops.stop_gradient(ops.reshape(score, (b, a))),
+                ops.stop_gradient(ops.reshape(out["viewpoint"], (b, a))))
+
+    def _seed(self):
+        step = ops.cast(self.optimizer.iterations if self.optimizer is not None else 0, "int32")
+        ctx = tf.distribute.get_replica_context()
+        replica = ctx.replica_id_in_sync_group if ctx is not None else 0
+        return ops.stack([ops.convert_to_tensor(self.seed, "int32"),
+                          step * 1024 + ops.cast(replica, "int32")])
+
+    def compute_losses(self, data, training: bool = False) -> dict:
+        """All loss terms of one batch (per replica). See the module docstring for `data`."""
+        xyz_map = ops.cast(data["xyz_map"], "float32")  # [B, H, W, C]
+        score, viewpoint = self.teacher_outputs(data)  # [B, A]
+        idx, sel = sample_proposals(score, data["valid"], self._seed(), self.num_positives,
+                                    self.num_negatives, self.ambiguous_high, self.ambiguous_low)
+        b = ops.shape(idx)[0]
+        s_count = idx.shape[1]
+        map_boxes = _flatten(_gather(ops.cast(data["map_boxes"], "float32"), idx))  # [N, 4]
+        centers_velo = _flatten(_gather(ops.cast(data["bottom_centers"], "float32"), idx))  # [N, 3]
+        boxes = _flatten(_gather(ops.cast(data["boxes"], "float32"), idx))  # [N, 7]
+        s = ops.reshape(_gather(score, idx), (-1,))  # [N]
+        vp = ops.reshape(_gather(viewpoint, idx), (-1,))  # [N]
+        selected = ops.reshape(sel, (-1,))  # [N]
+        box_indices = ops.reshape(ops.repeat(ops.expand_dims(ops.arange(b, dtype="int32"), 1),
+                                             s_count, axis=1), (-1,))  # [N]
+
+        out = self.student({"xyz_map": xyz_map, "boxes": map_boxes, "box_indices": box_indices,
+                            "bottom_centers": centers_velo}, training=training)
+
+        # Mask target: the cells' 3D points inside the box turned to the teacher's rotation.
+        m = out["mask_prob"].shape[-1]
+        xyz = ops.take(xyz_map, self.xyz_channels, axis=-1)  # [B, H, W, 3] velodyne
+        cells = tf.image.crop_and_resize(xyz, map_boxes, box_indices, [m, m], method="nearest")  # [N, m, m, 3]
+        tr = ops.take(ops.cast(data["velo_to_rect"], "float32"), box_indices, axis=0)  # [N, 4, 4]
+        pts = ops.reshape(cells, (-1, m * m, 3))  # [N, K, 3]
+        pts_rect = ops.einsum("nij,nkj->nki", tr[:, :3, :3], pts) + ops.expand_dims(tr[:, :3, 3], 1)
+        ry = losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+        target = ops.reshape(losses.inside_box_mask(pts_rect, boxes[:, Box3D.CENTER], boxes[:, Box3D.SIZE], ry),
+                             (-1, m, m))  # [N, m, m]
+        target = ops.stop_gradient(target)
+
+        weight = losses.rectify_score(s, self.score_mu, self.score_sigma)  # s'
+        cls = losses.class_loss(out["class_prob"], s, selected, self.score_mu, self.score_sigma,
+                                self.ambiguous_low, self.ambiguous_high)
+        rot = losses.rotation_loss(out["rotation_prob"], vp, weight, selected, self.rotation_variance)
+        msk = losses.mask_loss(out["mask_prob"], target, weight, selected)
+        l2 = losses.l2_penalty(self.student.trainable_variables, self.l2)
+        total = self.class_weight * cls + self.rotation_weight * rot + self.mask_weight * msk + l2
+        positives = ops.sum(sel[:, : self.num_positives]) / ops.cast(b, "float32")  # per frame
+        return {"loss": total, "class_loss": cls, "rotation_loss": rot, "mask_loss": msk, "l2_loss": l2,
+                "positives": positives}
+
+    def _update_metrics(self, terms):
+        for name in LOSS_NAMES:
+            self.trackers[name].update_state(terms[name])
+        self.positives_tracker.update_state(terms["positives"])
+        logs = {m.name: m.result() for m in self.metrics}
+        if self.optimizer is not None:
+            logs["learning_rate"] = ops.convert_to_tensor(self.optimizer.learning_rate)
+        return logs
+
+    def train_step(self, data):
+        with tf.GradientTape() as tape:
+            terms = self.compute_losses(data, training=True)
+            # Gradients are summed over replicas: scale so that they average.
+            scaled = _scale_for_replicas(terms["loss"])
+        variables = self.student.trainable_variables
+        grads = tape.gradient(scaled, variables)
+        self.optimizer.apply_gradients(zip(grads, variables))
+        return self._update_metrics(terms)
+
+    def test_step(self, data):
+        return self._update_metrics(self.compute_losses(data, training=False))
+
+
+def _scale_for_replicas(loss):
+    """loss / num_replicas_in_sync (gradients are summed by the optimizer's all-reduce)."""
+    n = tf.distribute.get_strategy().num_replicas_in_sync
+    return loss / float(n) if n > 1 else loss
