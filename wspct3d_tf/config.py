@@ -132,6 +132,12 @@ class StudentConfig:
     fc_units: int = 256                   # two FC layers per head (VS3D)
     rotation_bins: int = 16
     mask_size: int = 32                   # per-proposal foreground mask side (VS3D)
+    sa_grid: int = 16                     # SA blocks attend over sa_grid^2 positions (ours: 256 at crop 128)
+    map_filters: list = dataclasses.field(default_factory=lambda: [32, 64, 128])
+    # ^ light map backbone of variants 1-5: two 3x3 convs per stage, pool (1, 2) between (ours, VS3D-like)
+    map_groups: int = 4                   # group norm groups in the map backbones (VS3D)
+    vs3d_crop_size: int = 32              # variant 0's per-proposal crop (VS3D: 32 x 32)
+    vs3d_roi_size: int = 2                # variant 0's RoIAlign side (VS3D: 2 x 2)
 
 
 @dataclasses.dataclass

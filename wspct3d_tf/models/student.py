@@ -1,0 +1,245 @@
+"""WSPCT3D's LiDAR student, variants 1-5 (DESIGN.md sections 6 and 8, paper "Student network").
+
+Inputs (a dict; the names are fixed, distillation and export rely on them):
+    "xyz_map":        [B, H, W, C] float32 front-view XYZ maps of B frames.
+    "boxes":          [N, 4] float32 proposal boxes in the map, normalised (y1, x1, y2, x2)
+                      (`tf.image.crop_and_resize` convention, `Proposals.map_boxes`).
+    "box_indices":    [N] int32, frame of the batch each proposal belongs to.
+    "bottom_centers": [N, 3] float32 proposal bottom centre, velodyne frame.
+
+Outputs (a dict):
+    "class_prob":      [N] car probability (softmax of "class_logits", channel 1).
+    "rotation_prob":   [N, n] distribution over the n = 16 rotation bins.
+    "rotation":        [N] circular mean over `geometry.angles.bin_centers(n)`: the local
+                       angle (KITTI alpha), the teacher's convention.
+    "mask_prob":       [N, m, m] per-cell foreground probability of the proposal's crop
+                       (the crop resampled to m x m; m = mask_size, VS3D: 32).
+    "class_logits":    [N, 2] (background, car) logits, for numerically stable losses.
+    "rotation_logits": [N, n].
+    "mask_logits":     [N, m, m, 2] (background, foreground) logits.
+
+Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
+    map backbone   a light conv net over the whole map (`map_filters`, two 3x3
+                   Conv2DBlocks with group norm per stage, max-pool (1, 2) between
+                   stages, since the map is 8x wider than tall; ours, VS3D-like). Its
+                   features feed both branches through RoIAlign.
+    crop           ProposalCrop: crop_and_resize of the map to s x s (paper: 128),
+                   minus the bottom centre on the x, y, z channels (VS3D).
+    branch 1       (global) strided Conv2DBlocks bring the crop from s x s down to the
+                   SA grid g x g (`sa_grid`, 16 at s = 128: attention over 256
+                   positions, so memory stays bounded; ours); RoIAlign of the map
+                   features at g x g is concatenated on channels and fused by a 1x1
+                   Conv2DBlock to `sa_channels`. Then N SelfAttentionBlocks in series
+                   side by side with N Conv2DBlocks (3x3, dilation 1) in series; the two
+                   paths are concatenated. N = 0 (variant 3): no SA block and no
+                   parallel conv blocks; branch 1 is the conv stem + RoIAlign fusion
+                   only. The mask decoder up-samples branch 1 from g to m
+                   (bilinear x2 + Conv2DBlock per step, a final resize when m / g is not
+                   a power of two; ours: the mask is predicted at m directly instead
+                   of at s and then resized) and a 1x1 conv gives 2-way logits.
+    branch 2       (local) ResNet50 / ResNet53 on the crop -> [N, s/32, s/32, 2048];
+                   RoIAlign of the map features at s/32, projected to 2048 channels by
+                   a 1x1 conv, is added channel-wise (paper).
+    fusion         global average pooling of both branches, concatenation; two FC
+                   layers (`fc_units` then n) to the rotation bins and two (`fc_units`
+                   then 2) to the class (paper: "two fully connected layers").
+"""
+
+from __future__ import annotations
+
+import math
+
+import keras
+
+from wspct3d_tf.models.resnet import ResNetBackbone
+from wspct3d_tf.models.student_layers import (
+    CircularMean,
+    Conv2DBlock,
+    ProposalCrop,
+    RoIAlign,
+    SelfAttentionBlock,
+    SoftmaxChannel,
+)
+
+INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
+OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
+                "class_logits", "rotation_logits", "mask_logits")
+
+
+def student_inputs(map_shape) -> dict:
+    """The four named `keras.Input`s every student takes (see module docstring)."""
+    h, w, c = (int(s) for s in map_shape)
+    return {
+        "xyz_map": keras.Input(shape=(h, w, c), name="xyz_map", dtype="float32"),
+        "boxes": keras.Input(shape=(4,), name="boxes", dtype="float32"),
+        "box_indices": keras.Input(shape=(), name="box_indices", dtype="int32"),
+        "bottom_centers": keras.Input(shape=(3,), name="bottom_centers", dtype="float32"),
+    }
+
+
+def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str = "") -> dict:
+    """Class / rotation / mask outputs shared by all students.
+
+    Args:
+        fused: [N, F] fused per-proposal features.
+        mask_logits: [N, m, m, 2] mask logits.
+        rotation_bins: n.
+        fc_units: hidden widths of each FC head (list; the output layer comes after).
+        prefix: layer name prefix.
+
+    Returns:
+        The output dict of the module docstring.
+    """
+    rot = cls = fused
+    for k, units in enumerate(fc_units, start=1):
+        rot = keras.layers.Dense(units, activation="relu", name=f"{prefix}rotation_fc{k}")(rot)
+        cls = keras.layers.Dense(units, activation="relu", name=f"{prefix}class_fc{k}")(cls)
+    rotation_logits = keras.layers.Dense(rotation_bins, name=f"{prefix}rotation_logits")(rot)  # [N, n]
+    class_logits = keras.layers.Dense(2, name=f"{prefix}class_logits")(cls)  # [N, 2]
+    rotation_prob = keras.layers.Softmax(name="rotation_prob")(rotation_logits)
+    return {
+        "class_prob": SoftmaxChannel(1, name="class_prob")(class_logits),  # [N]
+        "rotation_prob": rotation_prob,  # [N, n]
+        "rotation": CircularMean(rotation_bins, name="rotation")(rotation_prob),  # [N]
+        "mask_prob": SoftmaxChannel(1, name="mask_prob")(mask_logits),  # [N, m, m]
+        "class_logits": keras.layers.Identity(name="class_logits_out")(class_logits),
+        "rotation_logits": keras.layers.Identity(name="rotation_logits_out")(rotation_logits),
+        "mask_logits": keras.layers.Identity(name="mask_logits_out")(mask_logits),
+    }
+
+
+def _log2_exact(ratio: int, what: str) -> int:
+    k = int(round(math.log2(ratio))) if ratio >= 1 else -1
+    if k < 0 or 2 ** k != ratio:
+        raise ValueError(f"StudentNet: {what} must be a power of two >= 1, got {ratio}")
+    return k
+
+
+@keras.saving.register_keras_serializable(package="wspct3d")
+class StudentNet(keras.Model):
+    """The WSPCT3D student (variants 1-5); see the module docstring for inputs, outputs, layout.
+
+    Args:
+        map_shape: (H, W, C) of the XYZ map (VS3D: 64, 512, 5).
+        backbone_depth: 50 (ResNet50) or 53 (ResNet53) for the local branch.
+        num_sa_blocks: N in {0, 2, 4} SA blocks (and as many parallel Conv2D blocks).
+        crop_size: s, per-proposal crop side (paper: 128); a multiple of 32.
+        xyz_channels: map channels holding velodyne x, y, z (bottom centre subtracted);
+            empty = none.
+        sa_grid: g, side of the SA grid; s / g must be a power of two.
+        sa_channels: D, channels entering the SA / Conv2D blocks.
+        attention_heads, attention_dropout, ffn_filters: SelfAttentionBlock (paper: 1, 0.5, 4).
+        map_filters: per-stage widths of the light map backbone.
+        map_groups: group norm groups in the map backbone (VS3D: 4).
+        fc_units: hidden width of the FC heads (VS3D: 256).
+        rotation_bins: n (16).
+        mask_size: m (VS3D: 32).
+    """
+
+    def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
+                 crop_size: int = 128, xyz_channels=(0, 1, 2), sa_grid: int = 16, sa_channels: int = 64,
+                 attention_heads: int = 1, attention_dropout: float = 0.5, ffn_filters: int = 4,
+                 map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
+                 rotation_bins: int = 16, mask_size: int = 32, name: str = "student", **kwargs):
+        map_shape = tuple(int(s) for s in map_shape)
+        xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
+        map_filters = tuple(int(f) for f in map_filters)
+        if num_sa_blocks not in (0, 2, 4):
+            raise ValueError(f"StudentNet: num_sa_blocks must be 0, 2 or 4, got {num_sa_blocks}")
+        if crop_size % 32:
+            raise ValueError(f"StudentNet: crop_size must be a multiple of 32 (ResNet stride), got {crop_size}")
+        if crop_size % sa_grid:
+            raise ValueError(f"StudentNet: crop_size {crop_size} must be a multiple of sa_grid {sa_grid}")
+        n_down = _log2_exact(crop_size // sa_grid, "crop_size / sa_grid")
+        if not map_filters:
+            raise ValueError("StudentNet: map_filters must not be empty")
+
+        inputs = student_inputs(map_shape)
+        xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
+
+        # Light map backbone over the whole map: [B, H, W, C] -> [B, H, W / 2^(S-1), F].
+        feat = xyz_map
+        for stage, filters in enumerate(map_filters, start=1):
+            if stage > 1:
+                feat = keras.layers.MaxPooling2D((1, 2), name=f"map_stage{stage}_pool")(feat)
+            for k in (1, 2):
+                feat = Conv2DBlock(filters, norm="group", groups=map_groups, name=f"map_stage{stage}_conv{k}")(feat)
+
+        crops = ProposalCrop(crop_size, xyz_channels, name="proposal_crop")(
+            [xyz_map, boxes, box_indices, inputs["bottom_centers"]])  # [N, s, s, C]
+
+        # Branch 1 (global): [N, s, s, C] -> [N, g, g, D] -> SA || Conv2D -> [N, g, g, 2D].
+        x = crops
+        for k in range(1, n_down + 1):
+            x = Conv2DBlock(sa_channels, strides=2, name=f"global_down{k}")(x)
+        if n_down == 0:
+            x = Conv2DBlock(sa_channels, name="global_down0")(x)
+        roi_global = RoIAlign(sa_grid, name="global_roi_align")([feat, boxes, box_indices])  # [N, g, g, F]
+        x = keras.layers.Concatenate(name="global_roi_concat")([x, roi_global])
+        x = Conv2DBlock(sa_channels, kernel_size=1, name="global_fuse")(x)  # [N, g, g, D]
+        if num_sa_blocks:
+            sa, conv = x, x
+            for k in range(1, num_sa_blocks + 1):
+                sa = SelfAttentionBlock(attention_heads, key_dim=sa_channels, dropout=attention_dropout,
+                                        ffn_filters=ffn_filters, name=f"sa_block{k}")(sa)
+                conv = Conv2DBlock(sa_channels, name=f"conv_block{k}")(conv)
+            x = keras.layers.Concatenate(name="sa_conv_concat")([sa, conv])  # [N, g, g, 2D]
+        global_feat = x
+
+        # Mask decoder: g -> m.
+        size, k = sa_grid, 0
+        while size * 2 <= mask_size:
+            k += 1
+            x = keras.layers.UpSampling2D(2, interpolation="bilinear", name=f"mask_up{k}")(x)
+            x = Conv2DBlock(sa_channels, name=f"mask_conv{k}")(x)
+            size *= 2
+        if size != mask_size:
+            x = keras.layers.Resizing(mask_size, mask_size, interpolation="bilinear", name="mask_resize")(x)
+        mask_logits = keras.layers.Conv2D(2, 1, name="mask_logits")(x)  # [N, m, m, 2]
+
+        # Branch 2 (local): ResNet on the crop + projected RoIAlign features, added.
+        local = ResNetBackbone(depth=backbone_depth, image_shape=(crop_size, crop_size, map_shape[2]),
+                               name=f"resnet{backbone_depth}")(crops)  # [N, s/32, s/32, 2048]
+        roi_local = RoIAlign(crop_size // 32, name="local_roi_align")([feat, boxes, box_indices])
+        roi_local = keras.layers.Conv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
+        local = keras.layers.Add(name="local_roi_add")([local, roi_local])
+
+        # Fusion of both branches.
+        fused = keras.layers.Concatenate(name="branch_concat")([
+            keras.layers.GlobalAveragePooling2D(name="global_pool")(global_feat),  # [N, 2D] (D if N = 0)
+            keras.layers.GlobalAveragePooling2D(name="local_pool")(local),  # [N, 2048]
+        ])
+        outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units])
+        super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
+
+        self.map_shape = map_shape
+        self.backbone_depth = int(backbone_depth)
+        self.num_sa_blocks = int(num_sa_blocks)
+        self.crop_size = int(crop_size)
+        self.xyz_channels = xyz_channels
+        self.sa_grid = int(sa_grid)
+        self.sa_channels = int(sa_channels)
+        self.attention_heads = int(attention_heads)
+        self.attention_dropout = float(attention_dropout)
+        self.ffn_filters = int(ffn_filters)
+        self.map_filters = map_filters
+        self.map_groups = int(map_groups)
+        self.fc_units = int(fc_units)
+        self.rotation_bins = int(rotation_bins)
+        self.mask_size = int(mask_size)
+
+    def get_config(self):
+        return {
+            "map_shape": list(self.map_shape), "backbone_depth": self.backbone_depth,
+            "num_sa_blocks": self.num_sa_blocks, "crop_size": self.crop_size,
+            "xyz_channels": list(self.xyz_channels), "sa_grid": self.sa_grid,
+            "sa_channels": self.sa_channels, "attention_heads": self.attention_heads,
+            "attention_dropout": self.attention_dropout, "ffn_filters": self.ffn_filters,
+            "map_filters": list(self.map_filters), "map_groups": self.map_groups,
+            "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
+            "mask_size": self.mask_size, "name": self.name, "trainable": self.trainable,
+        }
+
+    @classmethod
+    def from_config(cls, config):
+        return cls(**config)

@@ -1,0 +1,436 @@
+"""Serialisable Keras layers of the LiDAR student (DESIGN.md section 6, paper "Student network").
+
+Every layer is registered under the package "wspct3d", stores its constructor
+arguments for `get_config`, creates its sub-layers in `build` and names them
+`f"{self.name}_<part>"`, so `.keras` files load with `safe_mode=True` and weight
+paths stay stable. `tf` is used only for `tf.image.crop_and_resize`, which Keras
+has no op for.
+
+Box convention (RoIAlign, ProposalCrop): boxes are `tf.image.crop_and_resize`'s
+normalised `(y1, x1, y2, x2)`, where 0 is the centre of the first cell and 1 the
+centre of the last one (`y_pixel = y * (H - 1)`). That is what
+`Proposals.map_boxes` holds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import keras
+import numpy as np
+import tensorflow as tf
+from keras import ops
+
+from wspct3d_tf.geometry.angles import bin_centers
+
+_PACKAGE = "wspct3d"
+
+
+def _crop_and_resize(features, boxes, box_indices, crop_size: int, extrapolation_value: float):
+    """[B, H, W, C], [N, 4], [N] -> [N, s, s, C] bilinear crops (float32)."""
+    return tf.image.crop_and_resize(
+        ops.cast(features, "float32"),
+        ops.cast(boxes, "float32"),
+        ops.cast(box_indices, "int32"),
+        (crop_size, crop_size),
+        method="bilinear",
+        extrapolation_value=extrapolation_value,
+    )
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class RoIAlign(keras.layers.Layer):
+    """RoIAlign as bilinear `tf.image.crop_and_resize` (DESIGN.md 6: "RoIAlign is crop_and_resize").
+
+    Call with `[features, boxes, box_indices]`:
+        features: [B, H, W, C] float feature map.
+        boxes: [N, 4] normalised (y1, x1, y2, x2), see the module docstring.
+        box_indices: [N] int32, the frame of the batch each box belongs to.
+
+    Returns:
+        [N, crop_size, crop_size, C] float32.
+
+    Args:
+        crop_size: output side s.
+        extrapolation_value: value of samples that fall outside the map.
+    """
+
+    def __init__(self, crop_size: int = 4, extrapolation_value: float = 0.0, **kwargs):
+        super().__init__(**kwargs)
+        if int(crop_size) < 1:
+            raise ValueError(f"RoIAlign: crop_size must be >= 1, got {crop_size}")
+        self.crop_size = int(crop_size)
+        self.extrapolation_value = float(extrapolation_value)
+
+    def call(self, inputs):
+        features, boxes, box_indices = inputs
+        return _crop_and_resize(features, boxes, box_indices, self.crop_size, self.extrapolation_value)
+
+    def compute_output_shape(self, input_shape):
+        feat_shape, boxes_shape, _ = input_shape
+        return (boxes_shape[0], self.crop_size, self.crop_size, feat_shape[-1])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(crop_size=self.crop_size, extrapolation_value=self.extrapolation_value)
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class ProposalCrop(keras.layers.Layer):
+    """Per-proposal XYZ-map crop minus the proposal's bottom centre (VS3D, DESIGN.md 6/10).
+
+    Subtracting the velodyne bottom centre from the x, y, z channels makes the crop
+    translation invariant: a car at 10 m and one at 40 m give similar inputs.
+
+    Call with `[xyz_map, boxes, box_indices, bottom_centers]`:
+        xyz_map: [B, H, W, C] float32 front-view map.
+        boxes: [N, 4] normalised (y1, x1, y2, x2).
+        box_indices: [N] int32.
+        bottom_centers: [N, 3] float32 velodyne x, y, z of each proposal's bottom centre.
+
+    Returns:
+        [N, crop_size, crop_size, C] float32; channel `xyz_channels[k]` has
+        `bottom_centers[:, k]` subtracted.
+
+    Args:
+        crop_size: output side s (paper: 128; VS3D: 32).
+        xyz_channels: indices of the velodyne x, y, z channels in the map, or an
+            empty tuple when the map has none (then nothing is subtracted).
+    """
+
+    def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), **kwargs):
+        super().__init__(**kwargs)
+        xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
+        if xyz_channels and len(xyz_channels) != 3:
+            raise ValueError(f"ProposalCrop: xyz_channels must name 3 channels or none, got {xyz_channels}")
+        self.crop_size = int(crop_size)
+        self.xyz_channels = xyz_channels
+
+    def build(self, input_shape):
+        channels = int(input_shape[0][-1])
+        if any(c < 0 or c >= channels for c in self.xyz_channels):
+            raise ValueError(f"ProposalCrop: xyz_channels {self.xyz_channels} out of range for {channels} channels")
+        select = np.zeros((3, channels), np.float32)  # [3, C] one-hot: velodyne axis -> map channel
+        for axis, c in enumerate(self.xyz_channels):
+            select[axis, c] = 1.0
+        self._select = select
+        self.built = True
+
+    def call(self, inputs):
+        xyz_map, boxes, box_indices, bottom_centers = inputs
+        crops = _crop_and_resize(xyz_map, boxes, box_indices, self.crop_size, 0.0)  # [N, s, s, C]
+        if not self.xyz_channels:
+            return crops
+        offset = ops.matmul(ops.cast(bottom_centers, "float32"), ops.convert_to_tensor(self._select))  # [N, C]
+        return crops - offset[:, None, None, :]
+
+    def compute_output_shape(self, input_shape):
+        map_shape, boxes_shape = input_shape[0], input_shape[1]
+        return (boxes_shape[0], self.crop_size, self.crop_size, map_shape[-1])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(crop_size=self.crop_size, xyz_channels=list(self.xyz_channels))
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class Conv2DBlock(keras.layers.Layer):
+    """Conv2D (3x3, dilation 1 by default) + normalisation + ReLU (paper's Conv2D block).
+
+    Args:
+        filters: output channels.
+        kernel_size: square kernel side (paper: 3).
+        strides: stride (1 in the paper's blocks; 2 where the student downsamples).
+        dilation_rate: paper: 1.
+        norm: "batch", "group" (VS3D's map backbone, 4 groups) or "none".
+        groups: groups of the group norm.
+        activation: activation after the norm ("relu"; "linear" for none).
+
+    Input [B, H, W, Cin] -> output [B, H / strides, W / strides, filters].
+    """
+
+    def __init__(self, filters: int, kernel_size: int = 3, strides: int = 1, dilation_rate: int = 1,
+                 norm: str = "batch", groups: int = 4, activation: str = "relu", **kwargs):
+        super().__init__(**kwargs)
+        if norm not in ("batch", "group", "none"):
+            raise ValueError(f"Conv2DBlock: norm must be batch, group or none, got {norm!r}")
+        self.filters = int(filters)
+        self.kernel_size = int(kernel_size)
+        self.strides = int(strides)
+        self.dilation_rate = int(dilation_rate)
+        self.norm = norm
+        self.groups = int(groups)
+        self.activation = activation
+
+    def build(self, input_shape):
+        self.conv = keras.layers.Conv2D(
+            self.filters, self.kernel_size, strides=self.strides, padding="same",
+            dilation_rate=self.dilation_rate, use_bias=self.norm == "none",
+            kernel_initializer="he_normal", name=f"{self.name}_conv")
+        self.conv.build(input_shape)
+        out_shape = self.conv.compute_output_shape(input_shape)
+        if self.norm == "batch":
+            self.norm_layer = keras.layers.BatchNormalization(name=f"{self.name}_bn")
+        elif self.norm == "group":
+            self.norm_layer = keras.layers.GroupNormalization(groups=self.groups, name=f"{self.name}_gn")
+        else:
+            self.norm_layer = None
+        if self.norm_layer is not None:
+            self.norm_layer.build(out_shape)
+        self.act = keras.layers.Activation(self.activation, name=f"{self.name}_act")
+        self.built = True
+
+    def call(self, inputs, training=None):
+        x = self.conv(inputs)
+        if self.norm_layer is not None:
+            x = self.norm_layer(x, training=training)
+        return self.act(x)
+
+    def compute_output_shape(self, input_shape):
+        b, h, w, _ = input_shape
+        down = lambda n: None if n is None else math.ceil(n / self.strides)  # noqa: E731 ("same" padding)
+        return (b, down(h), down(w), self.filters)
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(filters=self.filters, kernel_size=self.kernel_size, strides=self.strides,
+                      dilation_rate=self.dilation_rate, norm=self.norm, groups=self.groups,
+                      activation=self.activation)
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class SelfAttentionBlock(keras.layers.Layer):
+    """Pre-norm transformer encoder block over the flattened spatial positions (paper Fig. 2 a).
+
+    LayerNorm -> MultiHeadAttention (1 head, dropout 0.5) -> Dropout -> residual ->
+    LayerNorm -> Conv1D 1x1 to `ffn_filters` (4) + ReLU -> Dropout -> Conv1D 1x1 back
+    to C -> residual. This is the Keras "timeseries transformer" encoder whose
+    hyper-parameters the paper quotes ("Conv1D kernel 4, one attention head,
+    dropout 0.5"); the two Dropout layers use the same rate, as there.
+    Dropout is active only with `training=True`.
+
+    Input [B, H, W, C] (attention over the H * W positions) or [B, S, C];
+    output has the input's shape.
+
+    Args:
+        num_heads: attention heads (paper: 1).
+        key_dim: per-head key size; None = C (ours).
+        dropout: attention and block dropout rate (paper: 0.5).
+        ffn_filters: hidden width of the 1x1 Conv1D pair (paper: 4).
+        epsilon: LayerNorm epsilon (Keras example: 1e-6).
+    """
+
+    def __init__(self, num_heads: int = 1, key_dim: int | None = None, dropout: float = 0.5,
+                 ffn_filters: int = 4, epsilon: float = 1e-6, **kwargs):
+        super().__init__(**kwargs)
+        self.num_heads = int(num_heads)
+        self.key_dim = None if key_dim is None else int(key_dim)
+        self.dropout = float(dropout)
+        self.ffn_filters = int(ffn_filters)
+        self.epsilon = float(epsilon)
+
+    def build(self, input_shape):
+        if len(input_shape) not in (3, 4):
+            raise ValueError(f"SelfAttentionBlock expects [B, H, W, C] or [B, S, C], got {input_shape}")
+        channels = int(input_shape[-1])
+        positions = int(np.prod(input_shape[1:-1]))
+        seq_shape = (input_shape[0], positions, channels)
+        key_dim = self.key_dim or channels
+        self.norm1 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm1")
+        self.attention = keras.layers.MultiHeadAttention(
+            num_heads=self.num_heads, key_dim=key_dim, dropout=self.dropout, name=f"{self.name}_attention")
+        self.drop1 = keras.layers.Dropout(self.dropout, name=f"{self.name}_drop1")
+        self.norm2 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm2")
+        self.ffn1 = keras.layers.Conv1D(self.ffn_filters, 1, activation="relu", name=f"{self.name}_ffn1")
+        self.drop2 = keras.layers.Dropout(self.dropout, name=f"{self.name}_drop2")
+        self.ffn2 = keras.layers.Conv1D(channels, 1, name=f"{self.name}_ffn2")
+        self.norm1.build(seq_shape)
+        self.attention.build(seq_shape, seq_shape)
+        self.norm2.build(seq_shape)
+        self.ffn1.build(seq_shape)
+        self.ffn2.build((input_shape[0], positions, self.ffn_filters))
+        self._positions = positions
+        self._channels = channels
+        self.built = True
+
+    def call(self, inputs, training=None):
+        in_shape = ops.shape(inputs)
+        x = ops.reshape(inputs, (-1, self._positions, self._channels))  # [B, S, C]
+        h = self.norm1(x)
+        h = self.attention(h, h, training=training)  # [B, S, C]
+        x = x + self.drop1(h, training=training)
+        h = self.norm2(x)
+        h = self.ffn1(h)  # [B, S, ffn_filters]
+        h = self.drop2(h, training=training)
+        x = x + self.ffn2(h)  # [B, S, C]
+        return ops.reshape(x, in_shape)
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape)
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(num_heads=self.num_heads, key_dim=self.key_dim, dropout=self.dropout,
+                      ffn_filters=self.ffn_filters, epsilon=self.epsilon)
+        return config
+
+
+class _Bottleneck(keras.layers.Layer):
+    """Shared body of the ResNet bottleneck blocks: 1x1 -> 3x3 -> 1x1, BN + ReLU.
+
+    The stride sits on the first 1x1 conv, as in `keras.applications.ResNet50`
+    (ResNet v1), so its layer layout matches the reference implementation.
+    """
+
+    projection = False
+
+    def __init__(self, filters, kernel_size: int = 3, strides: int = 1,
+                 bn_epsilon: float = 1.001e-5, **kwargs):
+        super().__init__(**kwargs)
+        filters = tuple(int(f) for f in filters)
+        if len(filters) != 3:
+            raise ValueError(f"{type(self).__name__}: filters must be (f1, f2, f3), got {filters}")
+        self.filters = filters
+        self.kernel_size = int(kernel_size)
+        self.strides = int(strides)
+        self.bn_epsilon = float(bn_epsilon)  # keras.applications ResNet50 value
+
+    def build(self, input_shape):
+        f1, f2, f3 = self.filters
+        n = self.name
+        if not self.projection and int(input_shape[-1]) != f3:
+            raise ValueError(f"{type(self).__name__} {n}: input channels {input_shape[-1]} != filters[2] {f3}; "
+                             f"use ConvBlock to change the width")
+        bn = lambda part: keras.layers.BatchNormalization(epsilon=self.bn_epsilon, name=f"{n}_{part}")  # noqa: E731
+        self.conv1 = keras.layers.Conv2D(f1, 1, strides=self.strides, kernel_initializer="he_normal",
+                                         name=f"{n}_conv1")
+        self.bn1 = bn("bn1")
+        self.conv2 = keras.layers.Conv2D(f2, self.kernel_size, padding="same", kernel_initializer="he_normal",
+                                         name=f"{n}_conv2")
+        self.bn2 = bn("bn2")
+        self.conv3 = keras.layers.Conv2D(f3, 1, kernel_initializer="he_normal", name=f"{n}_conv3")
+        self.bn3 = bn("bn3")
+        shape = input_shape
+        for conv, norm in ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3)):
+            conv.build(shape)
+            shape = conv.compute_output_shape(shape)
+            norm.build(shape)
+        if self.projection:
+            self.shortcut_conv = keras.layers.Conv2D(f3, 1, strides=self.strides, kernel_initializer="he_normal",
+                                                     name=f"{n}_shortcut_conv")
+            self.shortcut_bn = bn("shortcut_bn")
+            self.shortcut_conv.build(input_shape)
+            self.shortcut_bn.build(shape)
+        self.built = True
+
+    def call(self, inputs, training=None):
+        x = ops.relu(self.bn1(self.conv1(inputs), training=training))
+        x = ops.relu(self.bn2(self.conv2(x), training=training))
+        x = self.bn3(self.conv3(x), training=training)
+        shortcut = inputs
+        if self.projection:
+            shortcut = self.shortcut_bn(self.shortcut_conv(inputs), training=training)
+        return ops.relu(x + shortcut)
+
+    def compute_output_shape(self, input_shape):
+        b, h, w, _ = input_shape
+        down = lambda n: None if n is None else (n - 1) // self.strides + 1  # noqa: E731 (1x1 "valid" conv)
+        return (b, down(h), down(w), self.filters[2])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(filters=list(self.filters), kernel_size=self.kernel_size, strides=self.strides,
+                      bn_epsilon=self.bn_epsilon)
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class IdentityBlock(_Bottleneck):
+    """ResNet bottleneck identity block (paper Figure 2 b): 1x1, 3x3, 1x1 + identity shortcut.
+
+    Input [B, H, W, f3] -> output [B, H, W, f3]. `strides` must stay 1.
+
+    Args:
+        filters: (f1, f2, f3), e.g. (64, 64, 256).
+        kernel_size: middle conv side (3).
+    """
+
+    projection = False
+
+    def __init__(self, filters, kernel_size: int = 3, **kwargs):
+        kwargs.pop("strides", None)
+        super().__init__(filters, kernel_size=kernel_size, strides=1, **kwargs)
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class ConvBlock(_Bottleneck):
+    """ResNet bottleneck conv block (paper Figure 2 c): 1x1 (stride), 3x3, 1x1 + projection shortcut.
+
+    Input [B, H, W, Cin] -> output [B, ceil(H / strides), ceil(W / strides), f3].
+
+    Args:
+        filters: (f1, f2, f3).
+        kernel_size: middle conv side (3).
+        strides: stride of the first 1x1 conv and of the shortcut (2; 1 in stage 2).
+    """
+
+    projection = True
+
+    def __init__(self, filters, kernel_size: int = 3, strides: int = 2, **kwargs):
+        super().__init__(filters, kernel_size=kernel_size, strides=strides, **kwargs)
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class SoftmaxChannel(keras.layers.Layer):
+    """Softmax over the last axis, then one channel: [..., K] logits -> [...] probability.
+
+    The student's class and mask heads output 2-way logits (VS3D); this layer gives
+    the car / foreground probability (channel `index`).
+    """
+
+    def __init__(self, index: int = 1, **kwargs):
+        super().__init__(**kwargs)
+        self.index = int(index)
+
+    def call(self, logits):
+        return ops.softmax(logits, axis=-1)[..., self.index]
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape[:-1])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(index=self.index)
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class CircularMean(keras.layers.Layer):
+    """[N, n] bin probabilities -> [N] angle atan2(sum p sin b, sum p cos b).
+
+    Bin centres are `geometry.angles.bin_centers(n)` (-pi + k 2pi/n), the teacher's
+    convention, so the result is the local angle (KITTI alpha) in (-pi, pi].
+    """
+
+    def __init__(self, num_bins: int = 16, **kwargs):
+        super().__init__(**kwargs)
+        self.num_bins = int(num_bins)
+        centers = bin_centers(self.num_bins)
+        self._sin = np.sin(centers).astype(np.float32)  # [n]
+        self._cos = np.cos(centers).astype(np.float32)  # [n]
+
+    def call(self, probs):
+        s = ops.sum(probs * ops.convert_to_tensor(self._sin), axis=-1)  # [N]
+        c = ops.sum(probs * ops.convert_to_tensor(self._cos), axis=-1)  # [N]
+        return ops.arctan2(s, c)
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape[:-1])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(num_bins=self.num_bins)
+        return config
