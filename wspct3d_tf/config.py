@@ -111,10 +111,18 @@ class TeacherConfig:
     viewpoint_bins: int = 16              # bins over [-pi, pi) in steps of pi/8 (VS3D)
     viewpoint_variance: float = 0.1       # soft target Gaussian variance (VS3D)
     imagenet_weights: str = ""            # local notop .h5; "" = random init (never downloads)
-    learning_rate: float = 1e-4
+    learning_rate: float = 1e-4           # Adam (VS3D teacher trainer used 1e-5 over 160k steps)
     batch_size: int = 64
     epochs: int = 10
-    dropout: float = 0.5
+    dropout: float = 0.5                  # after each hidden FC (vgg16; VS3D's own teacher used none)
+    class_loss_weight: float = 0.5        # VS3D teacher loss: rot + 0.5 cls + full
+    full_loss_weight: float = 1.0         # (VS3D)
+    viewpoint_loss_weight: float = 1.0    # (VS3D)
+    val_fraction: float = 0.1             # held-out share of the crops when no val folder (ours)
+    early_stopping_patience: int = 5      # epochs without val-loss gain (ours)
+    flip_prob: float = 0.5                # horizontal flip, azimuth -> pi - azimuth (VS3D)
+    brightness_delta: float = 32.0        # additive brightness jitter, 0..255 scale (ours; VS3D jittered too)
+    scale_jitter: float = 0.15            # zoom in by up to 15 % (ours; VS3D cropped random margins)
 
 
 @dataclasses.dataclass
