@@ -1,0 +1,257 @@
+"""The image teacher (DESIGN.md section 5): VGG16 + class, full-object and viewpoint heads.
+
+Both architectures take the same input, [B, S, S, 3] float32 RGB in 0..255 (S = 64,
+VS3D's crop side), and return the same dict::
+
+    {"class_prob":     [B, 2]   softmax (background, car),
+     "full_prob":      [B, 2]   softmax (partial, whole object),
+     "viewpoint_prob": [B, n]   softmax over n bins on [-pi, pi) (16 bins: steps of pi / 8),
+     "viewpoint":      [B]      circular mean of the bins (KITTI's alpha, the local angle)}
+
+- `architecture="vgg16"` (WSPCT3D): `keras.applications.VGG16(include_top=False)`
+  behind a registered VGG preprocessing layer (RGB -> BGR minus ImageNet means),
+  ImageNet weights from a local notop `.h5` file when one is given (never downloaded).
+- `architecture="vs3d"`: VS3D's own teacher (DESIGN.md section 10), see
+  `wspct3d_tf.models.teacher_vs3d`.
+
+The heads follow VS3D's layout for both: per head FC 512 -> 256 -> n with ReLU,
+scopes fc6_* (viewpoint), fc7_* (class), fc8_* (full). The teacher score used by
+distillation is `min(class_prob[:, 1], full_prob[:, 1])` (DESIGN.md section 7).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.models.layers_common import CircularMeanAngle, VGGPreprocess, bin_centers_list
+
+ARCHITECTURES = ("vgg16", "vs3d")
+OUTPUT_KEYS = ("class_prob", "full_prob", "viewpoint_prob", "viewpoint")
+HEAD_UNITS = (512, 256)        # FC 512 -> 256 -> n per head (VS3D teacher)
+DEFAULT_DROPOUT = {"vgg16": 0.5, "vs3d": 0.0}  # VGG16's classic FC dropout; VS3D used none
+MIN_VGG_CROP = 32              # keras.applications.VGG16 needs inputs >= 32 x 32
+# The standard Keras ImageNet file for the backbone (what users pass as imagenet_weights).
+IMAGENET_NOTOP_FILE = "vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5"
+
+
+# --------------------------------------------------------------------------- heads
+
+def add_heads(features, viewpoint_bins: int, dropout: float, head_units=HEAD_UNITS) -> dict:
+    """The three VS3D heads on a feature map, plus the circular-mean viewpoint.
+
+    Args:
+        features: [B, h, w, C] backbone output (flattened here, as VS3D's fc layers do).
+        viewpoint_bins: n bins of the viewpoint head.
+        dropout: dropout rate after each hidden FC (0 = none).
+        head_units: hidden FC widths.
+
+    Returns:
+        The output dict (see module docstring).
+    """
+    x = keras.layers.Flatten(name="flatten")(features)  # [B, h * w * C]
+
+    def head(prefix: str, n: int):
+        h = x
+        for i, units in enumerate(head_units, start=1):
+            h = keras.layers.Dense(units, activation="relu", name=f"{prefix}_{i}")(h)
+            if dropout > 0:
+                h = keras.layers.Dropout(dropout, name=f"{prefix}_{i}_dropout")(h)
+        logits = keras.layers.Dense(n, name=f"{prefix}_{len(head_units) + 1}")(h)
+        return logits
+
+    viewpoint_prob = keras.layers.Softmax(name="viewpoint_prob")(head("fc6", viewpoint_bins))
+    class_prob = keras.layers.Softmax(name="class_prob")(head("fc7", 2))
+    full_prob = keras.layers.Softmax(name="full_prob")(head("fc8", 2))
+    viewpoint = CircularMeanAngle(viewpoint_bins, name="viewpoint")(viewpoint_prob)
+    return {"class_prob": class_prob, "full_prob": full_prob,
+            "viewpoint_prob": viewpoint_prob, "viewpoint": viewpoint}
+
+
+# --------------------------------------------------------------------------- builders
+
+def load_imagenet_weights(backbone: keras.Model, path: str | Path) -> None:
+    """Load a local ImageNet notop weights file into a VGG16 backbone (never downloads).
+
+    Accepts the standard Keras file `vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5`
+    (legacy HDF5 layout) or a Keras 3 `.weights.h5` of a VGG16 notop.
+
+    Raises:
+        CheckpointError: the file is missing or does not fit the backbone (names it).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"ImageNet weights file not found: {p} (expected a local "
+                              f"{IMAGENET_NOTOP_FILE}; nothing is downloaded)")
+    if not p.name.endswith((".h5", ".hdf5")):
+        raise CheckpointError(f"{p}: ImageNet weights must be an HDF5 file (.h5), e.g. {IMAGENET_NOTOP_FILE}")
+    try:
+        backbone.load_weights(str(p))
+    except Exception as e:  # h5py/keras raise various types; re-raise typed, naming the file
+        raise CheckpointError(f"{p}: cannot load into the VGG16 notop backbone: {e}") from e
+
+
+def build_vgg16_teacher(crop_size: int = 64, viewpoint_bins: int = 16,
+                        imagenet_weights: str | Path | None = None, dropout: float = 0.5,
+                        name: str = "teacher_vgg16") -> keras.Model:
+    """VGG16 teacher (WSPCT3D). See `build_teacher`."""
+    if crop_size < MIN_VGG_CROP:
+        raise ValueError(f"VGG16 teacher needs crop_size >= {MIN_VGG_CROP}, got {crop_size}")
+    inputs = keras.Input((crop_size, crop_size, 3), name="image")  # [B, S, S, 3] RGB 0..255
+    x = VGGPreprocess(name="vgg_preprocess")(inputs)
+    backbone = keras.applications.VGG16(include_top=False, weights=None,
+                                        input_shape=(crop_size, crop_size, 3))
+    if imagenet_weights:
+        load_imagenet_weights(backbone, imagenet_weights)
+    feats = backbone(x)  # [B, S/32, S/32, 512]
+    outputs = add_heads(feats, viewpoint_bins, dropout)
+    return keras.Model(inputs, outputs, name=name)
+
+
+def build_teacher(architecture: str = "vgg16", crop_size: int = 64, viewpoint_bins: int = 16,
+                  imagenet_weights: str | Path | None = None, dropout: float | None = None,
+                  name: str | None = None) -> keras.Model:
+    """Build a teacher.
+
+    Args:
+        architecture: "vgg16" (WSPCT3D) or "vs3d" (VS3D's own teacher).
+        crop_size: S, input side (VS3D: 64; VGG16 needs >= 32).
+        viewpoint_bins: n viewpoint bins over [-pi, pi) (VS3D: 16).
+        imagenet_weights: local VGG16 notop `.h5` (vgg16 only); None = random init.
+        dropout: rate after each hidden FC; None = the architecture's default
+            (vgg16 0.5, vs3d 0 as in VS3D).
+        name: model name (default "teacher_<architecture>").
+
+    Returns:
+        keras.Model: [B, S, S, 3] float32 RGB 0..255 -> dict (module docstring).
+
+    Raises:
+        ValueError: unknown architecture. CheckpointError: bad weights file.
+    """
+    if architecture not in ARCHITECTURES:
+        raise ValueError(f"unknown teacher architecture {architecture!r}; known: {ARCHITECTURES}")
+    rate = DEFAULT_DROPOUT[architecture] if dropout is None else float(dropout)
+    name = name or f"teacher_{architecture}"
+    if architecture == "vgg16":
+        return build_vgg16_teacher(crop_size, viewpoint_bins, imagenet_weights, rate, name)
+    if imagenet_weights:
+        raise ValueError("imagenet_weights applies to the vgg16 teacher only "
+                         "(start the vs3d teacher from a VS3D checkpoint with convert_vs3d_checkpoint)")
+    from wspct3d_tf.models.teacher_vs3d import build_vs3d_teacher
+
+    return build_vs3d_teacher(crop_size, viewpoint_bins, rate, name)
+
+
+def load_teacher(path: str | Path) -> keras.Model:
+    """Load a saved `.keras` teacher with `safe_mode=True`.
+
+    Raises:
+        CheckpointError: missing or unreadable file, or not a teacher (names it).
+    """
+    import wspct3d_tf.models.teacher_vs3d  # noqa: F401  (registers the layers)
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"teacher model file not found: {p}")
+    try:
+        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
+    except Exception as e:
+        raise CheckpointError(f"{p}: cannot load teacher model: {e}") from e
+    names = set(model.output.keys()) if isinstance(model.output, dict) else set()
+    if not set(OUTPUT_KEYS) <= names:
+        raise CheckpointError(f"{p}: not a teacher: outputs {sorted(names)}, expected {list(OUTPUT_KEYS)}")
+    return model
+
+
+# --------------------------------------------------------------------------- scores / targets
+
+def teacher_score(outputs: dict):
+    """Teacher score s = min(class_prob[:, 1], full_prob[:, 1]) (DESIGN.md section 7).
+
+    Args:
+        outputs: the teacher's output dict (numpy arrays or tensors).
+
+    Returns:
+        [B] score in [0, 1] (a numpy array for numpy input, else a tensor).
+    """
+    c, f = outputs["class_prob"][:, 1], outputs["full_prob"][:, 1]
+    if isinstance(c, np.ndarray):
+        return np.minimum(c, f)
+    return keras.ops.minimum(c, f)
+
+
+def soft_bin_target_tf(angle, num_bins: int = 16, variance: float = 0.1):
+    """TF version of `geometry.angles.soft_bin_target`: Gaussian over circular bin distance.
+
+    `w_k = exp(-d_k^2 / (2 variance))`, d_k the circular distance to bin centre k,
+    normalised to sum 1 (variance 0.1 rad^2, VS3D). Graph- and tf.data-friendly.
+
+    Args:
+        angle: [...] angles (radians), float tensor.
+
+    Returns:
+        [..., n] float32 rows summing to 1.
+    """
+    a = tf.cast(angle, tf.float32)[..., None]  # [..., 1]
+    centers = tf.constant(bin_centers_list(num_bins), tf.float32)  # [n]
+    diff = a - centers  # [..., n]
+    d = tf.math.atan2(tf.sin(diff), tf.cos(diff))  # circular distance in (-pi, pi]
+    w = tf.exp(-tf.square(d) / (2.0 * variance))
+    return w / tf.reduce_sum(w, axis=-1, keepdims=True)
+
+
+def wrap_angle_tf(a):
+    """Wrap angles to [-pi, pi) (TF version of geometry.boxes.wrap_angle)."""
+    return tf.math.floormod(a + math.pi, 2.0 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------- provider
+
+class TeacherRotation:
+    """Rotation provider for UPM/UVPM: the teacher's local angle (viewpoint) per proposal.
+
+    `provider(image, image_boxes, boxes) -> [P] local angle`, running the teacher on
+    the crops of `image_boxes` in batches. `boxes` is part of the protocol (callers
+    pass the 3D boxes) but the viewpoint depends on the crop only. The scores of the
+    last call are kept in `last_scores` ([P] teacher score) for callers that want both.
+
+    Args:
+        model: a teacher keras.Model, or a path to a saved `.keras` teacher.
+        batch_size: crops per teacher call (VS3D's batch-statistics teacher
+            normalises over these, as VS3D ran it over a frame's proposals).
+    """
+
+    def __init__(self, model: keras.Model | str | Path, batch_size: int = 256):
+        self.model = load_teacher(model) if isinstance(model, (str, Path)) else model
+        self.crop_size = int(self.model.input_shape[1])
+        self.batch_size = int(batch_size)
+        self.last_scores = np.zeros((0,), np.float32)
+
+    def predict(self, image, image_boxes) -> dict:
+        """Teacher outputs for the proposals' crops: dict of numpy arrays with P rows."""
+        from wspct3d_tf.data.crops import crop_proposals
+
+        boxes2d = np.asarray(image_boxes, np.float32).reshape(-1, 4)  # [P, 4]
+        p = len(boxes2d)
+        if p == 0:
+            n = int(self.model.output["viewpoint_prob"].shape[-1])
+            return {"class_prob": np.zeros((0, 2), np.float32), "full_prob": np.zeros((0, 2), np.float32),
+                    "viewpoint_prob": np.zeros((0, n), np.float32), "viewpoint": np.zeros((0,), np.float32)}
+        img = tf.convert_to_tensor(image)
+        parts = []
+        for start in range(0, p, self.batch_size):  # loop over batches, not proposals
+            crops = crop_proposals(img, boxes2d[start:start + self.batch_size], self.crop_size)
+            out = self.model(crops, training=False)
+            parts.append({k: keras.ops.convert_to_numpy(out[k]) for k in OUTPUT_KEYS})
+        return {k: np.concatenate([q[k] for q in parts]).astype(np.float32) for k in OUTPUT_KEYS}
+
+    def __call__(self, image, image_boxes, boxes=None) -> np.ndarray:
+        """[H, W, 3] image, [P, 4] x1, y1, x2, y2 pixels, [P, 7] boxes -> [P] local angle (alpha)."""
+        out = self.predict(image, image_boxes)
+        self.last_scores = teacher_score(out).astype(np.float32)
+        return out["viewpoint"].astype(np.float32)

@@ -1,0 +1,202 @@
+"""Train the image teacher with `model.fit` (DESIGN.md section 5).
+
+Losses (VS3D's teacher trainer, in Keras form):
+- class: categorical cross-entropy (background / car), weight 0.5 (VS3D);
+- full: categorical cross-entropy (partial / whole), weight 1;
+- viewpoint: cross-entropy against the Gaussian soft bin target; background
+  rows of the target are all zero, so background crops add nothing (masked to cars).
+
+Run folder OUT::
+
+    OUT/train_args.json    resolved arguments + TeacherConfig (what this run ran)
+    OUT/best.keras         best validation loss so far (atomic writes)
+    OUT/last.keras         end of the latest epoch (atomic writes)
+    OUT/backup/            BackupAndRestore: a killed run resumes from its last epoch
+    OUT/logs/              TensorBoard
+    OUT/history.csv        one row per epoch (appended across resumes)
+    OUT/teacher.keras      the final teacher (the best-validation weights)
+    OUT/metrics.json       held-out accuracy / viewpoint error, train time
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import keras
+import numpy as np
+
+from wspct3d_tf.config import TeacherConfig
+from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
+                                   split_crop_index)
+from wspct3d_tf.models.teacher import build_teacher, load_teacher
+from wspct3d_tf.training.strategy import make_strategy
+from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
+
+
+class AtomicModelCheckpoint(keras.callbacks.Callback):
+    """Save the model as `.keras` at each epoch end (or only on improvement), atomically.
+
+    Keras' ModelCheckpoint writes in place; a crash mid-write would leave a broken file.
+    Here the model goes to a temporary `.keras` in the same folder, then `os.replace`.
+
+    Args:
+        filepath: destination `.keras`.
+        monitor: log key compared when `save_best_only`.
+        save_best_only: only save when `monitor` decreases.
+    """
+
+    def __init__(self, filepath: str | Path, monitor: str = "val_loss", save_best_only: bool = False):
+        super().__init__()
+        self.filepath = Path(filepath)
+        self.monitor = monitor
+        self.save_best_only = save_best_only
+        self.best = np.inf
+
+    def on_epoch_end(self, epoch, logs=None):
+        logs = logs or {}
+        if self.save_best_only:
+            value = logs.get(self.monitor)
+            if value is None or not value < self.best:
+                return
+            self.best = float(value)
+        atomic_save_model(self.model, self.filepath)
+
+
+def atomic_save_model(model: keras.Model, path: str | Path) -> None:
+    """`model.save(path)` through a temporary file + `os.replace` (path must end in .keras)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
+    os.close(fd)
+    try:
+        model.save(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def compile_teacher(model: keras.Model, cfg: TeacherConfig) -> keras.Model:
+    """Adam + the three cross-entropies (see module docstring); accuracy on class_prob."""
+    cce = keras.losses.CategoricalCrossentropy
+    model.compile(
+        optimizer=keras.optimizers.Adam(cfg.learning_rate),
+        loss={"class_prob": cce(), "full_prob": cce(), "viewpoint_prob": cce()},
+        loss_weights={"class_prob": cfg.class_loss_weight, "full_prob": cfg.full_loss_weight,
+                      "viewpoint_prob": cfg.viewpoint_loss_weight},
+        metrics={"class_prob": [keras.metrics.CategoricalAccuracy(name="acc")]},
+    )
+    return model
+
+
+def evaluate_teacher(model: keras.Model, index: CropIndex, batch_size: int = 64) -> dict:
+    """Held-out numbers: car-vs-background accuracy and viewpoint error on car crops.
+
+    Returns:
+        {"n": crops, "class_accuracy": float, "full_accuracy": float (car crops),
+         "viewpoint_median_error_deg": float (car crops), "viewpoint_mean_error_deg": float}
+    """
+    crop = int(model.input_shape[1])
+    ds = make_crop_dataset(index, batch_size, training=False, crop_size=crop, cache=False)
+    outs = {"class_prob": [], "full_prob": [], "viewpoint": []}
+    for images, _ in ds:
+        o = model(images, training=False)
+        for k in outs:
+            outs[k].append(keras.ops.convert_to_numpy(o[k]))
+    o = {k: np.concatenate(v) for k, v in outs.items()}
+    pred_cls = o["class_prob"].argmax(1)
+    car = index.cls == 1
+    err = np.abs(np.angle(np.exp(1j * (o["viewpoint"][car] - index.azimuth[car])))) if car.any() else np.zeros(0)
+    full_acc = float((o["full_prob"][car].argmax(1) == index.full[car]).mean()) if car.any() else float("nan")
+    return {"n": int(len(index)), "class_accuracy": float((pred_cls == index.cls).mean()),
+            "full_accuracy": full_acc,
+            "viewpoint_median_error_deg": float(np.degrees(np.median(err))) if err.size else float("nan"),
+            "viewpoint_mean_error_deg": float(np.degrees(np.mean(err))) if err.size else float("nan")}
+
+
+def _as_index(crops) -> CropIndex:
+    return crops if isinstance(crops, CropIndex) else load_crop_index(crops)
+
+
+def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
+                  strategy: str = "default", seed: int = 0, callbacks: list | None = None,
+                  verbose: int = 2) -> dict:
+    """Train a teacher on a crop folder with `model.fit`; resumable from OUT/backup.
+
+    Both crop folders are validated before anything is built (bad CSV or missing
+    files fail fast with a typed error).
+
+    Args:
+        cfg: TeacherConfig (architecture, crop size, optimiser, epochs, augmentation).
+        crops: training crop folder (or a CropIndex).
+        out: run folder (see module docstring).
+        val_crops: validation crop folder / CropIndex; None = hold out
+            `cfg.val_fraction` of `crops` (seeded).
+        strategy: "default" | "mirrored" | "multiworker" (`make_strategy`).
+        seed: seeds weights, shuffling, augmentation and the split.
+        callbacks: extra Keras callbacks (run after the built-in ones).
+        verbose: `model.fit` verbosity.
+
+    Returns:
+        {"model": the final keras.Model, "history": {metric: [values]}, "epochs": [epoch
+         numbers run in this call], "metrics": held-out metrics, "train_seconds": float}
+    """
+    out = Path(out)
+    index = _as_index(crops)
+    if val_crops is not None:
+        train_idx, val_idx = index, _as_index(val_crops)
+    else:
+        train_idx, val_idx = split_crop_index(index, cfg.val_fraction, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "train_args.json", {
+        "teacher": dataclasses.asdict(cfg), "crops": str(index.folder),
+        "val_crops": None if val_crops is None else str(val_idx.folder), "strategy": strategy,
+        "seed": seed, "num_train": len(train_idx), "num_val": len(val_idx)})
+
+    keras.utils.set_random_seed(seed)
+    aug = CropAugment(cfg.flip_prob, cfg.brightness_delta, cfg.scale_jitter)
+    common = dict(crop_size=cfg.crop_size, viewpoint_bins=cfg.viewpoint_bins,
+                  viewpoint_variance=cfg.viewpoint_variance)
+    train_ds = make_crop_dataset(train_idx, cfg.batch_size, True, seed, augment=aug, **common)
+    val_ds = make_crop_dataset(val_idx, cfg.batch_size, False, seed, **common)
+
+    dist = make_strategy(strategy)
+    with dist.scope():
+        model = build_teacher(cfg.architecture, cfg.crop_size, cfg.viewpoint_bins,
+                              cfg.imagenet_weights or None, cfg.dropout)
+        compile_teacher(model, cfg)
+
+    epochs_run: list[int] = []
+    record = keras.callbacks.LambdaCallback(on_epoch_end=lambda epoch, logs: epochs_run.append(int(epoch)))
+    cbs = [
+        keras.callbacks.BackupAndRestore(str(out / "backup")),
+        AtomicModelCheckpoint(out / "best.keras", monitor="val_loss", save_best_only=True),
+        AtomicModelCheckpoint(out / "last.keras"),
+        keras.callbacks.TensorBoard(str(out / "logs"), write_graph=False),
+        keras.callbacks.CSVLogger(str(out / "history.csv"), append=True),
+        keras.callbacks.EarlyStopping(monitor="val_loss", patience=cfg.early_stopping_patience),
+        record,
+    ] + list(callbacks or [])
+    t0 = time.perf_counter()
+    hist = model.fit(train_ds, validation_data=val_ds, epochs=cfg.epochs, callbacks=cbs, verbose=verbose)
+    train_s = time.perf_counter() - t0
+
+    # Final teacher = best validation weights (best.keras), else the current weights.
+    final = out / "teacher.keras"
+    if (out / "best.keras").is_file():
+        atomic_write_bytes(final, (out / "best.keras").read_bytes())
+        model = load_teacher(final)
+    else:
+        atomic_save_model(model, final)
+    metrics = evaluate_teacher(model, val_idx, cfg.batch_size)
+    metrics["train_seconds"] = train_s
+    metrics["epochs_run"] = epochs_run
+    atomic_write_json(out / "metrics.json", metrics)
+    return {"model": model, "history": dict(hist.history), "epochs": epochs_run, "metrics": metrics,
+            "train_seconds": train_s}
