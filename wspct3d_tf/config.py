@@ -56,8 +56,10 @@ class PlaneConfig:
     low_point_height: float = -1.2        # velodyne z below which points are ground candidates
     min_inlier_ratio: float = 0.3         # below: fit is poor -> fallback plane with a warning
     max_tilt_deg: float = 10.0            # plane normals tilted further than this are rejected
-    fallback_height: float = 1.73         # m, sensor height: fallback plane y = 1.73 (KITTI mount)
-    seed: int = 0
+    fallback_height: float = 1.73         # m, sensor height: fallback plane velodyne z = -1.73 (KITTI mount)
+    max_fit_distance: float = 40.0        # m, only ground candidates nearer than this (ours: far road bends)
+    max_fit_points: int = 4000            # random subset of candidates scored per RANSAC trial (ours: speed)
+    seed: int = 0                         # RANSAC sampling seed
 
 
 @dataclasses.dataclass
@@ -74,6 +76,16 @@ class UPMConfig:
     box_size: list = dataclasses.field(default_factory=lambda: [1.45, 1.55, 4.00])  # h, w, l car (VS3D)
     first_crop_size: list = dataclasses.field(default_factory=lambda: [1.5, 2.5, 2.5])  # h, w, l (VS3D)
     patch_size: int = 32                  # front-view patch side for D_c (VS3D crop)
+    align_patch_size: int = 16            # crop side for alignment / rotation / wholeness (ours: speed)
+    ground_margin: float = 0.2            # m; points lower than this above the box bottom are road (ours)
+    align_search_margin: float = 1.2      # m footprint growth when collecting points to align to (ours:
+    #                                       ~ range_offset + range_sigma - w / 2, so side faces are reached)
+    align_iterations: int = 1             # point-alignment passes (VS3D: one)
+    dedupe_step: float = 0.05             # m; aligned boxes this close are one box (ours: speed)
+    dedupe_angle: float = 0.02            # rad; ... with yaws this close (ours)
+    normal_col_offset: int = 2            # columns each side for map normals (ours: 1/400 rad is noisy)
+    normal_min_horizontal: float = 0.5    # ignore normals more vertical than this (road, roofs) (ours)
+    short_face_std: float = 0.6           # m point spread; above = a car side is visible (ours: 2.2 m / sqrt 12)
     density_threshold: float = 0.1        # delta: anchors with D_c < delta removed (VS3D final density)
     wholeness_epsilon: float = 0.2        # enlarge survivors by (1 + epsilon) (paper; value ours)
     wholeness_ratio: float = 1.5          # enlarged box with > ratio x points = partial object (ours)
@@ -88,20 +100,45 @@ class UPMConfig:
 
 @dataclasses.dataclass
 class UVPMConfig:
-    num_input_points: int = 4096          # anchors fed to PointNet++ (padded / sampled)
-    feature_channels: int = 58            # per-anchor features (paper)
-    sa_npoints: list = dataclasses.field(default_factory=lambda: [2048, 1024, 512, 256])
+    num_input_points: int = 4096          # anchors fed to PointNet++, padded / FPS-subsampled (UPM keeps 800-2300)
+    feature_channels: int = 58            # per-anchor features (paper); see proposals/uvpm_features.py
+    feature_patch_size: int = 16          # G x G map samples per anchor probe box (ours; VS3D's D_c crop is 32)
+    feature_lifts: list = dataclasses.field(default_factory=lambda: [0.2, 0.4, 0.6])  # m, VS3D's 0.4 +- 0.2
+    sa_npoints: list = dataclasses.field(default_factory=lambda: [2048, 2048, 1024, 512])
+    # ^ SA centres (ours): SA2's 2048 points are the M seeds, the paper's voting output (2048, 4)
     sa_radii: list = dataclasses.field(default_factory=lambda: [0.2, 0.4, 0.8, 1.2])  # m (paper)
-    sa_nsamples: list = dataclasses.field(default_factory=lambda: [64, 32, 16, 16])
+    sa_radius_scale: float = 1.5          # radii x 1.5 = 0.3..1.8 m for the 0.2 m anchor grid (ours, see models/uvpm.py)
+    sa_nsamples: list = dataclasses.field(default_factory=lambda: [64, 32, 16, 16])  # VoteNet
     sa_mlp: list = dataclasses.field(default_factory=lambda: [64, 64, 128])  # each SA MLP (paper)
     fp_mlps: list = dataclasses.field(default_factory=lambda: [[128, 128], [256, 256]])  # (paper)
     num_seeds: int = 2048                 # M seed anchors; voting output (2048, 4) (paper)
-    num_clusters: int = 128               # K vote clusters
-    cluster_radius: float = 1.0           # m, vote grouping radius
-    rotation_bins: int = 16
-    learning_rate: float = 1e-3
-    objectness_threshold: float = 0.5
+    vote_mlp: list = dataclasses.field(default_factory=lambda: [256, 256])  # VoteNet voting MLP
+    num_clusters: int = 128               # K vote clusters (ours: VS3D's 128 proposals per frame)
+    cluster_radius: float = 1.0           # m, vote grouping radius (ours; VoteNet 0.3 m indoors)
+    cluster_nsample: int = 16             # votes per cluster (VoteNet)
+    cluster_mlp: list = dataclasses.field(default_factory=lambda: [128, 128, 128])  # VoteNet
+    head_mlp: list = dataclasses.field(default_factory=lambda: [128, 128])  # VoteNet proposal head
+    rotation_bins: int = 16               # 16 bins over [-pi, pi) (VS3D)
+    chunk_size: int = 256                 # queries per ball-query / 3-NN distance block (memory, ours)
+    learning_rate: float = 1e-3           # Adam (VoteNet)
+    batch_size: int = 4                   # frames per step (ours; VoteNet 8)
+    epochs: int = 20                      # ours (short CPU self-training)
+    objectness_threshold: float = 0.5     # keep clusters with objectness > 0.5 at test (VoteNet)
     positive_distance: float = 1.0        # m; seeds within this of a pseudo target centre vote for it
+    near_distance: float = 1.0            # m; cluster within -> objectness positive (VoteNet 0.3 indoors)
+    far_distance: float = 2.0             # m; cluster beyond -> negative, between: ignored (VoteNet 0.6)
+    max_targets: int = 64                 # pseudo targets per frame (padded); VS3D's 64 positives
+    teacher_threshold: float = 0.7        # teacher score s > 0.7 = confident car (VS3D positives)
+    standalone_density: float = 0.3       # no teacher: UPM proposals with D_c >= 0.3 are targets (ours)
+    score_mu: float = 0.70                # objectness target = rectified teacher score (VS3D mu)
+    score_sigma: float = 0.15             # (VS3D sigma)
+    vote_weight: float = 1.0              # VoteNet loss weights: vote 1, objectness 0.5, box 1
+    objectness_weight: float = 0.5
+    center_weight: float = 1.0
+    rotation_weight: float = 1.0          # ours (VoteNet's heading-class weight inside box loss is 1)
+    seed_score_weight: float = 0.5        # the 4th voting channel's BCE (ours, like objectness)
+    rotation_variance: float = 0.1        # soft rotation target variance (VS3D)
+    shuffle_buffer: int = 64              # tf.data frames shuffle buffer (ours)
 
 
 @dataclasses.dataclass
@@ -184,18 +221,59 @@ class EvalConfig:
 
 @dataclasses.dataclass
 class SyntheticConfig:
-    frames: int = 40
-    val_fraction: float = 0.5
+    frames: int = 40                      # frames written by make_synthetic when not given
+    val_fraction: float = 0.5             # ~KITTI's 3712 / 3769 train / val ratio
     seed: int = 0
     image_width: int = 1242               # KITTI image size
     image_height: int = 375
+    # --- LiDAR: Velodyne HDL-64E (KITTI's sensor, datasheet values)
     num_beams: int = 64                   # HDL-64E
-    azimuth_step_deg: float = 0.17
+    azimuth_step_deg: float = 0.17        # 10 Hz spin: ~0.17 deg -> 2118 columns
     vertical_fov: list = dataclasses.field(default_factory=lambda: [2.0, -24.9])  # deg (HDL-64E)
-    range_noise: float = 0.02             # m, 2 cm
-    dropout: float = 0.05                 # random ray drop-outs
+    upper_block_bottom_deg: float = -8.33  # upper block: 32 lasers +2 .. -8.33 deg (HDL-64E)
+    lower_block_top_deg: float = -8.83    # lower block: 32 lasers -8.83 .. -24.9 deg (HDL-64E)
+    max_range: float = 120.0              # m, HDL-64E datasheet
+    min_range: float = 2.5                # m, returns from the ego car's roof are discarded (ours)
+    range_noise: float = 0.02             # m, 2 cm (HDL-64E datasheet accuracy)
+    dropout: float = 0.05                 # random ray drop-outs (ours)
+    glass_dropout: float = 0.6            # extra drop-out on car windows: glass returns little (ours)
+    reflectance_noise: float = 0.03       # std of per-point reflectance noise (ours)
     sensor_height: float = 1.73           # m (KITTI mount)
-    cars_per_frame: list = dataclasses.field(default_factory=lambda: [3, 9])
+    # --- road
+    max_road_tilt_deg: float = 1.0        # per axis (pitch, roll): <= ~1.4 deg overall (ours)
+    max_road_offset: float = 0.05         # m, random road height offset under the sensor (ours)
+    lane_width: float = 3.5               # m, typical urban lane
+    parking_width: float = 2.3            # m, parked-car strip beside the outer lanes
+    # --- objects per frame, [min, max] inclusive
+    cars_per_frame: list = dataclasses.field(default_factory=lambda: [4, 12])
+    vans_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
+    pedestrians_per_frame: list = dataclasses.field(default_factory=lambda: [0, 4])
+    cyclists_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
+    poles_per_frame: list = dataclasses.field(default_factory=lambda: [2, 8])
+    clutter_per_frame: list = dataclasses.field(default_factory=lambda: [2, 8])
+    # --- sizes h, w, l (m): KITTI training-set means and spreads
+    car_size_mean: list = dataclasses.field(default_factory=lambda: [1.53, 1.63, 3.88])
+    car_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.1, 0.4])
+    van_size_mean: list = dataclasses.field(default_factory=lambda: [2.21, 1.90, 5.08])
+    van_size_std: list = dataclasses.field(default_factory=lambda: [0.15, 0.1, 0.4])
+    pedestrian_size_mean: list = dataclasses.field(default_factory=lambda: [1.76, 0.66, 0.84])
+    pedestrian_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.08, 0.15])
+    cyclist_size_mean: list = dataclasses.field(default_factory=lambda: [1.74, 0.60, 1.76])
+    cyclist_size_std: list = dataclasses.field(default_factory=lambda: [0.08, 0.08, 0.12])
+    # --- placement
+    min_distance: float = 5.0             # m, objects ahead placed 5..60 m away (ours)
+    max_distance: float = 60.0
+    behind_fraction: float = 0.2          # share of cars placed behind the ego car (unlabelled)
+    random_yaw_fraction: float = 0.15     # share of cars at a uniformly random yaw
+    # --- labels (KITTI conventions)
+    dontcare_max_height_px: float = 20.0  # 2D box shorter than this ...
+    dontcare_max_points: int = 30         # ... and fewer LiDAR returns -> DontCare
+    min_visible_fraction: float = 0.05    # objects less visible in the image are not labelled
+    occlusion_levels: list = dataclasses.field(default_factory=lambda: [0.15, 0.5])
+    # ^ occluded pixel fraction below [0] -> 0 (visible), below [1] -> 1 (partly), else 2
+    # --- camera
+    image_noise: float = 3.0              # grey levels, sensor noise std (ours)
+    write_planes: bool = False            # also write training/planes/ (AVOD format) ground truth
 
 
 @dataclasses.dataclass

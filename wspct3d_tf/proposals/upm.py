@@ -1,0 +1,309 @@
+"""UPM: VS3D's unsupervised proposal module (DESIGN.md 4.1).
+
+Pipeline of `UPM.propose` for one frame:
+
+1. `anchor_grid`: bottom centres on a 0.2 m grid over camera x in [-35, 35),
+   z in [0, 70) (122,500 anchors), y on the ground plane.
+2. `score_anchors`: lift each anchor 0.2 / 0.4 / 0.6 m above the road, bilinear
+   sample the map's range where it projects, score
+   exp(-(r_map + 1.5 - r_anchor)^2 / (2 * 0.5^2)) (max over lifts). Only anchors
+   inside the map's field of view are probed; the others score 0.
+3. Keep score > 0.9 (training) or > 0.8 (test); in training at most `max_anchors`.
+4. Initial yaw from the rotation provider (teacher, or `GeometricRotation`), on
+   the first crop cube (1.5 x 2.5 x 2.5 m at rotation 0).
+5. Car box (1.45, 1.55, 4.00), point alignment, rotation alignment
+   (alignment.py, VS3D points_alignment / rotation_align).
+6. Density D_c; drop D_c < delta and boxes whose (1 + epsilon) enlargement holds
+   more than `wholeness_ratio` times the points (partial objects).
+7. Test only: NMS on the projected image boxes (IoU 0.3), at most 128.
+   The NMS order is score * D_c (ours: among the many anchors scoring ~1 it prefers
+   those that hold the object, see DESIGN.md 4.1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from wspct3d_tf.config import UPMConfig, XYZMapConfig
+from wspct3d_tf.geometry.angles import local_to_rotation_y
+from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image
+from wspct3d_tf.proposals.alignment import (FrameMap, density, point_alignment, rotation_alignment,
+                                            wholeness_ratio)
+from wspct3d_tf.proposals.plane import plane_height_at
+from wspct3d_tf.proposals.rotation import GeometricRotation
+from wspct3d_tf.proposals.types import Proposals
+from wspct3d_tf.proposals.xyz_map import bilinear_sample, boxes_to_map_boxes, channel_index, map_coords
+
+
+@dataclasses.dataclass
+class AnchorSet:
+    """Scored anchors.
+
+    Attributes:
+        centers: [A, 3] float64 bottom centres (camera frame).
+        scores: [A] float32 density score in [0, 1].
+    """
+
+    centers: np.ndarray
+    scores: np.ndarray
+
+
+def nms_2d(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_out: int) -> np.ndarray:
+    """Greedy NMS on [P, 4] x1, y1, x2, y2 boxes; returns kept indices, best first.
+
+    Uses `geometry.nms.nms_2d` when the project provides it.
+    """
+    try:
+        from wspct3d_tf.geometry.nms import nms_2d as _nms  # type: ignore[attr-defined]
+    except ImportError:
+        _nms = None
+    if _nms is not None:
+        return np.asarray(_nms(boxes, scores, iou_threshold, max_out), dtype=np.int64)
+    b = np.asarray(boxes, np.float64)
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    area = np.maximum(b[:, 2] - b[:, 0], 0) * np.maximum(b[:, 3] - b[:, 1], 0)
+    keep = []
+    while len(order) and len(keep) < max_out:
+        i = order[0]
+        keep.append(i)
+        rest = order[1:]
+        w = np.maximum(np.minimum(b[i, 2], b[rest, 2]) - np.maximum(b[i, 0], b[rest, 0]), 0)
+        h = np.maximum(np.minimum(b[i, 3], b[rest, 3]) - np.maximum(b[i, 1], b[rest, 1]), 0)
+        inter = w * h
+        iou = inter / np.maximum(area[i] + area[rest] - inter, 1e-9)
+        order = rest[iou <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+class UPM:
+    """The unsupervised proposal module.
+
+    Args:
+        cfg: UPM settings (VS3D defaults).
+        map_cfg: XYZ map geometry the maps were built with.
+    """
+
+    def __init__(self, cfg: UPMConfig, map_cfg: XYZMapConfig):
+        self.cfg = cfg
+        self.map_cfg = map_cfg
+        x = np.arange(cfg.x_range[0], cfg.x_range[1] - 1e-9, cfg.grid_step)  # [350]
+        z = np.arange(cfg.z_range[0], cfg.z_range[1] - 1e-9, cfg.grid_step)  # [350]
+        gx, gz = np.meshgrid(x, z, indexing="ij")
+        self._grid_xz = np.stack([gx.ravel(), gz.ravel()], -1)  # [A, 2]
+
+    # ------------------------------------------------------------------ anchors
+    def anchor_grid(self, plane: np.ndarray) -> np.ndarray:
+        """[A, 3] anchor bottom centres (camera frame) on the plane (122,500 by default)."""
+        x, z = self._grid_xz[:, 0], self._grid_xz[:, 1]
+        return np.stack([x, plane_height_at(plane, x, z), z], -1)
+
+    def score_anchors(self, xyz_map: np.ndarray, plane: np.ndarray, calib) -> AnchorSet:
+        """Density score of every anchor (VS3D), see module doc step 2.
+
+        Args:
+            xyz_map: [H, W, C] dense XYZ map.
+            plane: [4] ground plane.
+            calib: `Calibration`.
+
+        Returns:
+            `AnchorSet` over the full grid (scores 0 outside the map's field of view).
+        """
+        cfg, mc = self.cfg, self.map_cfg
+        centers = self.anchor_grid(plane)  # [A, 3]
+        scores = np.zeros(len(centers), np.float32)
+        t = calib.rect_to_velo  # [4, 4]
+        velo = centers @ t[:3, :3].T + t[:3, 3]  # [A, 3]
+        up = t[:3, :3] @ np.array([0.0, -1.0, 0.0])  # camera "up" in the velodyne frame
+        # cheap field-of-view pre-filter on azimuth (no trig): x > 0, |y| < x tan(max_azimuth)
+        fov = (velo[:, 0] > 0) & (np.abs(velo[:, 1]) < velo[:, 0] * np.tan(mc.max_azimuth))
+        idx = np.nonzero(fov)[0]
+        v = velo[idx]
+        rng_ch = channel_index(mc, "range")
+        range_map = xyz_map[..., rng_ch]
+        best = np.zeros(len(idx), np.float64)
+        for lift in (cfg.anchor_lift - cfg.lift_jitter, cfg.anchor_lift, cfg.anchor_lift + cfg.lift_jitter):
+            p = v + lift * up  # [A', 3]
+            rows, cols = map_coords(p, mc)
+            inside = (rows >= 0) & (rows < mc.height) & (cols >= 0) & (cols < mc.width)
+            r_map, nb = bilinear_sample(range_map, rows, cols)
+            inside &= (range_map.reshape(-1)[nb] > 0).all(1)  # all four neighbours hold data
+            r_anchor = np.linalg.norm(p, axis=1)
+            s = np.exp(-((r_map + cfg.range_offset - r_anchor) ** 2) / (2 * cfg.range_sigma ** 2))
+            best = np.maximum(best, np.where(inside, s, 0.0))
+        scores[idx] = best
+        return AnchorSet(centers, scores)
+
+    # ------------------------------------------------------------------ boxes
+    def frame_map(self, xyz_map: np.ndarray, calib) -> FrameMap:
+        """Per-frame crop data (camera-frame XYZ and normals) for the alignment steps."""
+        return FrameMap(xyz_map, calib, self.map_cfg, self.cfg.normal_col_offset)
+
+    def initial_boxes(self, centers: np.ndarray, size) -> np.ndarray:
+        """[P, 3] bottom centres -> [P, 7] boxes of `size` (h, w, l) at rotation 0."""
+        n = len(centers)
+        return np.concatenate([centers, np.tile(np.asarray(size, np.float64), (n, 1)), np.zeros((n, 1))], 1)
+
+    def point_align(self, frame: FrameMap, boxes: np.ndarray, plane: np.ndarray) -> np.ndarray:
+        """Point alignment of [P, 7] boxes (VS3D points_alignment), `align_iterations` passes."""
+        cfg = self.cfg
+        for _ in range(cfg.align_iterations):
+            boxes = point_alignment(frame, boxes, plane, cfg.align_patch_size, cfg.ground_margin,
+                                    cfg.align_search_margin)
+        return boxes
+
+    def rotation_align(self, frame: FrameMap, boxes: np.ndarray) -> np.ndarray:
+        """Rotation alignment of [P, 7] boxes (VS3D rotation_align)."""
+        cfg = self.cfg
+        return rotation_alignment(frame, boxes, cfg.align_patch_size, cfg.ground_margin, cfg.rotation_step,
+                                  cfg.rotation_steps, cfg.normal_cos, cfg.normal_min_horizontal)
+
+    def dedupe(self, boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
+        """Indices of the best-scoring box among boxes that alignment moved onto the same spot.
+
+        Boxes whose (x, z) agree within `dedupe_step` and yaw within `dedupe_angle` cells
+        are one box; the survivor is the best scoring (ties: lower index).
+        """
+        cfg = self.cfg
+        order = np.argsort(-scores, kind="stable")
+        b = boxes[order]
+        keys = np.stack([np.round(b[:, Box3D.X] / cfg.dedupe_step), np.round(b[:, Box3D.Z] / cfg.dedupe_step),
+                         np.round(b[:, Box3D.RY] / cfg.dedupe_angle)], -1).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        return np.sort(order[first])
+
+    def density(self, xyz_map: np.ndarray, boxes: np.ndarray, calib, frame: FrameMap | None = None) -> np.ndarray:
+        """Normalised density D_c of [P, 7] boxes ([P] in [0, 1]); see alignment.density."""
+        frame = frame or self.frame_map(xyz_map, calib)
+        return density(frame, np.asarray(boxes, np.float64).reshape(-1, 7), self.cfg.patch_size,
+                       self.cfg.ground_margin)
+
+    # ------------------------------------------------------------------ proposals
+    def propose(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
+                image: np.ndarray | None = None, rotation_provider=None, training: bool = False,
+                rng: np.random.Generator | None = None, max_anchors: int = 1024,
+                timings: dict | None = None) -> Proposals:
+        """Proposals of one frame (module doc).
+
+        Args:
+            xyz_map: [H, W, C] dense XYZ map.
+            plane: [4] ground plane (camera frame).
+            calib: `Calibration`.
+            image_shape: (H, W) of the camera image (image boxes are clipped to it).
+            image: [H, W, 3] RGB image for a teacher provider, or None.
+            rotation_provider: see rotation.RotationProvider; None = `GeometricRotation`.
+            training: True -> score > 0.9, at most `max_anchors`, no NMS;
+                False -> score > 0.8, NMS IoU 0.3, at most `max_proposals`.
+            rng: when given and more than `max_anchors` anchors pass in training, a
+                random subset is kept (else the best scoring).
+            max_anchors: DistillConfig.max_anchors (VS3D: 1024).
+            timings: optional dict that receives per-stage seconds.
+
+        Returns:
+            `Proposals` (possibly empty).
+        """
+        cfg = self.cfg
+        tick = time.perf_counter()
+        stamp = {}
+
+        def lap(name):
+            nonlocal tick
+            now = time.perf_counter()
+            stamp[name] = now - tick
+            tick = now
+
+        anchors = self.score_anchors(xyz_map, plane, calib)
+        thr = cfg.train_score_threshold if training else cfg.test_score_threshold
+        keep = np.nonzero(anchors.scores > thr)[0]
+        if training and len(keep) > max_anchors:
+            if rng is not None:
+                keep = np.sort(rng.choice(keep, max_anchors, replace=False))
+            else:
+                keep = keep[np.argsort(-anchors.scores[keep], kind="stable")[:max_anchors]]
+        centers, scores = anchors.centers[keep], anchors.scores[keep]
+        lap("score")
+        frame = self.frame_map(xyz_map, calib)
+        first = self.initial_boxes(centers, cfg.first_crop_size)
+        first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
+        provider = rotation_provider if rotation_provider is not None else GeometricRotation(frame, cfg)
+        local = np.asarray(provider(image, first_img.astype(np.float32), first), np.float64).reshape(-1)
+        boxes = self.initial_boxes(centers, cfg.box_size)
+        boxes[:, Box3D.RY] = local_to_rotation_y(local, centers[:, 0], centers[:, 2])
+        lap("rotation")
+        boxes = self.point_align(frame, boxes, plane)
+        sel = self.dedupe(boxes, scores)
+        boxes, scores = boxes[sel], scores[sel]
+        boxes = self.rotation_align(frame, boxes)
+        lap("align")
+        dens = density(frame, boxes, cfg.patch_size, cfg.ground_margin)
+        ok = dens >= cfg.density_threshold
+        ratio = wholeness_ratio(frame, boxes[ok], cfg.align_patch_size, cfg.ground_margin, cfg.wholeness_epsilon)
+        ok[np.nonzero(ok)[0][ratio > cfg.wholeness_ratio]] = False
+        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
+        ok &= valid
+        boxes, scores, dens, img_boxes = boxes[ok], scores[ok], dens[ok], img_boxes[ok]
+        lap("density")
+        if not training and len(boxes):
+            sel = nms_2d(img_boxes, scores * dens, cfg.nms_iou, cfg.max_proposals)
+            boxes, scores, dens, img_boxes = boxes[sel], scores[sel], dens[sel], img_boxes[sel]
+        lap("nms")
+        if timings is not None:
+            timings.update(stamp)
+        if len(boxes) == 0:
+            return Proposals.empty()
+        f = np.float32
+        return Proposals(
+            boxes=boxes.astype(f), score=scores.astype(f), density=dens.astype(f),
+            image_boxes=img_boxes.astype(f), map_boxes=boxes_to_map_boxes(boxes, calib, self.map_cfg),
+            bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
+
+
+def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3) -> dict:
+    """Median per-stage times (ms) of map building and UPM on real frames.
+
+    Args:
+        dataset: `KittiDataset`.
+        frame_ids: frames to time.
+        cfg: the project `Config` (uses `xyz_map`, `plane`, `upm`, `distill.max_anchors`).
+        repeats: runs per frame.
+
+    Returns:
+        {"xyz_map_ms", "plane_ms", "score_ms", "rotation_ms", "align_ms", "density_ms",
+         "nms_ms", "upm_test_ms" (score to NMS), "upm_train_ms", "points", "proposals"}:
+        medians over frames x repeats.
+    """
+    from wspct3d_tf.proposals.plane import fit_ground_plane
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    upm = UPM(cfg.upm, cfg.xyz_map)
+    rec: dict[str, list] = {}
+
+    def add(k, v):
+        rec.setdefault(k, []).append(v)
+
+    for fid in frame_ids:
+        pts, calib = dataset.points(fid), dataset.calib(fid)
+        shape = dataset.image_shape(fid) if (dataset.dir / "image_2").is_dir() else (375, 1242)
+        for _ in range(repeats):
+            t = time.perf_counter()
+            m = build_xyz_map(pts, cfg.xyz_map)
+            add("xyz_map_ms", 1e3 * (time.perf_counter() - t))
+            t = time.perf_counter()
+            plane = dataset.plane(fid)
+            if plane is None:
+                plane = fit_ground_plane(pts, calib, cfg.plane).plane
+            add("plane_ms", 1e3 * (time.perf_counter() - t))
+            tim: dict = {}
+            t = time.perf_counter()
+            props = upm.propose(m, plane, calib, shape, training=False, timings=tim)
+            add("upm_test_ms", 1e3 * (time.perf_counter() - t))
+            for k, v in tim.items():
+                add(f"{k}_ms", 1e3 * v)
+            t = time.perf_counter()
+            upm.propose(m, plane, calib, shape, training=True, max_anchors=cfg.distill.max_anchors)
+            add("upm_train_ms", 1e3 * (time.perf_counter() - t))
+            add("points", len(pts))
+            add("proposals", len(props))
+    return {k: float(np.median(v)) for k, v in rec.items()}
