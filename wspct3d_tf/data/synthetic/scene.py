@@ -1,0 +1,356 @@
+"""Random street scenes in KITTI's rectified camera frame: road, cars, vans, people, buildings.
+
+A scene is a road plane plus a list of `SceneObject`s. Every object is a union of
+oriented boxes ("parts", the project's `Box3D` layout: bottom centre x, y, z, h, w, l, ry)
+inside its label box, so that the ray caster, the renderer and the labels agree
+exactly. Cars and vans are two boxes (lower body + cabin), pedestrians three (legs,
+torso, head), cyclists three (bike, rider, head).
+
+The street runs along the camera z axis (forward): lanes of `lane_width`, parking
+strips, sidewalks, then building blocks. Right-hand traffic: lanes left of the ego
+lane carry oncoming cars.
+
+Geometry values are rounded to 0.01 (the precision of a KITTI label line), so a label
+written to text describes exactly the object that was ray-cast and rendered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from wspct3d_tf.config import SyntheticConfig
+from wspct3d_tf.data.calibration import Calibration
+from wspct3d_tf.geometry.boxes import BEV, Box3D, bev_corners
+
+LABELLED_KINDS = ("Car", "Van", "Pedestrian", "Cyclist")
+
+# Part styles: how the renderer paints a part and how the LiDAR sees it.
+STYLE_PLAIN, STYLE_BODY, STYLE_CABIN, STYLE_BUILDING, STYLE_SKIN = range(5)
+
+# Car paint palette (RGB): the common KITTI colours (white, silver, grey, black, ...).
+CAR_COLORS = np.array([
+    [225, 225, 222], [178, 180, 184], [112, 113, 118], [32, 32, 36], [28, 48, 105],
+    [150, 24, 24], [28, 66, 40], [196, 186, 156], [18, 28, 58], [118, 146, 186],
+], np.float64)
+CLOTH_COLORS = np.array([
+    [40, 40, 48], [70, 60, 50], [150, 30, 30], [30, 60, 120], [200, 200, 195], [90, 110, 60],
+], np.float64)
+BUILDING_COLORS = np.array([
+    [168, 150, 128], [190, 180, 160], [140, 120, 105], [120, 118, 115], [200, 192, 178], [150, 90, 70],
+], np.float64)
+
+EGO_BEV = np.array([0.0, -1.2, 5.0, 2.4, 0.0])  # x, z, l, w, ry: ego car seen from its camera
+
+
+@dataclasses.dataclass
+class SceneObject:
+    """One object of a scene.
+
+    Attributes:
+        kind: "Car", "Van", "Pedestrian", "Cyclist", "Building", "Pole", "Clutter" or "Wall".
+        box: [7] bounding box (Box3D layout); the label box of labelled kinds.
+        parts: [P, 7] boxes whose union is the object (each inside `box`).
+        styles: [P] int part styles (STYLE_*).
+        color: [3] base RGB colour (0..255).
+        reflectance: base LiDAR reflectance of the surface (0..1).
+    """
+
+    kind: str
+    box: np.ndarray
+    parts: np.ndarray
+    styles: np.ndarray
+    color: np.ndarray
+    reflectance: float
+
+    @property
+    def labelled(self) -> bool:
+        return self.kind in LABELLED_KINDS
+
+
+@dataclasses.dataclass
+class RoadLayout:
+    """Lateral layout of the street (camera x, metres; the street runs along z).
+
+    Attributes:
+        lane_lines: [K] x of dashed lines between lanes.
+        edge_lines: [2] x of the solid lines at the outer lanes' edges.
+        road_edges: [2] x of the kerbs (left < 0 < right); the road includes parking strips.
+        sidewalk_edges: [2] x where the sidewalks end (buildings may start beyond).
+        dash_phase: offset (m) of the dash pattern along z.
+    """
+
+    lane_lines: np.ndarray
+    edge_lines: np.ndarray
+    road_edges: np.ndarray
+    sidewalk_edges: np.ndarray
+    dash_phase: float
+
+
+@dataclasses.dataclass
+class Scene:
+    """A road plane (camera frame, `a x + b y + c z + d = 0`, b < 0) and objects."""
+
+    plane: np.ndarray
+    road: RoadLayout
+    objects: list
+
+    def road_y(self, x, z) -> np.ndarray:
+        """Camera y of the road surface below (x, z)."""
+        a, b, c, d = self.plane
+        return -(a * np.asarray(x) + c * np.asarray(z) + d) / b
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+def _part(box: np.ndarray, dx: float, dy_bottom: float, dz: float, h: float, w: float, l: float) -> np.ndarray:
+    """Part box at object-frame offset (dx along length, dz along width), bottom raised by dy_bottom."""
+    ry = box[Box3D.RY]
+    c, s = np.cos(ry), np.sin(ry)
+    x = box[Box3D.X] + c * dx + s * dz
+    z = box[Box3D.Z] - s * dx + c * dz
+    return np.array([x, box[Box3D.Y] - dy_bottom, z, h, w, l, ry])
+
+
+def bev_overlaps(cand: np.ndarray, others: np.ndarray, margin: float = 0.3) -> bool:
+    """Whether BEV rectangle `cand` [5] (x, z, l, w, ry) overlaps any of `others` [K, 5].
+
+    Separating-axis test on the rectangles grown by `margin` (m) in length and width.
+    """
+    if len(others) == 0:
+        return False
+    rects = np.concatenate([cand[None], others], 0).astype(np.float64)  # [1+K, 5]
+    rects[:, BEV.L] += margin
+    rects[:, BEV.W] += margin
+    corners = bev_corners(rects)  # [1+K, 4, 2]
+    a, b = corners[0][None], corners[1:]  # [1, 4, 2], [K, 4, 2]
+    ang = np.concatenate([np.broadcast_to(rects[:1, BEV.RY], (len(b), 1)), rects[1:, BEV.RY][:, None]], 1)
+    axes = np.concatenate([np.stack([np.cos(ang), -np.sin(ang)], -1),
+                           np.stack([np.sin(ang), np.cos(ang)], -1)], 1)  # [K, 4, 2]
+    pa = np.einsum("kad,kcd->kac", axes, np.broadcast_to(a, b.shape))  # [K, 4 axes, 4 corners]
+    pb = np.einsum("kad,kcd->kac", axes, b)
+    separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # [K, 4]
+    return bool((~separated.any(-1)).any())
+
+
+def _round(box: np.ndarray) -> np.ndarray:
+    return np.round(box, 2)
+
+
+def _size(rng: np.random.Generator, mean, std) -> np.ndarray:
+    z = np.clip(rng.standard_normal(3), -2.0, 2.0)
+    return np.maximum(np.asarray(mean) + z * np.asarray(std), 0.1)
+
+
+# --------------------------------------------------------------------------- object builders
+
+def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneObject:
+    """Car or van: lower body + cabin (shorter, set back, a little narrower)."""
+    h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
+    if kind == "Van":
+        hb = h * rng.uniform(0.42, 0.5)
+        lc = l * rng.uniform(0.72, 0.85)
+        dx = -(l - lc) / 2  # flush with the rear
+    else:
+        hb = h * rng.uniform(0.46, 0.56)
+        lc = l * rng.uniform(0.45, 0.58)
+        dx = -rng.uniform(0.0, 0.12) * l
+        dx = max(dx, -(l - lc) / 2)
+    wc = w * rng.uniform(0.86, 0.94)
+    parts = np.stack([_part(box, 0.0, 0.0, 0.0, hb, w, l), _part(box, dx, hb, 0.0, h - hb, wc, lc)])
+    color = CAR_COLORS[rng.integers(len(CAR_COLORS))] + rng.normal(0, 6, 3)
+    return SceneObject(kind, box, parts, np.array([STYLE_BODY, STYLE_CABIN]), np.clip(color, 0, 255),
+                       float(rng.uniform(0.1, 0.45)))
+
+
+def make_person(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneObject:
+    """Pedestrian (legs, torso, head) or cyclist (bike, rider, head)."""
+    h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
+    if kind == "Cyclist":
+        parts = [_part(box, 0.0, 0.0, 0.0, 0.5 * h, 0.3 * w, l),
+                 _part(box, -0.1 * l, 0.5 * h, 0.0, 0.37 * h, 0.9 * w, 0.4 * l),
+                 _part(box, 0.0, 0.87 * h, 0.0, 0.13 * h, 0.4 * w, 0.25 * l)]
+    else:
+        parts = [_part(box, 0.0, 0.0, 0.0, 0.47 * h, 0.6 * w, 0.45 * l),
+                 _part(box, 0.0, 0.47 * h, 0.0, 0.4 * h, w, 0.6 * l),
+                 _part(box, 0.0, 0.87 * h, 0.0, 0.13 * h, 0.4 * w, 0.3 * l)]
+    color = CLOTH_COLORS[rng.integers(len(CLOTH_COLORS))]
+    return SceneObject(kind, box, np.stack(parts), np.array([STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]),
+                       color, float(rng.uniform(0.15, 0.4)))
+
+
+def _plain(kind: str, box: np.ndarray, color, reflectance: float, style: int = STYLE_PLAIN) -> SceneObject:
+    return SceneObject(kind, box, box[None].copy(), np.array([style]), np.asarray(color, np.float64),
+                       reflectance)
+
+
+# --------------------------------------------------------------------------- sampling
+
+def sample_road(rng: np.random.Generator, cfg: SyntheticConfig) -> RoadLayout:
+    lw = cfg.lane_width
+    n_left, n_right = int(rng.integers(1, 3)), int(rng.integers(0, 2))
+    lane_lines = np.array([-(k + 0.5) * lw for k in range(n_left)] + [(k + 0.5) * lw for k in range(n_right)])
+    edges = np.array([-(n_left + 0.5) * lw, (n_right + 0.5) * lw])
+    lane_lines = lane_lines[(lane_lines > edges[0] + 0.1) & (lane_lines < edges[1] - 0.1)]
+    road = edges + np.array([-cfg.parking_width, cfg.parking_width])
+    sidewalk = road + np.array([-rng.uniform(2.0, 4.0), rng.uniform(2.0, 4.0)])
+    return RoadLayout(lane_lines=lane_lines, edge_lines=edges, road_edges=road, sidewalk_edges=sidewalk,
+                      dash_phase=float(rng.uniform(0, 12)))
+
+
+def sample_plane(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibration) -> np.ndarray:
+    """Road plane with a small random tilt, `sensor_height` (+- offset) below the LiDAR."""
+    tilt = np.deg2rad(rng.uniform(-cfg.max_road_tilt_deg, cfg.max_road_tilt_deg, 2))
+    n = np.array([np.tan(tilt[0]), -1.0, np.tan(tilt[1])])
+    n /= np.linalg.norm(n)
+    lidar = calib.velo_to_rect_points(np.zeros((1, 3)))[0]
+    below = lidar + np.array([0.0, cfg.sensor_height + rng.uniform(-cfg.max_road_offset, cfg.max_road_offset),
+                              0.0])
+    return np.concatenate([n, [-n @ below]])
+
+
+class _Placer:
+    """Rejection sampler keeping objects apart in BEV."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.rects = [EGO_BEV]
+
+    def try_add(self, make, propose, tries: int = 25) -> bool:
+        for _ in range(tries):
+            x, z, size, ry = propose()
+            h, w, l = size
+            y = float(self.scene.road_y(x, z))
+            box = _round(np.array([x, y, z, h, w, l, ry]))
+            rect = box[[Box3D.X, Box3D.Z, Box3D.L, Box3D.W, Box3D.RY]]
+            if not bev_overlaps(rect, np.array(self.rects)):
+                self.rects.append(rect)
+                self.scene.objects.append(make(box))
+                return True
+        return False
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibration) -> Scene:
+    """Draw one street scene.
+
+    Args:
+        rng: the frame's generator (all randomness of the frame comes from it).
+        cfg: synthetic-scene config.
+        calib: calibration (places the road under the LiDAR).
+
+    Returns:
+        A `Scene`; labelled objects come first in drawing order of placement.
+    """
+    road = sample_road(rng, cfg)
+    scene = Scene(plane=sample_plane(rng, cfg, calib), road=road, objects=[])
+    placer = _Placer(scene)
+    lw = cfg.lane_width
+    lanes = np.arange(-int(round(-road.edge_lines[0] / lw - 0.5)), int(round(road.edge_lines[1] / lw - 0.5)) + 1) * lw
+    parking = np.array([road.edge_lines[0] - cfg.parking_width / 2, road.edge_lines[1] + cfg.parking_width / 2])
+
+    def z_sample() -> float:
+        if rng.random() < cfg.behind_fraction:
+            return float(-rng.uniform(cfg.min_distance, 40.0))
+        return float(rng.uniform(cfg.min_distance, cfg.max_distance))
+
+    def vehicle_proposal(kind: str):
+        mean = cfg.van_size_mean if kind == "Van" else cfg.car_size_mean
+        std = cfg.van_size_std if kind == "Van" else cfg.car_size_std
+
+        def propose():
+            size = _size(rng, mean, std)
+            z = z_sample()
+            r = rng.random()
+            if r < cfg.random_yaw_fraction:
+                x = rng.uniform(road.edge_lines[0] - cfg.parking_width, road.edge_lines[1] + cfg.parking_width)
+                return x, z, size, rng.uniform(-np.pi, np.pi)
+            if r < 0.55:  # driving in a lane
+                x = lanes[rng.integers(len(lanes))] + rng.normal(0, 0.25)
+                heading = np.pi / 2 if x < -lw / 2 else -np.pi / 2  # oncoming on the left
+            else:  # parked
+                x = parking[rng.integers(2)] + rng.normal(0, 0.15)
+                heading = -np.pi / 2 if rng.random() < 0.7 else np.pi / 2
+            return x, z, size, _wrap(heading + rng.normal(0, 0.04))
+        return propose
+
+    n_cars = int(rng.integers(cfg.cars_per_frame[0], cfg.cars_per_frame[1] + 1))
+    n_vans = int(rng.integers(cfg.vans_per_frame[0], cfg.vans_per_frame[1] + 1))
+    for kind, n in (("Van", n_vans), ("Car", n_cars)):
+        for _ in range(n):
+            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng), vehicle_proposal(kind))
+
+    def person_proposal():
+        size = _size(rng, cfg.pedestrian_size_mean, cfg.pedestrian_size_std)
+        side = int(rng.integers(2))
+        if rng.random() < 0.8:  # on a sidewalk
+            x = rng.uniform(*sorted([road.road_edges[side], road.sidewalk_edges[side]]))
+        else:  # crossing
+            x = rng.uniform(road.edge_lines[0], road.edge_lines[1])
+        return x, float(rng.uniform(cfg.min_distance, 45.0)), size, rng.uniform(-np.pi, np.pi)
+
+    def cyclist_proposal():
+        size = _size(rng, cfg.cyclist_size_mean, cfg.cyclist_size_std)
+        side = int(rng.integers(2))
+        x = road.edge_lines[side] + (0.8 if side == 0 else -0.8) + rng.normal(0, 0.2)
+        heading = np.pi / 2 if side == 0 else -np.pi / 2
+        return x, float(rng.uniform(cfg.min_distance, 45.0)), size, _wrap(heading + rng.normal(0, 0.1))
+
+    for _ in range(int(rng.integers(cfg.pedestrians_per_frame[0], cfg.pedestrians_per_frame[1] + 1))):
+        placer.try_add(lambda b: make_person("Pedestrian", b, rng), person_proposal)
+    for _ in range(int(rng.integers(cfg.cyclists_per_frame[0], cfg.cyclists_per_frame[1] + 1))):
+        placer.try_add(lambda b: make_person("Cyclist", b, rng), cyclist_proposal)
+
+    # --- unlabelled street furniture
+    def pole_proposal():
+        side = int(rng.integers(2))
+        x = road.road_edges[side] + (-0.4 if side == 0 else 0.4)
+        return x, float(rng.uniform(-40, 80)), np.array([rng.uniform(3.5, 7.0), 0.22, 0.22]), 0.0
+
+    def clutter_proposal():
+        side = int(rng.integers(2))
+        lo, hi = sorted([road.road_edges[side], road.sidewalk_edges[side]])
+        if rng.random() < 0.5:  # bin / box / bollard
+            size = np.array([rng.uniform(0.6, 1.3), rng.uniform(0.4, 0.9), rng.uniform(0.4, 1.2)])
+        else:  # hedge / bush
+            size = np.array([rng.uniform(0.5, 1.5), rng.uniform(0.6, 1.4), rng.uniform(1.0, 4.0)])
+        x = np.clip(rng.uniform(lo, hi), lo + size[1] / 2, hi - size[1] / 2)
+        return x, float(rng.uniform(-40, 80)), size, _wrap(-np.pi / 2 + rng.normal(0, 0.1))
+
+    for _ in range(int(rng.integers(cfg.poles_per_frame[0], cfg.poles_per_frame[1] + 1))):
+        placer.try_add(lambda b: _plain("Pole", b, [120, 122, 118], 0.35), pole_proposal, tries=5)
+    for _ in range(int(rng.integers(cfg.clutter_per_frame[0], cfg.clutter_per_frame[1] + 1))):
+        bush = rng.random() < 0.5
+        color = rng.normal([60, 95, 45], 10) if bush else rng.normal([90, 90, 85], 20)
+        placer.try_add(lambda b, c=color: _plain("Clutter", b, np.clip(c, 0, 255), float(rng.uniform(0.1, 0.5))),
+                       clutter_proposal, tries=5)
+
+    # --- buildings (or a low wall) along both sides, no overlap check needed beyond the sidewalk
+    for side in (0, 1):
+        sign = -1.0 if side == 0 else 1.0
+        edge = road.sidewalk_edges[side]
+        if rng.random() < 0.2:
+            h = rng.uniform(0.8, 2.0)
+            z0, z1 = -60.0, 100.0
+            x = edge + sign * 0.2
+            box = _round(np.array([x, scene.road_y(x, 20.0), 20.0, h, 0.4, z1 - z0, -np.pi / 2]))
+            scene.objects.append(_plain("Wall", box, rng.normal([150, 145, 135], 10), 0.3))
+            edge = edge + sign * rng.uniform(3.0, 10.0)
+        z = -60.0
+        while z < 110.0:
+            length = rng.uniform(6.0, 25.0)
+            depth = rng.uniform(8.0, 15.0)
+            setback = rng.uniform(0.0, 3.0)
+            h = rng.uniform(4.0, 16.0)
+            x = edge + sign * (setback + depth / 2)
+            zc = z + length / 2
+            box = _round(np.array([x, scene.road_y(x, zc), zc, h, depth, length, -np.pi / 2]))
+            color = BUILDING_COLORS[rng.integers(len(BUILDING_COLORS))] + rng.normal(0, 8, 3)
+            scene.objects.append(_plain("Building", box, np.clip(color, 0, 255), float(rng.uniform(0.15, 0.4)),
+                                        STYLE_BUILDING))
+            z += length + (rng.uniform(1.0, 10.0) if rng.random() < 0.5 else 0.3)
+    return scene
