@@ -1,0 +1,111 @@
+"""Detector: decoding of student outputs into KITTI detections, result files, a synthetic frame."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from distill_stubs import tiny_student
+from wspct3d_tf.config import Config
+from wspct3d_tf.data.calibration import default_calibration
+from wspct3d_tf.data.dataset import KittiDataset
+from wspct3d_tf.data.kitti import read_labels
+from wspct3d_tf.geometry.boxes import project_boxes_to_image
+from wspct3d_tf.inference.detector import Detector, decode_detections, flatten_ap, write_results
+from wspct3d_tf.proposals.types import Proposals
+
+IMAGE_SHAPE = (375, 1242)
+
+
+def _proposals(boxes, density):
+    boxes = np.asarray(boxes, np.float32)
+    n = len(boxes)
+    return Proposals(boxes=boxes, score=np.full(n, 0.95, np.float32), density=np.asarray(density, np.float32),
+                     image_boxes=np.zeros((n, 4), np.float32), map_boxes=np.zeros((n, 4), np.float32),
+                     bottom_centers_velo=np.zeros((n, 3), np.float32))
+
+
+def test_decode_rotation_score_and_density_filters():
+    cfg = Config()
+    calib = default_calibration()
+    props = _proposals([[2.0, 1.7, 10.0, 1.0, 1.0, 1.0, 0.0],   # kept
+                        [-6.0, 1.7, 20.0, 1.0, 1.0, 1.0, 0.0],  # score 0.04 < 0.05: dropped
+                        [6.0, 1.7, 30.0, 1.0, 1.0, 1.0, 0.0]],  # density 0.05 < 0.1: dropped
+                       density=[0.5, 0.5, 0.05])
+    local = np.array([0.3, 0.0, 0.0])
+    out = decode_detections(props, np.array([0.9, 0.04, 0.9]), local, calib, IMAGE_SHAPE, cfg)
+    assert len(out) == 1
+    ry = 0.3 + math.pi / 2 - math.atan2(10.0, 2.0)  # DESIGN 4.1
+    assert out.rotation_y[0] == pytest.approx(ry)
+    assert out.alpha[0] == pytest.approx(0.3)  # alpha is the local angle back
+    np.testing.assert_allclose(out.dimensions[0], [1.45, 1.55, 4.0])  # VS3D car size
+    np.testing.assert_allclose(out.location[0], [2.0, 1.7, 10.0])
+    box = np.array([[2.0, 1.7, 10.0, 1.45, 1.55, 4.0, ry]])
+    want, _ = project_boxes_to_image(box, calib.P2, IMAGE_SHAPE)
+    np.testing.assert_allclose(out.bbox[0], want[0], atol=1e-6)
+    assert out.score[0] == pytest.approx(0.9)
+    assert out.type[0] == "Car"
+
+
+def test_decode_nms_keeps_the_better_of_two_overlapping():
+    cfg = Config()
+    props = _proposals([[2.0, 1.7, 10.0, 1.45, 1.55, 4.0, 0.0], [2.1, 1.7, 10.1, 1.45, 1.55, 4.0, 0.0],
+                        [-5.0, 1.7, 25.0, 1.45, 1.55, 4.0, 0.0]], density=[0.5, 0.5, 0.5])
+    out = decode_detections(props, np.array([0.6, 0.8, 0.3]), np.zeros(3), default_calibration(),
+                            IMAGE_SHAPE, cfg)
+    np.testing.assert_allclose(out.score, [0.8, 0.3])  # sorted, the 0.6 duplicate suppressed
+    np.testing.assert_allclose(out.location[0], [2.1, 1.7, 10.1], atol=1e-6)
+
+
+def test_decode_uses_realigned_boxes_and_density():
+    cfg = Config()
+    props = _proposals([[2.0, 1.7, 10.0, 1.45, 1.55, 4.0, 0.0]], density=[0.5])
+
+    def realign(boxes):
+        b = boxes.copy()
+        b[:, 2] += 1.0
+        return b, np.array([0.05])  # realigned density below 0.1 -> dropped
+
+    assert len(decode_detections(props, np.array([0.9]), np.zeros(1), default_calibration(), IMAGE_SHAPE,
+                                 cfg, realign=realign)) == 0
+
+
+def test_write_results_has_16_fields_and_round_trips(tmp_path):
+    cfg = Config()
+    props = _proposals([[2.0, 1.7, 10.0, 1.45, 1.55, 4.0, 0.0]], density=[0.5])
+    out = decode_detections(props, np.array([0.75]), np.array([0.2]), default_calibration(), IMAGE_SHAPE, cfg)
+    path = write_results(tmp_path, "000007", out)
+    line = path.read_text().split()
+    assert len(line) == 16 and line[0] == "Car" and line[1] == "-1.00" and line[2] == "-1"
+    back = read_labels(path)
+    np.testing.assert_allclose(back.location, out.location, atol=0.01)
+    np.testing.assert_allclose(back.score, [0.75])
+
+
+def test_flatten_ap_names():
+    nested = {"Car": {0.5: {"R11": {"3d": [10.0, 20.0, 30.0], "bbox": [1, 2, 3]}}}}
+    flat = flatten_ap(nested)
+    assert flat["AP3D_R11_0.5_moderate"] == 20.0
+    assert flat["AP2D_R11_0.5_hard"] == 3.0
+
+
+def test_detector_on_a_synthetic_frame(synthetic_root, tmp_path):
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    ds = KittiDataset(synthetic_root, split="val")
+    det = Detector(tiny_student((64, 512, 5)), cfg, cache_dir=None)
+    fid = ds.frame_ids[0]
+    labels, props = det.detect_frame(ds, fid, return_proposals=True)
+    assert len(props) > 0  # synthetic cars give proposals
+    assert len(labels) <= len(props)
+    assert np.all(labels.score >= cfg.upm.min_score)
+    assert np.all(np.diff(labels.score) <= 0)
+    h, w = ds.image_shape(fid)
+    assert np.all(labels.bbox[:, [0, 2]] <= w - 1) and np.all(labels.bbox[:, [1, 3]] <= h - 1)
+    prob, rot = det.predict(det.xyz_map(ds, fid), props)
+    assert prob.shape == (len(props),) and np.all((prob >= 0) & (prob <= 1))
+    results = det.detect(ds, ds.frame_ids[:2], out_dir=tmp_path, show_progress=False)
+    assert sorted(p.stem for p in tmp_path.glob("*.txt")) == sorted(ds.frame_ids[:2])
+    assert len(results) == 2

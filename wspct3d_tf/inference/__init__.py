@@ -1,0 +1,1 @@
+"""Inference: proposals + student -> KITTI detections (`detector.Detector`)."""

@@ -1,0 +1,320 @@
+"""`Detector`: proposals + student -> final KITTI detections (DESIGN.md sections 4.1 and 6).
+
+Per frame:
+
+1. the XYZ map (cached `xyz_map/ID.npy`, else built from the scan) and the ground plane;
+2. test-mode proposals (cached `proposals_{module}_test/ID.npz`, else the proposer's
+   `propose(..., training=False)`: score > 0.8, NMS 0.3, at most 128);
+3. the student on every proposal: car probability, rotation (local angle);
+4. rotation_y = local + pi/2 - atan2(z, x); the box (fixed car size) is re-aligned with
+   UPM's point and rotation alignment at the student's rotation (VS3D), and its
+   density D_c recomputed;
+5. score = the student's car probability; keep score >= 0.05 and density >= 0.1 (VS3D);
+   NMS on the projected image boxes (IoU 0.3, at most 128);
+6. `ObjectLabels` ("Car", truncated / occluded -1, alpha from rotation_y and the
+   location, 2D box projected and clipped to the image) that `write_results` turns
+   into 16-field KITTI result lines the official devkit reads.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from wspct3d_tf.config import Config
+from wspct3d_tf.data.dataset import KittiDataset
+from wspct3d_tf.data.kitti import ObjectLabels, validate_frame_id
+from wspct3d_tf.geometry.angles import local_to_rotation_y
+from wspct3d_tf.geometry.boxes import Box3D, alpha_from_rotation, project_boxes_to_image
+from wspct3d_tf.proposals.types import Proposals
+from wspct3d_tf.utils.io import atomic_write_text
+from wspct3d_tf.utils.progress import progress
+
+log = logging.getLogger(__name__)
+
+CLASS_NAME = "Car"
+UNKNOWN = -1  # truncated / occluded of detections: unknown (the devkit ignores them)
+
+
+def decode_detections(proposals: Proposals, class_prob: np.ndarray, rotation: np.ndarray, calib,
+                      image_shape: tuple[int, int], cfg: Config, realign=None,
+                      score_override: np.ndarray | None = None) -> ObjectLabels:
+    """Student outputs on P proposals -> final detections of one frame.
+
+    Args:
+        proposals: the frame's test proposals (P).
+        class_prob: [P] student car probability (the detection score).
+        rotation: [P] student rotation, local angle (KITTI alpha convention).
+        calib: `Calibration` (P2 for the image boxes).
+        image_shape: (H, W) to clip image boxes to.
+        cfg: config (upm.box_size, min_score, min_density, nms_iou, max_proposals).
+        realign: optional callable([P, 7] boxes) -> ([P, 7] aligned boxes, [P] density);
+            None keeps the proposal centres and densities.
+        score_override: [P] scores to use instead of `class_prob` (baselines).
+
+    Returns:
+        `ObjectLabels` sorted by decreasing score.
+    """
+    from wspct3d_tf.geometry.nms import nms_2d
+
+    u = cfg.upm
+    n = len(proposals)
+    if n == 0:
+        return ObjectLabels.empty()
+    boxes = np.asarray(proposals.boxes, np.float64).copy()  # [P, 7]
+    boxes[:, Box3D.SIZE] = np.asarray(u.box_size, np.float64)  # h, w, l car cube (VS3D)
+    boxes[:, Box3D.RY] = local_to_rotation_y(np.asarray(rotation, np.float64), boxes[:, Box3D.X],
+                                             boxes[:, Box3D.Z])
+    density = np.asarray(proposals.density, np.float64)
+    if realign is not None:
+        boxes, density = realign(boxes)
+        boxes, density = np.asarray(boxes, np.float64), np.asarray(density, np.float64)
+    score = np.asarray(class_prob if score_override is None else score_override, np.float64).reshape(-1)
+    bbox, visible = project_boxes_to_image(boxes, calib.P2, image_shape)
+    keep = np.nonzero((score >= u.min_score) & (density >= u.min_density) & visible)[0]
+    if len(keep) == 0:
+        return ObjectLabels.empty()
+    sel = keep[nms_2d(bbox[keep], score[keep], u.nms_iou, u.max_proposals)]
+    b = boxes[sel]
+    m = len(sel)
+    return ObjectLabels(
+        type=np.full(m, CLASS_NAME, dtype="<U16"), truncated=np.full(m, float(UNKNOWN)),
+        occluded=np.full(m, UNKNOWN, np.int64),
+        alpha=alpha_from_rotation(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]),
+        bbox=bbox[sel], dimensions=b[:, Box3D.SIZE], location=b[:, Box3D.CENTER],
+        rotation_y=b[:, Box3D.RY], score=score[sel])
+
+
+def write_results(out_dir: str | Path, frame_id: str, labels: ObjectLabels) -> Path:
+    """Write one frame's detections as KITTI result lines (16 fields), atomically."""
+    path = Path(out_dir) / f"{validate_frame_id(frame_id)}.txt"
+    atomic_write_text(path, labels.to_text(with_score=True))
+    return path
+
+
+class Detector:
+    """Proposals + student -> detections, frame by frame.
+
+    Args:
+        student: the trained student keras.Model (or a `.keras` path).
+        cfg: the run's config.
+        proposer: object with UPM's `propose(...)` (UPM or UVPMProposer) for frames
+            without cached test proposals; None builds the config's (UPM for "upm").
+        cache_dir: derived-data folder (maps, planes, proposals); None = no cache.
+        realign: re-run UPM's point / rotation alignment with the student's rotation.
+        chunk: proposals per student call (padded, so the graph is traced once).
+    """
+
+    def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
+                 realign: bool = True, chunk: int | None = None):
+        if isinstance(student, (str, Path)):
+            student = load_student(student)
+        self.student = student
+        self.cfg = cfg
+        self.module = cfg.student.proposals
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._proposer = proposer
+        self.realign = realign
+        self.chunk = int(chunk or cfg.upm.max_proposals)
+        self._upm = None
+        self._forward = tf.function(self._student_call, reduce_retracing=True)
+
+    # ------------------------------------------------------------------ pieces
+    @property
+    def upm(self):
+        if self._upm is None:
+            from wspct3d_tf.proposals.upm import UPM
+
+            self._upm = UPM(self.cfg.upm, self.cfg.xyz_map)
+        return self._upm
+
+    @property
+    def proposer(self):
+        if self._proposer is None:
+            if self.module == "upm":
+                self._proposer = self.upm
+            else:
+                from wspct3d_tf.errors import MissingDataError
+
+                raise MissingDataError(
+                    f"no cached UVPM test proposals under {self.cache_dir} and no UVPM proposer given "
+                    "(pass Detector(proposer=UVPMProposer(...)) or run tools/prepare_data.py)")
+        return self._proposer
+
+    def xyz_map(self, dataset: KittiDataset, frame_id: str) -> np.ndarray:
+        if self.cache_dir is not None:
+            from wspct3d_tf.training.pipeline import load_xyz_map, xyz_map_path
+
+            if xyz_map_path(self.cache_dir, frame_id).is_file():
+                return load_xyz_map(self.cache_dir, frame_id, self.cfg)
+        from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+        return build_xyz_map(dataset.points(frame_id), self.cfg.xyz_map)
+
+    def plane(self, dataset: KittiDataset, frame_id: str) -> np.ndarray:
+        from wspct3d_tf.proposals.plane import ground_plane
+
+        return ground_plane(dataset, frame_id, self.cfg.plane, cache=self._frame_cache())
+
+    def _frame_cache(self):
+        if self.cache_dir is None:
+            return None
+        try:
+            from wspct3d_tf.proposals.cache import FrameCache
+        except ImportError:
+            return None
+        try:
+            return FrameCache(self.cache_dir)
+        except TypeError:
+            return None
+
+    def proposals(self, dataset: KittiDataset, frame_id: str, xyz_map: np.ndarray, calib,
+                  image_shape) -> Proposals:
+        """Test-mode proposals: cached, else from the proposer."""
+        if self.cache_dir is not None:
+            from wspct3d_tf.training.pipeline import load_proposals, proposals_path
+
+            if proposals_path(self.cache_dir, self.module, "test", frame_id).is_file():
+                return load_proposals(self.cache_dir, self.module, "test", frame_id)
+        plane = self.plane(dataset, frame_id)
+        image = dataset.image(frame_id) if (dataset.dir / "image_2").is_dir() else None
+        return self.proposer.propose(xyz_map, plane, calib, image_shape, image=image, training=False)
+
+    def _student_call(self, xyz_map, boxes, box_indices, bottom_centers):
+        out = self.student({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
+                            "bottom_centers": bottom_centers}, training=False)
+        return out["class_prob"], out["rotation"]
+
+    def predict(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
+        """Student car probability [P] and local rotation [P], in padded chunks."""
+        p = len(proposals)
+        if p == 0:
+            return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
+        c = self.chunk
+        total = -(-p // c) * c
+        boxes = np.zeros((total, 4), np.float32)
+        boxes[:p] = proposals.map_boxes
+        boxes[p:] = [0.0, 0.0, 0.1, 0.1]  # any valid box; outputs dropped
+        centers = np.zeros((total, 3), np.float32)
+        centers[:p] = proposals.bottom_centers_velo
+        m = tf.constant(np.asarray(xyz_map, np.float32)[None])
+        probs, rots = [], []
+        for s in range(0, total, c):
+            cp, rot = self._forward(m, tf.constant(boxes[s:s + c]), tf.zeros([c], tf.int32),
+                                    tf.constant(centers[s:s + c]))
+            probs.append(cp.numpy())
+            rots.append(rot.numpy())
+        return np.concatenate(probs)[:p].reshape(-1), np.concatenate(rots)[:p].reshape(-1)
+
+    def _realigner(self, xyz_map: np.ndarray, calib, plane: np.ndarray):
+        frame = self.upm.frame_map(xyz_map, calib)
+
+        def realign(boxes):
+            aligned = self.upm.point_align(frame, boxes, plane)  # centre at the student's rotation
+            aligned = self.upm.rotation_align(frame, aligned)  # then VS3D's yaw refinement
+            return aligned, self.upm.density(xyz_map, aligned, calib, frame)
+
+        return realign
+
+    # ------------------------------------------------------------------ frames
+    def detect_frame(self, dataset: KittiDataset, frame_id: str, return_proposals: bool = False):
+        """Detections of one frame (`ObjectLabels`); with the proposals when asked."""
+        calib = dataset.calib(frame_id)
+        image_shape = dataset.image_shape(frame_id)
+        xyz = self.xyz_map(dataset, frame_id)
+        props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
+        prob, rot = self.predict(xyz, props)
+        realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
+        labels = decode_detections(props, prob, rot, calib, image_shape, self.cfg, realign=realign)
+        return (labels, props) if return_proposals else labels
+
+    def detect(self, dataset: KittiDataset, frame_ids=None, out_dir: str | Path | None = None,
+               show_progress: bool = True) -> dict:
+        """Detections of many frames {frame_id: ObjectLabels}; result files when `out_dir`."""
+        ids = list(frame_ids if frame_ids is not None else dataset.frame_ids)
+        results = {}
+        it = progress(ids, desc="detect") if show_progress else ids
+        for fid in it:
+            results[fid] = self.detect_frame(dataset, fid)
+            if out_dir is not None:
+                write_results(out_dir, fid, results[fid])
+        return results
+
+
+def proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache_dir: str | Path,
+                        module: str = "upm") -> ObjectLabels:
+    """Baseline "raw proposals": the cached test proposals as detections, score = density score.
+
+    Boxes keep the proposal's own rotation and alignment; the same score / density
+    thresholds and NMS as the detector apply.
+    """
+    from wspct3d_tf.geometry.angles import rotation_y_to_local
+    from wspct3d_tf.training.pipeline import load_proposals
+
+    props = load_proposals(Path(cache_dir), module, "test", frame_id)
+    calib = dataset.calib(frame_id)
+    b = props.boxes.astype(np.float64)
+    local = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else np.zeros(0)
+    return decode_detections(props, props.score, local, calib, dataset.image_shape(frame_id), cfg,
+                             score_override=props.score)
+
+
+def load_student(path: str | Path) -> keras.Model:
+    """Load a saved student (`.keras`, safe_mode=True); CheckpointError names the file."""
+    from wspct3d_tf.errors import CheckpointError
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"student model file not found: {p}")
+    import wspct3d_tf.models.factory  # noqa: F401  (registers the student layers)
+
+    try:
+        return keras.saving.load_model(str(p), safe_mode=True, compile=False)
+    except Exception as e:  # keras raises many types for a bad file
+        raise CheckpointError(f"{p}: cannot load student model: {e}") from e
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def flatten_ap(results: dict, difficulties=("easy", "moderate", "hard")) -> dict:
+    """{CLASS: {IOU: {METRIC: {kind: [E, M, H]}}}} -> {"AP3D_R11_0.5_moderate": value, ...}.
+
+    Kinds bbox / bev / 3d / aos become AP2D / APBEV / AP3D / AOS. Values in percent.
+    """
+    names = {"bbox": "AP2D", "bev": "APBEV", "3d": "AP3D", "aos": "AOS"}
+    flat = {}
+    for _cls, by_iou in results.items():
+        for iou, by_metric in by_iou.items():
+            for metric, by_kind in by_metric.items():
+                for kind, values in by_kind.items():
+                    vals = np.asarray(values, np.float64).reshape(-1)
+                    for d, v in zip(difficulties, vals):
+                        flat[f"{names.get(kind, kind)}_{metric}_{float(iou):g}_{d}"] = float(v)
+    return flat
+
+
+def evaluate_detections(dataset: KittiDataset, detections: dict, cfg: Config) -> dict:
+    """KITTI AP of {frame_id: ObjectLabels} against the frames' labels (evaluation only)."""
+    from wspct3d_tf.evaluation import evaluate
+
+    ids = list(detections)
+    gt = [dataset.labels(fid) for fid in ids]
+    dt = [detections[fid] for fid in ids]
+    return evaluate(gt, dt, classes=list(cfg.eval.classes), iou_thresholds=list(cfg.eval.iou_thresholds),
+                    metrics=list(cfg.eval.metrics), kinds=["bbox", "bev", "3d"])
+
+
+def evaluate_student(student, cfg: Config, data_root: str | Path, cache_dir: str | Path | None,
+                     split: str | None = None, max_frames: int | None = None, proposer=None,
+                     out_dir: str | Path | None = None) -> tuple[dict, dict]:
+    """Detect on a split and evaluate: (nested AP results, flat {name: AP})."""
+    ds = KittiDataset(data_root, split=split or cfg.data.val_split)
+    ids = ds.frame_ids[:max_frames] if max_frames else ds.frame_ids
+    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir)
+    dets = det.detect(ds, ids, out_dir=out_dir, show_progress=False)
+    results = evaluate_detections(ds, dets, cfg)
+    return results, flatten_ap(results)
