@@ -215,7 +215,8 @@ def make_crop_dataset(index: CropIndex, batch_size: int, training: bool, seed: i
         (images [B, S, S, 3] float32 RGB 0..255, targets) with targets
         {"class_prob": [B, 2] one-hot, "full_prob": [B, 2] one-hot,
          "viewpoint_prob": [B, n] soft target, all-zero rows for background so the
-         viewpoint cross-entropy is masked to car crops}.
+         viewpoint cross-entropy is masked to car crops,
+         "viewpoint": [B] azimuth, NaN for background (no loss; for the error metric)}.
     """
     from wspct3d_tf.models.teacher import soft_bin_target_tf
 
@@ -257,6 +258,7 @@ def make_crop_dataset(index: CropIndex, batch_size: int, training: bool, seed: i
             "class_prob": tf.one_hot(c, 2),
             "full_prob": tf.one_hot(f, 2),
             "viewpoint_prob": soft_bin_target_tf(a, viewpoint_bins, viewpoint_variance) * is_car,
+            "viewpoint": tf.where(c > 0, a, tf.constant(math.nan, tf.float32)),  # metrics only
         }
         return out, targets
 

@@ -210,6 +210,40 @@ def wrap_angle_tf(a):
     return tf.math.floormod(a + math.pi, 2.0 * math.pi) - math.pi
 
 
+@keras.saving.register_keras_serializable(package="wspct3d")
+class MaskedAngularError(keras.metrics.Metric):
+    """Mean absolute circular error in degrees over targets that are finite.
+
+    The crop pipeline's "viewpoint" target is the azimuth for car crops and NaN for
+    background, so this is the viewpoint error on cars.
+
+    Call:
+        y_true: [B] azimuth (NaN = ignore). y_pred: [B] predicted angle.
+    """
+
+    def __init__(self, name: str = "angle_err_deg", **kwargs):
+        super().__init__(name=name, **kwargs)
+        self.total = self.add_variable(shape=(), initializer="zeros", name="total")
+        self.count = self.add_variable(shape=(), initializer="zeros", name="count")
+
+    def update_state(self, y_true, y_pred, sample_weight=None):
+        y_true = keras.ops.reshape(keras.ops.cast(y_true, "float32"), (-1,))
+        y_pred = keras.ops.reshape(keras.ops.cast(y_pred, "float32"), (-1,))
+        valid = keras.ops.logical_not(keras.ops.isnan(y_true))
+        diff = keras.ops.where(valid, y_pred - y_true, 0.0)
+        err = keras.ops.abs(keras.ops.arctan2(keras.ops.sin(diff), keras.ops.cos(diff)))  # [B]
+        w = keras.ops.cast(valid, "float32")
+        self.total.assign_add(keras.ops.sum(err * w) * (180.0 / math.pi))
+        self.count.assign_add(keras.ops.sum(w))
+
+    def result(self):
+        return self.total / keras.ops.maximum(self.count, 1.0)
+
+    def reset_state(self):
+        self.total.assign(0.0)
+        self.count.assign(0.0)
+
+
 # --------------------------------------------------------------------------- provider
 
 class TeacherRotation:

@@ -12,7 +12,7 @@ Run folder OUT::
     OUT/best.keras         best validation loss so far (atomic writes)
     OUT/last.keras         end of the latest epoch (atomic writes)
     OUT/backup/            BackupAndRestore: a killed run resumes from its last epoch
-    OUT/logs/              TensorBoard
+    OUT/logs/              TensorBoard (when the tensorboard package is installed)
     OUT/history.csv        one row per epoch (appended across resumes)
     OUT/teacher.keras      the final teacher (the best-validation weights)
     OUT/metrics.json       held-out accuracy / viewpoint error, train time
@@ -21,10 +21,12 @@ Run folder OUT::
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import dataclasses
 import os
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import keras
@@ -33,7 +35,7 @@ import numpy as np
 from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
-from wspct3d_tf.models.teacher import build_teacher, load_teacher
+from wspct3d_tf.models.teacher import MaskedAngularError, build_teacher, load_teacher
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
 
@@ -82,6 +84,11 @@ def atomic_save_model(model: keras.Model, path: str | Path) -> None:
         raise
 
 
+def tensorboard_available() -> bool:
+    """Keras' TensorBoard callback needs the `tensorboard` package (not a hard dependency)."""
+    return importlib.util.find_spec("tensorboard") is not None
+
+
 def compile_teacher(model: keras.Model, cfg: TeacherConfig) -> keras.Model:
     """Adam + the three cross-entropies (see module docstring); accuracy on class_prob."""
     cce = keras.losses.CategoricalCrossentropy
@@ -90,7 +97,8 @@ def compile_teacher(model: keras.Model, cfg: TeacherConfig) -> keras.Model:
         loss={"class_prob": cce(), "full_prob": cce(), "viewpoint_prob": cce()},
         loss_weights={"class_prob": cfg.class_loss_weight, "full_prob": cfg.full_loss_weight,
                       "viewpoint_prob": cfg.viewpoint_loss_weight},
-        metrics={"class_prob": [keras.metrics.CategoricalAccuracy(name="acc")]},
+        metrics={"class_prob": [keras.metrics.CategoricalAccuracy(name="acc")],
+                 "viewpoint": [MaskedAngularError()]},
     )
     return model
 
@@ -178,13 +186,19 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
         keras.callbacks.BackupAndRestore(str(out / "backup")),
         AtomicModelCheckpoint(out / "best.keras", monitor="val_loss", save_best_only=True),
         AtomicModelCheckpoint(out / "last.keras"),
-        keras.callbacks.TensorBoard(str(out / "logs"), write_graph=False),
         keras.callbacks.CSVLogger(str(out / "history.csv"), append=True),
         keras.callbacks.EarlyStopping(monitor="val_loss", patience=cfg.early_stopping_patience),
         record,
-    ] + list(callbacks or [])
+    ]
+    if tensorboard_available():
+        cbs.insert(3, keras.callbacks.TensorBoard(str(out / "logs"), write_graph=False))
+    else:
+        warnings.warn("tensorboard is not installed: no TensorBoard logs in "
+                      f"{out / 'logs'} (pip install tensorboard); history.csv has the same numbers")
+    cbs += list(callbacks or [])
     t0 = time.perf_counter()
-    hist = model.fit(train_ds, validation_data=val_ds, epochs=cfg.epochs, callbacks=cbs, verbose=verbose)
+    hist = model.fit(train_ds, validation_data=val_ds, epochs=cfg.epochs, callbacks=cbs,
+                     shuffle=False, verbose=verbose)  # the dataset shuffles itself (seeded)
     train_s = time.perf_counter() - t0
 
     # Final teacher = best validation weights (best.keras), else the current weights.

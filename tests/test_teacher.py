@@ -1,0 +1,235 @@
+"""Teachers (VGG16, VS3D): layers vs numpy, save/load, ImageNet weights file, training + resume."""
+
+from __future__ import annotations
+
+import csv
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from wspct3d_tf.config import TeacherConfig
+from wspct3d_tf.data.crops import crop_proposals, write_crop_index
+from wspct3d_tf.data.kitti import write_image
+from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError
+from wspct3d_tf.geometry.angles import circular_mean, soft_bin_target
+from wspct3d_tf.models.layers_common import (BatchStatNormalization, CircularMeanAngle, GrayMaxNormalize,
+                                             VGGPreprocess)
+from wspct3d_tf.models.teacher import (OUTPUT_KEYS, TeacherRotation, build_teacher, load_teacher,
+                                       soft_bin_target_tf, teacher_score)
+
+CROP = 32  # smallest input keras' VGG16 accepts
+
+
+@pytest.fixture(scope="module")
+def vs3d_teacher():
+    keras.utils.set_random_seed(1)
+    return build_teacher("vs3d", crop_size=CROP)
+
+
+# --------------------------------------------------------------------------- layers
+
+def test_circular_mean_layer_vs_numpy(rng):
+    p = rng.dirichlet(np.ones(16), size=7).astype(np.float32)
+    p[0] = 0
+    p[0, 4] = 1.0  # one-hot on bin 4: centre -pi + 4 pi / 8 = -pi / 2
+    got = CircularMeanAngle(16)(p).numpy()
+    np.testing.assert_allclose(got, circular_mean(p), atol=1e-5)
+    np.testing.assert_allclose(got[0], -np.pi / 2, atol=1e-6)
+
+
+def test_soft_target_tf_vs_numpy():
+    a = np.array([-np.pi, -3.0, 0.0, 0.1, 1.7, np.pi - 1e-3], np.float32)
+    got = soft_bin_target_tf(tf.constant(a), 16, 0.1).numpy()
+    np.testing.assert_allclose(got, soft_bin_target(a, 16, 0.1), atol=1e-6)
+    np.testing.assert_allclose(got.sum(1), 1.0, atol=1e-6)
+    assert got[2].argmax() == 8  # angle 0 is bin 8's centre
+
+
+def test_teacher_score_is_min():
+    out = {"class_prob": np.array([[0.1, 0.9], [0.7, 0.3]]), "full_prob": np.array([[0.4, 0.6], [0.2, 0.8]])}
+    np.testing.assert_allclose(teacher_score(out), [0.6, 0.3])
+    t = teacher_score({k: tf.constant(v) for k, v in out.items()})
+    np.testing.assert_allclose(np.asarray(t), [0.6, 0.3])
+
+
+def test_batch_stat_norm_vs_numpy(rng):
+    x = rng.normal(2.0, 3.0, (4, 3, 3, 5)).astype(np.float32)
+    layer = BatchStatNormalization(0.01)
+    layer.build(x.shape)
+    layer.gamma.assign(np.arange(1, 6, dtype=np.float32))
+    layer.beta.assign(np.full(5, 0.5, np.float32))
+    ref = (x - x.mean((0, 1, 2))) / np.sqrt(x.var((0, 1, 2)) + 0.01) * np.arange(1, 6) + 0.5
+    np.testing.assert_allclose(layer(x, training=False).numpy(), ref, atol=1e-4)
+    np.testing.assert_allclose(layer(x, training=True).numpy(), ref, atol=1e-4)  # same in both modes (VS3D)
+
+
+def test_input_layers_vs_numpy(rng):
+    x = rng.uniform(0, 255, (2, 4, 4, 3)).astype(np.float32)
+    np.testing.assert_allclose(VGGPreprocess()(x).numpy(),
+                               keras.applications.vgg16.preprocess_input(x.copy()), atol=1e-4)
+    g = x.mean(-1, keepdims=True)
+    np.testing.assert_allclose(GrayMaxNormalize()(x).numpy(), g / (g.max((1, 2, 3), keepdims=True) + 1e-6),
+                               atol=1e-6)
+
+
+# --------------------------------------------------------------------------- models
+
+@pytest.mark.parametrize("arch", ["vgg16", "vs3d"])
+def test_build_outputs_and_save_load(arch, tmp_path, rng, vs3d_teacher):
+    model = vs3d_teacher if arch == "vs3d" else build_teacher("vgg16", crop_size=CROP)
+    x = rng.uniform(0, 255, (3, CROP, CROP, 3)).astype(np.float32)
+    out = model(x)
+    assert set(out) == set(OUTPUT_KEYS)
+    assert out["class_prob"].shape == (3, 2) and out["full_prob"].shape == (3, 2)
+    assert out["viewpoint_prob"].shape == (3, 16) and out["viewpoint"].shape == (3,)
+    np.testing.assert_allclose(out["viewpoint"].numpy(), circular_mean(out["viewpoint_prob"].numpy()), atol=1e-5)
+    path = tmp_path / f"{arch}.keras"
+    model.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    again = loaded(x)
+    for k in OUTPUT_KEYS:
+        np.testing.assert_array_equal(again[k].numpy(), out[k].numpy())
+
+
+def test_unknown_architecture_and_small_crop():
+    with pytest.raises(ValueError, match="unknown teacher architecture"):
+        build_teacher("resnet")
+    with pytest.raises(ValueError, match=">= 32"):
+        build_teacher("vgg16", crop_size=16)
+
+
+def _write_legacy_vgg_h5(path, backbone):
+    """Write weights in the layout of Keras' vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f.attrs["layer_names"] = [layer.name.encode() for layer in backbone.layers]
+        f.attrs["backend"] = b"tensorflow"
+        f.attrs["keras_version"] = b"2.1.5"
+        for layer in backbone.layers:
+            g = f.create_group(layer.name)
+            ws = layer.get_weights()
+            names = [f"{layer.name}_{s}_1:0".encode() for s in ("W", "b")][:len(ws)]
+            g.attrs["weight_names"] = names
+            for n, w in zip(names, ws):
+                g.create_dataset(n.decode(), data=w)
+
+
+def test_imagenet_weights_file_loads_into_backbone(tmp_path):
+    keras.utils.set_random_seed(7)
+    src = keras.applications.VGG16(include_top=False, weights=None, input_shape=(CROP, CROP, 3))
+    path = tmp_path / "vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5"
+    _write_legacy_vgg_h5(path, src)
+    model = build_teacher("vgg16", crop_size=CROP, imagenet_weights=str(path))
+    got = model.get_layer("vgg16").get_weights()
+    want = src.get_weights()
+    assert len(got) == len(want) == 26
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    # A fresh teacher without the file differs (the load did something).
+    assert not np.array_equal(build_teacher("vgg16", crop_size=CROP).get_layer("vgg16").get_weights()[0], want[0])
+
+
+def test_bad_imagenet_weights_file(tmp_path):
+    missing = tmp_path / "nope_notop.h5"
+    with pytest.raises(CheckpointError, match="nope_notop.h5"):
+        build_teacher("vgg16", crop_size=CROP, imagenet_weights=str(missing))
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not an hdf5 file")
+    with pytest.raises(CheckpointError, match="junk.h5"):
+        build_teacher("vgg16", crop_size=CROP, imagenet_weights=str(junk))
+
+
+def test_load_teacher_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="missing.keras"):
+        load_teacher(tmp_path / "missing.keras")
+    bad = tmp_path / "bad.keras"
+    bad.write_bytes(b"zip? no")
+    with pytest.raises(CheckpointError, match="bad.keras"):
+        load_teacher(bad)
+
+
+def test_teacher_rotation_provider(vs3d_teacher, rng):
+    image = rng.integers(0, 256, (60, 90, 3), dtype=np.uint8)
+    boxes2d = np.array([[0, 0, 40, 30], [10, 5, 80, 55], [50, 20, 89, 59]], np.float32)
+    provider = TeacherRotation(vs3d_teacher, batch_size=8)
+    got = provider(image, boxes2d, np.zeros((3, 7), np.float32))
+    ref = vs3d_teacher(crop_proposals(image, boxes2d, CROP), training=False)
+    assert got.shape == (3,) and got.dtype == np.float32
+    np.testing.assert_allclose(got, ref["viewpoint"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(provider.last_scores, teacher_score({k: ref[k].numpy() for k in ref}), atol=1e-6)
+    assert provider(image, np.zeros((0, 4)), np.zeros((0, 7))).shape == (0,)
+
+
+# --------------------------------------------------------------------------- training
+
+def _crop_folder(root, n=12, size=CROP, seed=0):
+    """Bright squares (cars, azimuth by position) vs dark noise (background)."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    files, cls, full, az = [], [], [], []
+    for k in range(n):
+        car = k % 2 == 0
+        img = rng.integers(0, 40, (size, size, 3), dtype=np.uint8)
+        if car:
+            img[8:24, 8:24] = 220
+        write_image(root / f"{k}.png", img)
+        files.append(f"{k}.png")
+        cls.append(int(car))
+        full.append(int(car))
+        az.append(0.3 * k - 1.5 if car else np.nan)
+    write_crop_index(root, files, cls, full, az)
+    return root
+
+
+def _tiny_cfg(**kw):
+    base = dict(architecture="vs3d", crop_size=CROP, batch_size=4, epochs=2, learning_rate=1e-3,
+                early_stopping_patience=10)
+    base.update(kw)
+    return TeacherConfig(**base)
+
+
+class _Interrupt(keras.callbacks.Callback):
+    def on_epoch_end(self, epoch, logs=None):
+        if epoch == 0:
+            raise KeyboardInterrupt("simulated kill after epoch 1")
+
+
+def test_train_interrupt_and_resume(tmp_path):
+    from wspct3d_tf.training.teacher_trainer import train_teacher
+
+    crops = _crop_folder(tmp_path / "crops")
+    out = tmp_path / "run"
+    cfg = _tiny_cfg()
+    with pytest.raises(KeyboardInterrupt):
+        train_teacher(cfg, crops, out, val_crops=crops, seed=0, callbacks=[_Interrupt()], verbose=0)
+    assert (out / "backup").is_dir() and (out / "last.keras").is_file()
+    res = train_teacher(cfg, crops, out, val_crops=crops, seed=0, verbose=0)
+    assert res["epochs"] == [1]  # resumed at epoch 2 of 2, not from zero
+    with open(out / "history.csv") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1]
+    for name in ("teacher.keras", "best.keras", "train_args.json", "metrics.json"):
+        assert (out / name).is_file(), name
+    from wspct3d_tf.training.teacher_trainer import tensorboard_available
+    if tensorboard_available():
+        assert any((out / "logs").rglob("*"))
+    model = load_teacher(out / "teacher.keras")
+    assert set(model(np.zeros((2, CROP, CROP, 3), np.float32))) == set(OUTPUT_KEYS)
+    assert 0.0 <= res["metrics"]["class_accuracy"] <= 1.0
+
+
+def test_bad_crops_fail_before_training(tmp_path):
+    from wspct3d_tf.training.teacher_trainer import train_teacher
+
+    crops = _crop_folder(tmp_path / "crops", n=4)
+    (crops / "labels.csv").write_text("file,class,full\n0.png,1,1\n")
+    with pytest.raises(DataFormatError, match="azimuth"):
+        train_teacher(_tiny_cfg(), crops, tmp_path / "run", verbose=0)
+    assert not (tmp_path / "run").exists()  # nothing built or written
+    good = _crop_folder(tmp_path / "good", n=4)
+    (good / "2.png").unlink()
+    with pytest.raises(MissingDataError, match="2.png"):
+        train_teacher(_tiny_cfg(), good, tmp_path / "run2", verbose=0)
+    assert not (tmp_path / "run2").exists()
