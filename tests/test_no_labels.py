@@ -1,0 +1,77 @@
+"""The student's whole training path runs with `label_2` removed and label reading forbidden."""
+
+from __future__ import annotations
+
+import shutil
+
+import keras
+import numpy as np
+import pytest
+
+from distill_stubs import prepare_cache, tiny_student, tiny_teacher
+from wspct3d_tf.config import Config, load_config
+from wspct3d_tf.data import dataset as dataset_mod
+from wspct3d_tf.data import kitti as kitti_mod
+
+
+@pytest.fixture
+def unlabelled_root(synthetic_root, tmp_path, monkeypatch):
+    root = tmp_path / "kitti"
+    shutil.copytree(synthetic_root, root)
+    shutil.rmtree(root / "training" / "label_2")
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a training code path tried to read labels")
+
+    monkeypatch.setattr(kitti_mod, "read_labels", forbidden)
+    monkeypatch.setattr(dataset_mod, "read_labels", forbidden)
+    monkeypatch.setattr(dataset_mod.KittiDataset, "labels", forbidden)
+    return root
+
+
+def _saturated_teacher():
+    """A random tiny teacher with large weights, so its scores spread over 0..1."""
+    t = tiny_teacher(8)
+    t.set_weights([w * 200.0 for w in t.get_weights()])
+    return t
+
+
+def _small_cfg(root) -> Config:
+    cfg = load_config("variant4")
+    cfg.data.root = str(root)
+    cfg.distill.max_anchors = 32
+    cfg.distill.num_positives = 4
+    cfg.distill.num_negatives = 4
+    cfg.distill.steps_per_epoch = 2
+    return cfg
+
+
+def test_train_student_without_labels(unlabelled_root, tmp_path):
+    from wspct3d_tf.training.pipeline import teacher_targets_path
+    from wspct3d_tf.training.student_trainer import train_student
+
+    cfg = _small_cfg(unlabelled_root)
+    cache = tmp_path / "cache"
+    ids = prepare_cache(unlabelled_root, cache, cfg, modes=("train",))
+    run = tmp_path / "run"
+    result = train_student(cfg, run, teacher=_saturated_teacher(), cache_dir=cache, steps=4,
+                           student=tiny_student((64, 512, 5)), verbose=0)
+    assert not (unlabelled_root / "training" / "label_2").exists()
+    assert result.steps == 4
+    assert (run / "config.yaml").is_file() and (run / "training_log.csv").is_file()
+    assert (run / "checkpoints" / "last.weights.h5").is_file()
+    assert np.isfinite(result.history["loss"]).all()
+    with np.load(teacher_targets_path(cache, "upm", ids[0])) as z:  # teacher scored once, cached
+        s = z["teacher_score"]
+        assert s.shape[0] <= cfg.distill.max_anchors and ((s > 0.7).any() or (s < 0.4).any())
+    student = keras.saving.load_model(result.student_path, safe_mode=True, compile=False)
+    assert set(student.output) >= {"class_prob", "rotation_prob", "rotation", "mask_prob"}
+
+
+def test_cli_train_student_without_labels(unlabelled_root, tmp_path):
+    """The CLI on a missing cache fails with a clear error naming the folder, not a traceback."""
+    from wspct3d_tf.cli.train_student import main
+
+    rc = main(["--config", "variant4", "--data-root", str(unlabelled_root), "--cache-dir", str(tmp_path / "nope"),
+               "--steps", "1", "--out", str(tmp_path / "run")])
+    assert rc == 2

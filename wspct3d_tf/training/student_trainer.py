@@ -1,0 +1,177 @@
+"""Train the student from the frozen teacher: the library behind `tools/train_student.py`.
+
+A run folder holds::
+
+    RUN_DIR/config.yaml        resolved config (what ran)
+    RUN_DIR/checkpoints/       weights after each epoch (atomic)
+    RUN_DIR/backup/            BackupAndRestore state (a killed run resumes from here)
+    RUN_DIR/logs/              TensorBoard
+    RUN_DIR/training_log.csv   per-epoch losses, learning rate, val AP
+    RUN_DIR/student.keras      the trained student (what users keep)
+
+BackupAndRestore saves at epoch ends; a killed run restarts at the last finished
+epoch with weights, Adam state and `optimizer.iterations` (hence the learning-rate
+schedule) restored. Labels are read only by the evaluation callback, on the val split.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from pathlib import Path
+
+import keras
+
+from wspct3d_tf.config import Config, save_config
+from wspct3d_tf.data.dataset import KittiDataset
+from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, DetectionEvalCallback, ProgressLogger
+from wspct3d_tf.training.distill_model import DistillationModel
+from wspct3d_tf.training.pipeline import cache_dir_for, make_train_dataset, precompute_teacher_targets
+from wspct3d_tf.training.schedule import make_optimizer
+
+log = logging.getLogger(__name__)
+
+STUDENT_FILE = "student.keras"
+
+
+@dataclasses.dataclass
+class TrainResult:
+    run_dir: Path
+    student_path: Path
+    history: dict
+    steps: int
+
+
+def tensorboard_available() -> bool:
+    """Whether the `tensorboard` package (needed by keras' TensorBoard callback) is importable."""
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+def plan_epochs(cfg: Config, steps: int | None = None, epochs: int | None = None) -> tuple[int, int]:
+    """(epochs, steps_per_epoch) from a step budget or an epoch count (config defaults)."""
+    spe = cfg.distill.steps_per_epoch
+    if steps is not None:
+        spe = max(1, min(spe, steps))
+        return max(1, math.ceil(steps / spe)), spe
+    if epochs is not None:
+        return max(1, epochs), spe
+    return max(1, math.ceil(cfg.distill.steps / spe)), spe
+
+
+def resolve_strategy(strategy):
+    """A `tf.distribute.Strategy` from a name (training.strategy.make_strategy) or as given."""
+    if isinstance(strategy, str):
+        from wspct3d_tf.training.strategy import make_strategy
+
+        return make_strategy(strategy)
+    return strategy
+
+
+def build_student_model(cfg: Config):
+    """The student of the config's variant (models.factory.build_student)."""
+    from wspct3d_tf.models.factory import build_student, xyz_channel_indices
+
+    m = cfg.xyz_map
+    return build_student(cfg.student, (m.height, m.width, len(m.channels)), xyz_channel_indices(m.channels))
+
+
+def load_teacher_model(teacher):
+    """A teacher keras.Model from a model or a `.keras` path (CheckpointError when unreadable)."""
+    if teacher is None or isinstance(teacher, keras.Model):
+        return teacher
+    from wspct3d_tf.models.teacher import load_teacher
+
+    return load_teacher(teacher)
+
+
+def save_student(student: keras.Model, path: str | Path) -> Path:
+    """Save the student as `.keras`, atomically (temporary file in the same folder, then rename)."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
+    os.close(fd)
+    try:
+        student.save(tmp, overwrite=True)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str | Path | None = None,
+                  cache_dir: str | Path | None = None, strategy="default", steps: int | None = None,
+                  epochs: int | None = None, student: keras.Model | None = None,
+                  student_builder=None, extra_callbacks=(), evaluate: bool = True,
+                  verbose: int = 1) -> TrainResult:
+    """Distil the teacher into the student on the training split; save RUN_DIR/student.keras.
+
+    Args:
+        cfg: resolved config (`cfg.data.root`, `cfg.student`, `cfg.distill`, ...).
+        out_dir: run folder (created; reused to resume).
+        teacher: keras.Model or `.keras` path of the trained teacher (needed unless the
+            cached teacher outputs already exist).
+        data_root, cache_dir: override `cfg.data.root` / the cache folder.
+        strategy: "default" | "mirrored" | "multiworker" or a tf.distribute.Strategy.
+        steps / epochs: training length (default cfg.distill.steps).
+        student: an already built student (tests); default builds the config's variant.
+        student_builder: callable() -> student, called inside the strategy scope.
+        extra_callbacks: more keras callbacks (tests use one that crashes).
+        evaluate: add the KITTI val-AP callback when the val split has labels.
+
+    Returns:
+        TrainResult (run dir, student path, history dict, optimizer steps done).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    root = Path(data_root or cfg.data.root)
+    cfg.data.root = str(root)
+    cache = cache_dir_for(cfg, root, cache_dir)
+    save_config(cfg, out / "config.yaml")
+    module = cfg.student.proposals
+    dataset = KittiDataset(root, split=cfg.data.train_split)  # never opens label_2
+
+    teacher_model = load_teacher_model(teacher)
+    online = cfg.distill.teacher_mode == "online"
+    if not online and teacher_model is not None:
+        precompute_teacher_targets(teacher_model, dataset, cache, cfg, module, show_progress=verbose > 0)
+    if online and teacher_model is None:
+        raise CheckpointError("distill.teacher_mode 'online' needs a teacher model")
+    ds = make_train_dataset(cfg, dataset, cache, module)
+
+    strat = resolve_strategy(strategy)
+    with strat.scope():
+        if student is None:
+            student = student_builder() if student_builder is not None else build_student_model(cfg)
+        model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
+        model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+
+    n_epochs, spe = plan_epochs(cfg, steps, epochs)
+    callbacks = [
+        keras.callbacks.BackupAndRestore(str(out / "backup")),
+        AtomicModelCheckpoint(out / "checkpoints"),
+        keras.callbacks.CSVLogger(str(out / "training_log.csv"), append=True),
+    ]
+    if tensorboard_available():
+        callbacks.append(keras.callbacks.TensorBoard(str(out / "logs"), update_freq="epoch",
+                                                     write_graph=False, profile_batch=0))
+    else:
+        log.warning("tensorboard is not installed: no RUN_DIR/logs (pip install tensorboard)")
+    if evaluate and cfg.distill.eval_every_epochs > 0:
+        cb = DetectionEvalCallback.maybe_create(cfg, root, cache, every_epochs=cfg.distill.eval_every_epochs)
+        if cb is not None:
+            callbacks.insert(1, cb)  # before the CSV logger so AP lands in the log
+    callbacks += list(extra_callbacks)
+    if verbose:
+        callbacks.append(ProgressLogger(n_epochs, spe))
+    hist = model.fit(ds, epochs=n_epochs, steps_per_epoch=spe, callbacks=callbacks, verbose=0, shuffle=False)
+    path = save_student(model.student, out / STUDENT_FILE)
+    return TrainResult(out, path, dict(hist.history), int(model.optimizer.iterations.numpy()))
