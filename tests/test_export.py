@@ -1,0 +1,87 @@
+"""Student export: `tools/export.py --checkpoint C --out DIR` round trip and bad checkpoints."""
+
+from __future__ import annotations
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from wspct3d_tf.cli.export import main as export_main
+from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.models.factory import benchmark_inputs, build_student, variant_student_config
+from wspct3d_tf.models.student import OUTPUT_NAMES
+from wspct3d_tf.models.student_export import export_student, load_student_checkpoint
+
+MAP_SHAPE = (16, 64, 5)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    keras.utils.set_random_seed(0)
+    model = build_student(variant_student_config(0, mask_size=16, fc_units=32), MAP_SHAPE)
+    path = tmp_path_factory.mktemp("ckpt") / "student.keras"
+    model.save(path)
+    return path, model
+
+
+def test_cli_export_round_trip(checkpoint, tmp_path, capsys):
+    path, model = checkpoint
+    out_dir = tmp_path / "export"
+    assert export_main(["--checkpoint", str(path), "--out", str(out_dir)]) == 0
+    assert (out_dir / "student.keras").is_file() and (out_dir / "saved_model" / "saved_model.pb").is_file()
+    assert "saved_model" in capsys.readouterr().out
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder cleaned up
+
+    served = tf.saved_model.load(str(out_dir / "saved_model"))
+    reloaded = keras.saving.load_model(out_dir / "student.keras", safe_mode=True)
+    for n in (3, 7):  # the proposal dimension is free in the signature
+        inp = benchmark_inputs(n, MAP_SHAPE, frames=2, seed=n)
+        ref = model(inp, training=False)
+        got = served.serve(**{k: tf.constant(v) for k, v in inp.items()})
+        again = reloaded(inp, training=False)
+        for k in OUTPUT_NAMES:
+            np.testing.assert_allclose(np.asarray(got[k]), np.asarray(ref[k]), atol=1e-5, rtol=1e-5)
+            np.testing.assert_allclose(np.asarray(again[k]), np.asarray(ref[k]), atol=1e-5, rtol=1e-5)
+    sig = served.signatures["serve"].structured_input_signature[1]
+    assert sig["xyz_map"].shape.as_list() == [None, 16, 64, 5]
+    assert sig["box_indices"].dtype == tf.int32 and sig["boxes"].shape.as_list() == [None, 4]
+
+    # a second export into the same folder replaces the files and keeps unrelated ones
+    (out_dir / "notes.txt").write_text("keep me")
+    export_student(model, out_dir)
+    assert (out_dir / "notes.txt").read_text() == "keep me"
+    assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]
+
+
+def test_tflite_attempt_is_reported_not_fatal(checkpoint, tmp_path):
+    _, model = checkpoint
+    result = export_student(model, tmp_path / "e", tflite=True)
+    assert result["saved_model"].is_dir()
+    if result["tflite"] is None:  # crop_and_resize has no TFLite builtin
+        assert "CropAndResize" in result["tflite_error"]
+    else:
+        assert result["tflite"].stat().st_size > 0
+
+
+def test_bad_checkpoints_raise_and_write_nothing(tmp_path, checkpoint, capsys):
+    out_dir = tmp_path / "out"
+    with pytest.raises(CheckpointError, match="not found"):
+        load_student_checkpoint(tmp_path / "missing.keras")
+    corrupt = tmp_path / "corrupt.keras"
+    corrupt.write_bytes(b"this is not a zip archive")
+    with pytest.raises(CheckpointError, match="corrupt.keras"):
+        load_student_checkpoint(corrupt)
+    truncated = tmp_path / "truncated.keras"
+    truncated.write_bytes(checkpoint[0].read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="truncated.keras"):
+        load_student_checkpoint(truncated)
+    assert export_main(["--checkpoint", str(corrupt), "--out", str(out_dir)]) == 1
+    assert "corrupt.keras" in capsys.readouterr().err
+    assert not out_dir.exists()
+
+    other = keras.Sequential([keras.Input((3,)), keras.layers.Dense(2)])
+    other_path = tmp_path / "other.keras"
+    other.save(other_path)
+    with pytest.raises(CheckpointError, match="not a student"):
+        load_student_checkpoint(other_path)

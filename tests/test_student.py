@@ -1,0 +1,170 @@
+"""Students of variants 0-5: build from the variant configs, output contract, training step,
+architecture differences between variants, .keras reload. Tiny maps and crops throughout."""
+
+from __future__ import annotations
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from wspct3d_tf.config import load_config
+from wspct3d_tf.errors import ConfigError
+from wspct3d_tf.geometry.angles import circular_mean
+from wspct3d_tf.models.factory import (
+    benchmark_inputs,
+    build_student,
+    variant_student_config,
+    xyz_channel_indices,
+)
+from wspct3d_tf.models.resnet import ResNetBackbone, count_bottleneck_blocks
+from wspct3d_tf.models.student import INPUT_NAMES, OUTPUT_NAMES
+from wspct3d_tf.models.student_layers import Conv2DBlock, SelfAttentionBlock
+
+MAP_SHAPE = (16, 64, 5)
+MASK = 16
+TINY = {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": MASK, "student.sa_channels": 16,
+        "student.fc_units": 32, "student.map_filters": [8, 16]}
+N = 4
+
+
+@pytest.fixture(scope="module")
+def models():
+    keras.utils.set_random_seed(0)
+    return {v: build_student(load_config(f"variant{v}", TINY).student, MAP_SHAPE) for v in range(6)}
+
+
+@pytest.fixture(scope="module")
+def batch():
+    inp = benchmark_inputs(N, MAP_SHAPE, frames=2, seed=1)
+    inp["xyz_map"] = (inp["xyz_map"] / 10.0).astype(np.float32)
+    return inp
+
+
+def _walk(model):
+    for layer in model.layers:
+        yield layer
+        if isinstance(layer, keras.Model):
+            yield from _walk(layer)
+
+
+def _count(model, cls):
+    return sum(isinstance(layer, cls) for layer in _walk(model))
+
+
+@pytest.mark.parametrize("variant", range(6))
+def test_output_contract(models, batch, variant):
+    model = models[variant]
+    assert set(model.input) == set(INPUT_NAMES)
+    out = model(batch, training=False)
+    assert set(out) == set(OUTPUT_NAMES)
+    shapes = {k: tuple(v.shape) for k, v in out.items()}
+    assert shapes["class_prob"] == (N,) and shapes["rotation"] == (N,)
+    assert shapes["rotation_prob"] == (N, 16) and shapes["rotation_logits"] == (N, 16)
+    assert shapes["mask_prob"] == (N, MASK, MASK) and shapes["mask_logits"] == (N, MASK, MASK, 2)
+    assert shapes["class_logits"] == (N, 2)
+    rp = np.asarray(out["rotation_prob"])
+    np.testing.assert_allclose(rp.sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["rotation"]), circular_mean(rp), atol=1e-4)
+    cl = np.asarray(out["class_logits"])
+    np.testing.assert_allclose(np.asarray(out["class_prob"]), 0.5 * (1 + np.tanh((cl[:, 1] - cl[:, 0]) / 2)),
+                               atol=1e-5)  # softmax channel 1, overflow-free
+    mp = np.asarray(out["mask_prob"])
+    assert np.all((mp >= 0) & (mp <= 1))
+
+
+@pytest.mark.parametrize("variant", [0, 4])
+def test_box_indices_route_proposals_to_their_frame(models, batch, variant):
+    """Same box on two identical frames -> same output; on a different frame -> different."""
+    model = models[variant]
+    same = dict(batch, xyz_map=np.repeat(batch["xyz_map"][:1], 2, 0),
+                boxes=np.repeat(batch["boxes"][:1], 2, 0), bottom_centers=np.repeat(batch["bottom_centers"][:1], 2, 0),
+                box_indices=np.array([0, 1], np.int32))
+    out = model(same, training=False)
+    np.testing.assert_allclose(np.asarray(out["class_logits"])[0], np.asarray(out["class_logits"])[1], atol=1e-5)
+    diff = dict(same, xyz_map=batch["xyz_map"])
+    out2 = model(diff, training=False)
+    assert not np.allclose(np.asarray(out2["class_logits"])[0], np.asarray(out2["class_logits"])[1], atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", range(6))
+def test_training_steps_reduce_a_toy_loss(models, batch, variant):
+    model = models[variant]
+    keras.utils.set_random_seed(variant)
+    rng = np.random.default_rng(variant)
+    cls_t = tf.constant(np.array([0, 1, 1, 0]), tf.int32)
+    rot_t = tf.constant(rng.integers(0, 16, N), tf.int32)
+    mask_t = tf.constant((rng.uniform(size=(N, MASK, MASK)) > 0.5).astype(np.float32))
+    inputs = {k: tf.constant(v) for k, v in batch.items()}
+
+    def toy_loss():
+        out = model(inputs, training=True)
+        cls = keras.losses.sparse_categorical_crossentropy(cls_t, out["class_logits"], from_logits=True)
+        rot = keras.losses.sparse_categorical_crossentropy(rot_t, out["rotation_logits"], from_logits=True)
+        msk = keras.losses.binary_crossentropy(mask_t[..., None], out["mask_prob"][..., None])
+        return tf.reduce_mean(cls) + tf.reduce_mean(rot) + tf.reduce_mean(msk)
+
+    opt = keras.optimizers.Adam(1e-3)
+    weights = model.trainable_weights
+    losses = []
+    for _ in range(3):
+        with tf.GradientTape() as tape:
+            loss = toy_loss()
+        losses.append(float(loss))
+        opt.apply(tape.gradient(loss, weights), weights)
+    assert np.isfinite(losses).all()
+    assert float(toy_loss()) < losses[0]
+
+
+def test_variant_architectures_differ_as_the_paper_says(models):
+    sa = {v: _count(m, SelfAttentionBlock) for v, m in models.items()}
+    assert sa == {0: 0, 1: 2, 2: 2, 3: 0, 4: 4, 5: 4}
+    # N SA blocks side by side with N Conv2D blocks (named conv_block{k})
+    for v, m in models.items():
+        assert sum(layer.name.startswith("conv_block") for layer in m.layers) == sa[v]
+    blocks = {v: count_bottleneck_blocks(m) for v, m in models.items()}
+    assert blocks == {0: 0, 1: 17, 2: 16, 3: 17, 4: 16, 5: 16}  # ResNet53 = ResNet50 + 1 bottleneck block
+    resnets = {v: [layer for layer in m.layers if isinstance(layer, ResNetBackbone)] for v, m in models.items()}
+    assert not resnets[0]
+    assert [r.depth for v in (1, 2, 3, 4, 5) for r in resnets[v]] == [53, 50, 53, 50, 50]
+    # the blocks' Conv2D sub-layers are not in model.layers: count conv kernels among the weights
+    kernels = {v: sum(w.path.endswith("kernel") for w in r[0].weights) for v, r in resnets.items() if r}
+    assert kernels[1] - kernels[2] == 3 and kernels[3] == kernels[1] and kernels[4] == kernels[2]
+    assert kernels[2] == 53  # ResNet50: 49 convs of the main path + 4 projection shortcuts
+    assert models[5].count_params() == models[4].count_params()  # 4 vs 5 differ only in proposals
+    assert models[1].count_params() > models[2].count_params()
+    assert _count(models[0], Conv2DBlock) > 0
+
+
+def test_variant_zero_is_vs3d_layout(models):
+    m = models[0]
+    names = [layer.name for layer in m.layers]
+    assert sum(n.startswith("map_conv") for n in names) == 10  # 5 stages x 2 convs
+    assert sum(n.startswith("crop_conv") for n in names) == 8
+    assert sum(n.startswith("decoder_conv") for n in names) == 6
+    assert m.get_layer("roi_align").crop_size == 2
+    assert m.get_layer("proposal_crop").crop_size == 32
+    assert all(m.get_layer(f"map_conv1_{k}").norm == "group" for k in (1, 2))
+
+
+def test_keras_round_trip_safe_mode(models, batch, tmp_path):
+    model = models[4]
+    path = tmp_path / "student.keras"
+    model.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    ref, out = model(batch, training=False), loaded(batch, training=False)
+    for k in OUTPUT_NAMES:
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), atol=1e-6)
+    assert type(loaded).__name__ == "StudentNet" and loaded.get_config() == model.get_config()
+
+
+def test_builder_errors_and_channel_indices():
+    with pytest.raises(ConfigError, match="multiple of 32"):
+        build_student(variant_student_config(2, crop_size=48, sa_grid=8), MAP_SHAPE)
+    with pytest.raises(ConfigError, match="unknown"):
+        build_student(variant_student_config(2, backbone="vgg"), MAP_SHAPE)
+    with pytest.raises(ConfigError, match="power of two"):
+        build_student(variant_student_config(2, crop_size=96, sa_grid=32), MAP_SHAPE)
+    assert xyz_channel_indices(["x", "y", "z", "range", "reflectance"]) == (0, 1, 2)
+    assert xyz_channel_indices(["range", "z", "y", "x"]) == (3, 2, 1)
+    assert xyz_channel_indices(["height", "range", "reflectance"]) == ()

@@ -1,0 +1,160 @@
+"""Export a trained student: `.keras` + TF SavedModel with a fixed serving signature (DESIGN.md 1.7).
+
+    DIR/student.keras       the Keras model (loads with safe_mode=True)
+    DIR/saved_model/        `tf.saved_model.load(...).serve(xyz_map, boxes, box_indices,
+                            bottom_centers)` -> the student's output dict
+    DIR/student.tflite      only with `tflite=True` and only if the converter manages
+                            without custom / Select-TF ops
+
+Serving signature (the batch dimensions are free; H, W, C are the model's):
+    xyz_map [None, H, W, C] float32, boxes [None, 4] float32,
+    box_indices [None] int32, bottom_centers [None, 3] float32.
+
+Everything is written into a temporary folder next to DIR first and moved into
+place only once complete, so a failed export leaves DIR as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+
+import keras
+
+from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.models.student import INPUT_NAMES
+
+KERAS_NAME = "student.keras"
+SAVED_MODEL_NAME = "saved_model"
+TFLITE_NAME = "student.tflite"
+
+
+def _register_custom_objects() -> None:
+    """Import the modules whose registered classes a student `.keras` file names."""
+    import wspct3d_tf.models.resnet  # noqa: F401
+    import wspct3d_tf.models.student  # noqa: F401
+    import wspct3d_tf.models.student_layers  # noqa: F401
+    import wspct3d_tf.models.student_vs3d  # noqa: F401
+
+
+def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
+    """Load a student `.keras` file with `safe_mode=True`.
+
+    Raises:
+        CheckpointError: the file is missing, not a `.keras` archive, corrupt, or not a
+            student (lacks the named inputs of `wspct3d_tf.models.student`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a .keras archive (expected a zip file)")
+    _register_custom_objects()
+    try:
+        model = keras.saving.load_model(path, safe_mode=True)
+    except Exception as e:  # Keras raises many types for corrupt archives; all mean "bad checkpoint"
+        raise CheckpointError(f"{path}: cannot load the model: {type(e).__name__}: {e}") from e
+    try:
+        inputs = model.input
+    except AttributeError:  # e.g. a Sequential model never called on a tensor
+        inputs = None
+    if not isinstance(inputs, dict) or set(inputs) != set(INPUT_NAMES):
+        names = sorted(inputs) if isinstance(inputs, dict) else type(model).__name__
+        raise CheckpointError(f"{path}: not a student model (inputs: {names}); expected named inputs "
+                              f"{list(INPUT_NAMES)}")
+    return model
+
+
+def serving_signature(model: keras.Model) -> list:
+    """[xyz_map, boxes, box_indices, bottom_centers] `tf.TensorSpec`s for `model`."""
+    import tensorflow as tf
+
+    h, w, c = model.input["xyz_map"].shape[1:]
+    return [
+        tf.TensorSpec([None, h, w, c], tf.float32, name="xyz_map"),
+        tf.TensorSpec([None, 4], tf.float32, name="boxes"),
+        tf.TensorSpec([None], tf.int32, name="box_indices"),
+        tf.TensorSpec([None, 3], tf.float32, name="bottom_centers"),
+    ]
+
+
+def write_saved_model(model: keras.Model, path: str | os.PathLike) -> None:
+    """SavedModel with one endpoint, `serve`, taking the four inputs by name (inference mode)."""
+    archive = keras.export.ExportArchive()
+    archive.track(model)
+
+    def serve(xyz_map, boxes, box_indices, bottom_centers):
+        return model({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
+                      "bottom_centers": bottom_centers}, training=False)
+
+    archive.add_endpoint("serve", serve, input_signature=serving_signature(model))
+    archive.write_out(str(path), verbose=False)
+
+
+def write_tflite(saved_model_dir: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Convert the SavedModel to TFLite with builtin ops only (no Select-TF / custom ops).
+
+    Raises:
+        CheckpointError: the converter needs ops TFLite has no builtin for.
+    """
+    import tensorflow as tf
+
+    converter = tf.lite.TFLiteConverter.from_saved_model(str(saved_model_dir), signature_keys=["serve"])
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    try:
+        flatbuffer = converter.convert()
+    except Exception as e:  # the converter raises ConverterError and friends
+        raise CheckpointError(f"TFLite conversion without custom ops failed: {type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}") from e
+    Path(path).write_bytes(flatbuffer)
+
+
+def _move_into_place(tmp_dir: Path, out_dir: Path) -> None:
+    """Move every entry of `tmp_dir` into `out_dir`, replacing same-named entries atomically."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for entry in sorted(tmp_dir.iterdir()):
+        target = out_dir / entry.name
+        if entry.is_dir() and target.exists():
+            backup = out_dir / f".{entry.name}.old-{os.getpid()}"
+            os.replace(target, backup)
+            os.replace(entry, target)
+            shutil.rmtree(backup, ignore_errors=True)
+        else:
+            os.replace(entry, target)
+
+
+def export_student(model: keras.Model, out_dir: str | os.PathLike, tflite: bool = False) -> dict:
+    """Write `DIR/student.keras` and `DIR/saved_model/` (and optionally `DIR/student.tflite`).
+
+    Args:
+        model: a student (named inputs of `wspct3d_tf.models.student`).
+        out_dir: destination folder (created; other files in it are left alone).
+        tflite: also try a builtin-ops TFLite conversion. Its failure does not fail
+            the export: the result's "tflite_error" says why.
+
+    Returns:
+        {"keras": path, "saved_model": path, "tflite": path or None, "tflite_error": str or None}.
+    """
+    out_dir = Path(out_dir).resolve()
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=out_dir.parent))
+    result = {"keras": out_dir / KERAS_NAME, "saved_model": out_dir / SAVED_MODEL_NAME,
+              "tflite": None, "tflite_error": None}
+    try:
+        model.save(tmp / KERAS_NAME)
+        write_saved_model(model, tmp / SAVED_MODEL_NAME)
+        if tflite:
+            try:
+                write_tflite(tmp / SAVED_MODEL_NAME, tmp / TFLITE_NAME)
+                result["tflite"] = out_dir / TFLITE_NAME
+            except CheckpointError as e:
+                result["tflite_error"] = str(e)
+        _move_into_place(tmp, out_dir)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            shutil.rmtree(tmp)
+    return result
