@@ -21,7 +21,10 @@ distillation is `min(class_prob[:, 1], full_prob[:, 1])` (DESIGN.md section 7).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import tempfile
 from pathlib import Path
 
 import keras
@@ -145,6 +148,21 @@ def build_teacher(architecture: str = "vgg16", crop_size: int = 64, viewpoint_bi
     from wspct3d_tf.models.teacher_vs3d import build_vs3d_teacher
 
     return build_vs3d_teacher(crop_size, viewpoint_bins, rate, name)
+
+
+def atomic_save_model(model: keras.Model, path: str | Path) -> None:
+    """`model.save(path)` through a temporary file + `os.replace` (path must end in .keras)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
+    os.close(fd)
+    try:
+        model.save(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
 
 
 def load_teacher(path: str | Path) -> keras.Model:

@@ -20,11 +20,8 @@ Run folder OUT::
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import dataclasses
-import os
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -35,7 +32,7 @@ import numpy as np
 from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
-from wspct3d_tf.models.teacher import MaskedAngularError, build_teacher, load_teacher
+from wspct3d_tf.models.teacher import MaskedAngularError, atomic_save_model, build_teacher, load_teacher
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
 
@@ -67,21 +64,6 @@ class AtomicModelCheckpoint(keras.callbacks.Callback):
                 return
             self.best = float(value)
         atomic_save_model(self.model, self.filepath)
-
-
-def atomic_save_model(model: keras.Model, path: str | Path) -> None:
-    """`model.save(path)` through a temporary file + `os.replace` (path must end in .keras)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
-    os.close(fd)
-    try:
-        model.save(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def tensorboard_available() -> bool:
