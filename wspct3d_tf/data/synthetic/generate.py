@@ -162,12 +162,13 @@ def benchmark_generator(frames: int = 10, seed: int = 0, render: bool = True,
     """Time `generate_frame` in this process (one core); no files written.
 
     Returns:
-        {"frames", "seconds", "frames_per_s", "mean_points", "render"}.
+        {"frames", "seconds", "frames_per_s", "cpu_seconds", "frames_per_cpu_s", "mean_points", "render"};
+        `frames_per_cpu_s` (process CPU time) is the per-core rate on a shared machine.
     """
     cfg = cfg or SyntheticConfig()
     generate_frame(seed, 0, cfg, render=render)  # warm caches (ray grid, pixel rays)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n_pts = [len(generate_frame(seed, i, cfg, render=render).points) for i in range(1, frames + 1)]
-    dt = time.perf_counter() - t0
-    return {"frames": frames, "seconds": dt, "frames_per_s": frames / dt, "mean_points": float(np.mean(n_pts)),
-            "render": render}
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    return {"frames": frames, "seconds": dt, "frames_per_s": frames / dt, "cpu_seconds": dc,
+            "frames_per_cpu_s": frames / dc, "mean_points": float(np.mean(n_pts)), "render": render}

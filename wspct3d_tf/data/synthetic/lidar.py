@@ -241,6 +241,22 @@ class LidarScan:
     object_index: np.ndarray
 
 
+_DIRS_CACHE: dict = {}
+
+
+def _rect_dirs(grid: RayGrid, rot_bytes: bytes) -> np.ndarray:
+    """[R, 3] unit ray directions in the rect frame (cached per grid and calibration)."""
+    key = (id(grid), rot_bytes)
+    if key not in _DIRS_CACHE:
+        rot = np.frombuffer(rot_bytes).reshape(3, 3)
+        dirs = grid.dirs_velo @ rot.T
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        if len(_DIRS_CACHE) > 4:
+            _DIRS_CACHE.clear()
+        _DIRS_CACHE[key] = dirs
+    return _DIRS_CACHE[key]
+
+
 def simulate_lidar(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: np.random.Generator) -> LidarScan:
     """Cast the HDL-64E's rays into `scene`; add range noise, drop-outs and reflectance.
 
@@ -256,8 +272,7 @@ def simulate_lidar(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: 
     grid = ray_grid(cfg)
     v2r = calib.velo_to_rect
     origin = v2r[:3, 3].copy()  # velodyne origin in the rect frame
-    dirs = grid.dirs_velo @ v2r[:3, :3].T
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)  # [R, 3]
+    dirs = _rect_dirs(grid, np.ascontiguousarray(v2r[:3, :3]).tobytes())  # [R, 3]
     objects = scene.objects
     if objects:
         parts = np.concatenate([o.parts for o in objects])  # [P, 7]

@@ -134,6 +134,21 @@ def bev_overlaps(cand: np.ndarray, others: np.ndarray, margin: float = 0.3) -> b
     return bool((~separated.any(-1)).any())
 
 
+def inset_parts(parts: np.ndarray, box: np.ndarray, margin: float) -> np.ndarray:
+    """Shrink parts by `margin` (m) on each side and at the top of the label box.
+
+    Annotators draw boxes around the whole object; with the surfaces a few cm
+    inside, LiDAR returns with range noise still fall inside the label box.
+    """
+    out = parts.copy()
+    out[:, Box3D.L] = np.maximum(out[:, Box3D.L] - 2 * margin, 0.05)
+    out[:, Box3D.W] = np.maximum(out[:, Box3D.W] - 2 * margin, 0.05)
+    top = box[Box3D.Y] - box[Box3D.H]
+    at_top = np.abs((out[:, Box3D.Y] - out[:, Box3D.H]) - top) < 1e-6
+    out[at_top, Box3D.H] = np.maximum(out[at_top, Box3D.H] - margin, 0.05)
+    return out
+
+
 def _round(box: np.ndarray) -> np.ndarray:
     return np.round(box, 2)
 
@@ -145,7 +160,7 @@ def _size(rng: np.random.Generator, mean, std) -> np.ndarray:
 
 # --------------------------------------------------------------------------- object builders
 
-def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneObject:
+def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float = 0.0) -> SceneObject:
     """Car or van: lower body + cabin (shorter, set back, a little narrower)."""
     h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
     if kind == "Van":
@@ -158,13 +173,14 @@ def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneO
         dx = -rng.uniform(0.0, 0.12) * l
         dx = max(dx, -(l - lc) / 2)
     wc = w * rng.uniform(0.86, 0.94)
-    parts = np.stack([_part(box, 0.0, 0.0, 0.0, hb, w, l), _part(box, dx, hb, 0.0, h - hb, wc, lc)])
+    parts = inset_parts(np.stack([_part(box, 0.0, 0.0, 0.0, hb, w, l), _part(box, dx, hb, 0.0, h - hb, wc, lc)]),
+                        box, margin)
     color = CAR_COLORS[rng.integers(len(CAR_COLORS))] + rng.normal(0, 6, 3)
     return SceneObject(kind, box, parts, np.array([STYLE_BODY, STYLE_CABIN]), np.clip(color, 0, 255),
                        float(rng.uniform(0.1, 0.45)))
 
 
-def make_person(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneObject:
+def make_person(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float = 0.0) -> SceneObject:
     """Pedestrian (legs, torso, head) or cyclist (bike, rider, head)."""
     h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
     if kind == "Cyclist":
@@ -176,7 +192,8 @@ def make_person(kind: str, box: np.ndarray, rng: np.random.Generator) -> SceneOb
                  _part(box, 0.0, 0.47 * h, 0.0, 0.4 * h, w, 0.6 * l),
                  _part(box, 0.0, 0.87 * h, 0.0, 0.13 * h, 0.4 * w, 0.3 * l)]
     color = CLOTH_COLORS[rng.integers(len(CLOTH_COLORS))]
-    return SceneObject(kind, box, np.stack(parts), np.array([STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]),
+    return SceneObject(kind, box, inset_parts(np.stack(parts), box, margin),
+                       np.array([STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]),
                        color, float(rng.uniform(0.15, 0.4)))
 
 
@@ -282,7 +299,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     n_vans = int(rng.integers(cfg.vans_per_frame[0], cfg.vans_per_frame[1] + 1))
     for kind, n in (("Van", n_vans), ("Car", n_cars)):
         for _ in range(n):
-            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng), vehicle_proposal(kind))
+            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng, cfg.label_margin), vehicle_proposal(kind))
 
     def person_proposal():
         size = _size(rng, cfg.pedestrian_size_mean, cfg.pedestrian_size_std)
@@ -301,9 +318,9 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         return x, float(rng.uniform(cfg.min_distance, 45.0)), size, _wrap(heading + rng.normal(0, 0.1))
 
     for _ in range(int(rng.integers(cfg.pedestrians_per_frame[0], cfg.pedestrians_per_frame[1] + 1))):
-        placer.try_add(lambda b: make_person("Pedestrian", b, rng), person_proposal)
+        placer.try_add(lambda b: make_person("Pedestrian", b, rng, cfg.label_margin), person_proposal)
     for _ in range(int(rng.integers(cfg.cyclists_per_frame[0], cfg.cyclists_per_frame[1] + 1))):
-        placer.try_add(lambda b: make_person("Cyclist", b, rng), cyclist_proposal)
+        placer.try_add(lambda b: make_person("Cyclist", b, rng, cfg.label_margin), cyclist_proposal)
 
     # --- unlabelled street furniture
     def pole_proposal():
