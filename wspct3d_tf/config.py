@@ -270,6 +270,7 @@ class SyntheticConfig:
     dontcare_max_points: int = 30         # ... and fewer LiDAR returns -> DontCare
     min_visible_fraction: float = 0.05    # objects less visible in the image are not labelled
     occlusion_levels: list = dataclasses.field(default_factory=lambda: [0.15, 0.5])
+    label_margin: float = 0.05            # m, object surfaces sit this far inside the label box (ours)
     # ^ occluded pixel fraction below [0] -> 0 (visible), below [1] -> 1 (partly), else 2
     # --- camera
     image_noise: float = 3.0              # grey levels, sensor noise std (ours)
