@@ -246,7 +246,20 @@ class DistillationModel(keras.Model):
         logs = {m.name: m.result() for m in self.metrics}
         if self.optimizer is not None:
             logs["learning_rate"] = ops.convert_to_tensor(self.optimizer.learning_rate)
+        if _multi_worker(self.distribute_strategy):
+            # keras 3.16 reduces logs with reduce("MEAN", v, axis=0) across workers, which
+            # needs an axis: give each scalar one (the reduction returns a scalar again).
+            logs = {k: ops.reshape(v, (1,)) for k, v in logs.items()}
         return logs
+
+    def _maybe_symbolic_build(self, iterator=None, data_batch=None):
+        # Keras' TF trainer would reduce one dict batch over replicas to build the model
+        # symbolically, which MultiWorkerMirroredStrategy cannot do for nested batches
+        # (keras 3.16). This model is built at construction and uses no compiled losses
+        # or metrics, so only the optimizer's slots need creating, under the scope.
+        with self.distribute_strategy.scope():
+            if self.optimizer is not None and not self.optimizer.built:
+                self.optimizer.build(self.student.trainable_variables)
 
     def train_step(self, data):
         with tf.GradientTape() as tape:
@@ -260,6 +273,13 @@ class DistillationModel(keras.Model):
 
     def test_step(self, data):
         return self._update_metrics(self.compute_losses(data, training=False))
+
+
+def _multi_worker(strategy) -> bool:
+    """True under MultiWorkerMirroredStrategy with more than one worker."""
+    ext = getattr(strategy, "extended", None)
+    return (isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy)
+            and bool(getattr(ext, "_in_multi_worker_mode", lambda: False)()))
 
 
 def _scale_for_replicas(loss):
