@@ -219,6 +219,8 @@ class EvalConfig:
     classes: list = dataclasses.field(default_factory=lambda: ["Car"])
 
 
+    kinds: list = dataclasses.field(default_factory=lambda: ["bbox", "bev", "3d", "aos"])  # devkit's four
+    every_n_epochs: int = 1               # KittiEvalCallback period during training (ours)
 @dataclasses.dataclass
 class SyntheticConfig:
     frames: int = 40                      # frames written by make_synthetic when not given

@@ -1,0 +1,58 @@
+"""`tools/evaluate.py --label-dir L --result-dir R`: KITTI AP (official devkit protocol) of result files."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from wspct3d_tf.errors import WSPCT3DError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--label-dir", required=True, help="KITTI label_2 folder")
+    p.add_argument("--result-dir", required=True,
+                   help="folder of NNNNNN.txt result files (or its data/ subfolder, devkit layout); "
+                        "a frame without a file has no detections")
+    p.add_argument("--split", default=None, help="split file (frame ids); default: every label file")
+    p.add_argument("--classes", nargs="+", default=["Car"], help="classes to report (default: Car)")
+    p.add_argument("--trained-classes", nargs="+", default=None,
+                   help="classes the detector was trained for (default: those in the results); "
+                        "others are reported as 'not trained'")
+    p.add_argument("--iou", nargs="+", type=float, default=[0.3, 0.5], help="IoU thresholds (default 0.3 0.5)")
+    p.add_argument("--metric", choices=["R11", "R40", "both"], default="both",
+                   help="R11 (11 recall points, VS3D / paper tables) or R40 (40 points) or both")
+    p.add_argument("--kinds", nargs="+", default=["bbox", "bev", "3d", "aos"],
+                   choices=["bbox", "bev", "3d", "aos"], help="what to evaluate (default: all)")
+    p.add_argument("--json", default=None, help="write results (AP, curves, counts) to this JSON file")
+    p.add_argument("--plot-dir", default=None, help="write PR curves as PNG here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from wspct3d_tf.evaluation.kitti_eval import run_evaluation
+    from wspct3d_tf.evaluation.report import format_table, write_json
+
+    metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
+    try:
+        res = run_evaluation(args.label_dir, args.result_dir, args.split, classes=args.classes,
+                             iou_thresholds=args.iou, metrics=metrics, kinds=args.kinds,
+                             trained_classes=args.trained_classes)
+        print(format_table(res))
+        if args.json:
+            write_json(res, args.json)
+            print(f"wrote {args.json}")
+        if args.plot_dir:
+            from wspct3d_tf.evaluation.plots import save_pr_curves
+
+            paths = save_pr_curves(res, args.plot_dir)
+            print(f"wrote {len(paths)} PR curves to {args.plot_dir}")
+    except (WSPCT3DError, ValueError) as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

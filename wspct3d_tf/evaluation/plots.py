@@ -1,0 +1,67 @@
+"""Precision-recall curves as PNG, drawn with OpenCV (headless; no matplotlib).
+
+Like the devkit's plots: x = recall position i / 40, y = interpolated precision (or orientation
+similarity for AOS) at that position; one curve per difficulty.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from wspct3d_tf.evaluation.kitti_eval import EvalResult
+
+_COLORS = {"easy": (46, 160, 44), "moderate": (31, 119, 180), "hard": (214, 39, 40)}  # RGB
+_SIZE = (480, 640)        # image h, w in px
+_MARGIN = (40, 60, 50, 20)  # top, left, bottom, right
+
+
+def draw_pr_curve(precision: np.ndarray, title: str) -> np.ndarray:
+    """[3, 41] curves (easy, moderate, hard) -> [H, W, 3] uint8 RGB plot."""
+    import cv2
+
+    h, w = _SIZE
+    top, left, bottom, right = _MARGIN
+    img = np.full((h, w, 3), 255, np.uint8)
+    pw, ph = w - left - right, h - top - bottom
+
+    def px(x, y):
+        return int(round(left + x * pw)), int(round(top + (1 - y) * ph))
+
+    for t in np.linspace(0, 1, 11):
+        cv2.line(img, px(t, 0), px(t, 1), (225, 225, 225), 1)
+        cv2.line(img, px(0, t), px(1, t), (225, 225, 225), 1)
+        cv2.putText(img, f"{t:.1f}", (px(t, 0)[0] - 10, h - bottom + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        cv2.putText(img, f"{t:.1f}", (8, px(0, t)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.rectangle(img, px(0, 1), px(1, 0), (0, 0, 0), 1)
+    x = np.arange(precision.shape[1]) / (precision.shape[1] - 1)
+    for (name, color), curve in zip(_COLORS.items(), np.asarray(precision)):
+        pts = np.array([px(a, b) for a, b in zip(x, curve)], np.int32)
+        cv2.polylines(img, [pts], False, color, 2, cv2.LINE_AA)
+    for i, (name, color) in enumerate(_COLORS.items()):
+        y = top + 20 + 18 * i
+        cv2.line(img, (w - right - 120, y), (w - right - 95, y), color, 2)
+        cv2.putText(img, name, (w - right - 90, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, title, (left, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+    cv2.putText(img, "recall", (left + pw // 2 - 20, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    return img
+
+
+def save_pr_curves(result: EvalResult, out_dir: str | Path) -> list[Path]:
+    """One PNG per class, IoU and kind: `{class}_iou{iou}_{kind}.png`. Returns the paths."""
+    from wspct3d_tf.data.kitti import write_image
+
+    out_dir = Path(out_dir)
+    paths = []
+    for cls, per_iou in result.curves.items():
+        for iou, per_kind in per_iou.items():
+            for kind, c in per_kind.items():
+                if c is None:  # AOS not computed
+                    continue
+                ylabel = "orientation similarity" if kind == "aos" else "precision"
+                img = draw_pr_curve(np.asarray(c["precision"]), f"{cls} {kind} IoU {iou}: {ylabel} vs recall")
+                p = out_dir / f"{cls.lower()}_iou{iou}_{kind}.png"
+                write_image(p, img)
+                paths.append(p)
+    return paths
