@@ -217,10 +217,10 @@ class EvalConfig:
     iou_thresholds: list = dataclasses.field(default_factory=lambda: [0.3, 0.5])  # paper, Car
     metrics: list = dataclasses.field(default_factory=lambda: ["R11", "R40"])    # R11 like-for-like
     classes: list = dataclasses.field(default_factory=lambda: ["Car"])
-
-
     kinds: list = dataclasses.field(default_factory=lambda: ["bbox", "bev", "3d", "aos"])  # devkit's four
     every_n_epochs: int = 1               # KittiEvalCallback period during training (ours)
+
+
 @dataclasses.dataclass
 class SyntheticConfig:
     frames: int = 40                      # frames written by make_synthetic when not given
