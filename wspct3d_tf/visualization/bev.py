@@ -48,19 +48,25 @@ def bev_canvas(x_range=DEFAULT_X_RANGE, z_range=DEFAULT_Z_RANGE, px_per_m: float
 
 def draw_bev_points(img: np.ndarray, points_rect: np.ndarray, heights: np.ndarray, x_range=DEFAULT_X_RANGE,
                     z_range=DEFAULT_Z_RANGE, px_per_m: float = DEFAULT_PX_PER_M,
-                    height_range=HEIGHT_RANGE) -> np.ndarray:
-    """Scatter points (camera frame [N, 3]) coloured by `heights` [N]; higher points drawn last. In place."""
+                    height_range=HEIGHT_RANGE, point_size: int = 2) -> np.ndarray:
+    """Scatter points (camera frame [N, 3]) coloured by `heights` [N]; higher points drawn last. In place.
+
+    Each point is a `point_size` x `point_size` square (vectorised: one assignment per offset).
+    """
     h, w = img.shape[:2]
     pix = np.floor(to_bev_pixels(points_rect[:, 0], points_rect[:, 2], x_range, z_range, px_per_m)).astype(np.int64)
     ok = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
     order = np.argsort(heights[ok], kind="stable")
     p = pix[ok][order]
-    img[p[:, 1], p[:, 0]] = colors.height_colors(heights[ok][order], *height_range)
+    col = colors.height_colors(heights[ok][order], *height_range)
+    for dy in range(point_size):
+        for dx in range(point_size):
+            img[np.minimum(p[:, 1] + dy, h - 1), np.minimum(p[:, 0] + dx, w - 1)] = col
     return img
 
 
 def draw_bev_boxes(img: np.ndarray, boxes, color, x_range=DEFAULT_X_RANGE, z_range=DEFAULT_Z_RANGE,
-                   px_per_m: float = DEFAULT_PX_PER_M, texts=None, thickness: int = 2) -> np.ndarray:
+                   px_per_m: float = DEFAULT_PX_PER_M, texts=None, thickness: int = 1) -> np.ndarray:
     """Draw [M, 7] camera-frame boxes as rotated rectangles with a heading arrow. In place.
 
     The arrow runs from the box centre to the middle of its front face (object +x,
@@ -78,7 +84,7 @@ def draw_bev_boxes(img: np.ndarray, boxes, color, x_range=DEFAULT_X_RANGE, z_ran
         c0 = to_bev_pixels(cx, cz, x_range, z_range, px_per_m)
         c1 = to_bev_pixels(cx + half_l * np.cos(ry), cz - half_l * np.sin(ry), x_range, z_range, px_per_m)
         cv2.arrowedLine(img, tuple(int(v) for v in np.round(c0)), tuple(int(v) for v in np.round(c1)), color,
-                        max(1, thickness - 1), cv2.LINE_AA, tipLength=0.35)
+                        thickness, cv2.LINE_AA, tipLength=0.35)
         if texts is not None and texts[i]:
             top = corners[i][np.argmin(corners[i][:, 1])]
             cv2.putText(img, str(texts[i]), (int(top[0]) + 2, int(top[1]) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
@@ -88,7 +94,7 @@ def draw_bev_boxes(img: np.ndarray, boxes, color, x_range=DEFAULT_X_RANGE, z_ran
 
 def draw_bev(points_velo: np.ndarray, calib: Calibration, boxes=(), x_range=DEFAULT_X_RANGE,
              z_range=DEFAULT_Z_RANGE, px_per_m: float = DEFAULT_PX_PER_M, height_range=HEIGHT_RANGE,
-             legend: bool = True) -> np.ndarray:
+             legend: bool = True, point_size: int = 2) -> np.ndarray:
     """BEV picture: points coloured by height (velodyne z), boxes with heading arrows.
 
     Args:
@@ -100,6 +106,7 @@ def draw_bev(points_velo: np.ndarray, calib: Calibration, boxes=(), x_range=DEFA
         px_per_m: resolution.
         height_range: velodyne z mapped onto the colour map.
         legend: write the labels in the top-left corner.
+        point_size: side in pixels of each point's square.
 
     Returns:
         [H, W, 3] uint8 RGB.
@@ -107,7 +114,7 @@ def draw_bev(points_velo: np.ndarray, calib: Calibration, boxes=(), x_range=DEFA
     img = bev_canvas(x_range, z_range, px_per_m)
     pts = np.asarray(points_velo)[:, :3]
     rect = calib.velo_to_rect_points(pts)
-    draw_bev_points(img, rect, pts[:, 2], x_range, z_range, px_per_m, height_range)
+    draw_bev_points(img, rect, pts[:, 2], x_range, z_range, px_per_m, height_range, point_size)
     row = 16
     for entry in boxes:
         b, color, label = entry[0], entry[1], entry[2]

@@ -21,13 +21,15 @@ from wspct3d_tf.config import SyntheticConfig
 from wspct3d_tf.data.calibration import Calibration
 from wspct3d_tf.data.synthetic.lidar import (SURF_ASPHALT, SURF_GRASS, SURF_MARKING, SURF_SIDEWALK,
                                              road_surface)
-from wspct3d_tf.data.synthetic.scene import (STYLE_BODY, STYLE_BUILDING, STYLE_CABIN, STYLE_SKIN, Scene)
+from wspct3d_tf.data.synthetic.scene import (STYLE_BODY, STYLE_BUILDING, STYLE_CABIN, STYLE_DARK, STYLE_SKIN,
+                                             Scene)
 from wspct3d_tf.geometry.boxes import Box3D, corners_3d, rotation_y_matrix
 
 SHIFT = 4  # cv2 sub-pixel bits for polygon vertices
 NEAR = 0.3  # m, polygons are clipped to depth >= NEAR before projection
 SUN = np.array([0.35, -1.0, -0.45]) / np.linalg.norm([0.35, -1.0, -0.45])  # towards the sun (camera frame)
 AMBIENT = 0.45
+SHADOW_DEPTH = 0.55  # contact shadows darken the road under objects by up to 55 %
 SKY_TOP, SKY_HORIZON = np.array([110, 150, 205.0]), np.array([215, 225, 235.0])
 HAZE = np.array([190, 195, 200.0])
 GROUND_COLORS = {SURF_ASPHALT: (92, 92, 96), SURF_MARKING: (225, 225, 215), SURF_SIDEWALK: (150, 146, 140),
@@ -39,6 +41,7 @@ TAILLIGHT = np.array([200, 20, 20.0])
 GRILLE = np.array([30, 30, 32.0])
 PLATE = np.array([230, 230, 225.0])
 SKIN = np.array([200, 160, 130.0])
+BIKE = np.array([38, 38, 44.0])
 
 # Faces of the box corner order (geometry.boxes): (c0, c1, c2, c3) with c0->c1 along
 # the face horizontally and c0->c3 upwards; local outward normal (object frame).
@@ -179,6 +182,22 @@ def _details(kind: str, style: int, face_name: str, part: np.ndarray, color: np.
     return out
 
 
+def _draw_shadows(img: np.ndarray, scene: Scene, P2: np.ndarray) -> None:
+    """Darken the road under vehicles and people (contact shadows), before any object is drawn."""
+    shadow = np.zeros(img.shape[:2], np.uint8)
+    for obj in scene.objects:
+        if not obj.labelled:
+            continue
+        grown = obj.box.copy()
+        grown[[Box3D.W, Box3D.L]] += 0.3
+        poly = _clip_near(corners_3d(grown)[0, :4])
+        if len(poly) >= 3:
+            _fill(shadow, _project(P2, poly), 255, aa=True)
+    if shadow.any():
+        a = cv2.GaussianBlur(shadow, (0, 0), 2.0).astype(np.float32)[..., None] * (SHADOW_DEPTH / 255.0)
+        img *= 1.0 - a
+
+
 def render_image(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: np.random.Generator):
     """Render the scene through P2.
 
@@ -201,6 +220,7 @@ def render_image(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: np
     cam = camera_center(P2)
     dist = np.array([np.hypot(o.box[Box3D.X] - cam[0], o.box[Box3D.Z] - cam[2]) for o in scene.objects])
     scratch = np.zeros((h, w), np.uint8)
+    _draw_shadows(img, scene, P2)
     for oi in np.argsort(-dist, kind="stable"):
         obj = scene.objects[oi]
         corners = corners_3d(obj.parts)  # [P, 8, 3]
@@ -210,7 +230,7 @@ def render_image(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: np
         scratch_used = False
         for pi_, part in enumerate(obj.parts):
             style = obj.styles[pi_]
-            base = SKIN if style == STYLE_SKIN else obj.color
+            base = SKIN if style == STYLE_SKIN else (BIKE if style == STYLE_DARK else obj.color)
             for name, (idx, n_local) in FACES.items():
                 face = corners[pi_][list(idx)]  # [4, 3]
                 normal = rot[pi_] @ np.array(n_local)

@@ -27,7 +27,7 @@ from wspct3d_tf.geometry.boxes import BEV, Box3D, bev_corners
 LABELLED_KINDS = ("Car", "Van", "Pedestrian", "Cyclist")
 
 # Part styles: how the renderer paints a part and how the LiDAR sees it.
-STYLE_PLAIN, STYLE_BODY, STYLE_CABIN, STYLE_BUILDING, STYLE_SKIN = range(5)
+STYLE_PLAIN, STYLE_BODY, STYLE_CABIN, STYLE_BUILDING, STYLE_SKIN, STYLE_DARK = range(6)
 
 # Car paint palette (RGB): the common KITTI colours (white, silver, grey, black, ...).
 CAR_COLORS = np.array([
@@ -192,8 +192,8 @@ def make_person(kind: str, box: np.ndarray, rng: np.random.Generator, margin: fl
                  _part(box, 0.0, 0.47 * h, 0.0, 0.4 * h, w, 0.6 * l),
                  _part(box, 0.0, 0.87 * h, 0.0, 0.13 * h, 0.4 * w, 0.3 * l)]
     color = CLOTH_COLORS[rng.integers(len(CLOTH_COLORS))]
-    return SceneObject(kind, box, inset_parts(np.stack(parts), box, margin),
-                       np.array([STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]),
+    styles = [STYLE_DARK if kind == "Cyclist" else STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]  # bike frame is dark
+    return SceneObject(kind, box, inset_parts(np.stack(parts), box, margin), np.array(styles),
                        color, float(rng.uniform(0.15, 0.4)))
 
 
