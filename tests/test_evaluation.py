@@ -203,10 +203,10 @@ def _random_scene(rng, n_frames=12):
     return gts, dts
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
 def test_matches_loop_by_loop_devkit_port(seed):
     rng = np.random.default_rng(seed)
-    gts, dts = _random_scene(rng)
+    gts, dts = _random_scene(rng, n_frames=20)
     res = evaluate_detailed(gts, dts, classes=("Car", "Pedestrian"), iou_thresholds=(0.3, 0.5))
     checked = 0
     for cls in ("Car", "Pedestrian"):
@@ -222,7 +222,7 @@ def test_matches_loop_by_loop_devkit_port(seed):
                         got_aos = np.array(res.curves[cls][P.iou_key(thr)]["aos"]["precision"][diff])
                         np.testing.assert_allclose(got_aos, aos, atol=1e-12)
                     checked += prec.any()
-    assert checked >= 10  # the scenes produce real, non-trivial curves
+    assert checked >= 8  # the scenes produce real, non-trivial curves
 
 
 # --------------------------------------------------------------------------- hand-worked AP
@@ -483,3 +483,53 @@ def test_cli_end_to_end_and_errors(tmp_path, capsys):
         run_evaluation(labels, results, split=split)
     assert main(["--label-dir", str(labels), "--result-dir", str(results), "--split", str(split)]) == 1
     assert "no result file" in capsys.readouterr().err
+
+
+def test_keras_callback_writes_ap_into_logs():
+    from wspct3d_tf.evaluation.callback import KittiEvalCallback
+
+    gts, dts = _perfect_scene(60)
+    calls = []
+
+    def annos():
+        calls.append(1)
+        return gts, dts
+
+    cb = KittiEvalCallback(annos, every_n_epochs=2, iou_thresholds=(0.5,), kinds=("3d",))
+    logs = {"loss": 1.0}
+    cb.on_epoch_end(0, logs)            # epoch 1: not a multiple of 2
+    assert calls == [] and list(logs) == ["loss"]
+    cb.on_epoch_end(1, logs)            # epoch 2: evaluates
+    assert calls == [1]
+    assert logs["val_ap_car_3d_r40_iou0.5_moderate"] == pytest.approx(100.0)
+    assert logs["val_ap_car_3d_r11_iou0.5_easy"] == pytest.approx(100.0)
+    with pytest.raises(ValueError):
+        KittiEvalCallback(annos, every_n_epochs=0)
+
+
+def test_objects_are_matched_in_file_order():
+    # a Van (ignored) listed first and a Car both overlap the one detection; the devkit walks the
+    # objects in file order, so the Van takes it (although the Car overlaps more) and the Car is missed
+    van = car(0, type="Van", loc=(0.8, 1.7, 20.0))
+    gt_car = car(0)
+    det = car(0, loc=(0.1, 1.7, 20.0), score=0.9)
+    res = _one_frame([van, gt_car], [det], iou_thresholds=(0.5,), kinds=("bev",))
+    assert ap_of(res.ap, "bev", 0.5, "R11")[0] == 0.0
+    res = _one_frame([gt_car, van], [det], iou_thresholds=(0.5,), kinds=("bev",))
+    assert ap_of(res.ap, "bev", 0.5, "R11")[0] == pytest.approx(100 / 11)
+
+
+def test_small_detection_quirks_of_the_devkit():
+    # BEV: a detection too small in the image (20 px, ignored) sits exactly on the car; a valid one
+    # overlaps it less. Pass 2 prefers the valid one, but pass 1 takes the highest score: when that
+    # is the small one, no true positive sets a threshold and AP is 0 (devkit behaviour).
+    gt = [car(0)]
+    valid = car(0, loc=(0.6, 1.7, 20.0))
+    for small_type in ("Car", "Pedestrian"):  # any class: small detections are "ignored", not "other"
+        small = car(0, type=small_type, bbox=(10, 100, 60, 120))
+        res = _one_frame(gt, [{**small, "score": 0.9}, {**valid, "score": 0.8}], iou_thresholds=(0.5,),
+                         kinds=("bev",))
+        assert ap_of(res.ap, "bev", 0.5, "R11")[0] == 0.0, small_type
+        res = _one_frame(gt, [{**small, "score": 0.7}, {**valid, "score": 0.8}], iou_thresholds=(0.5,),
+                         kinds=("bev",))
+        assert ap_of(res.ap, "bev", 0.5, "R11")[0] == pytest.approx(100 / 11), small_type

@@ -11,9 +11,10 @@ Rules, exactly as `cleanData` applies them (per class and difficulty):
   (a detection may be matched to it, counting neither TP nor FP). Neighbouring classes (Van for
   Car, Person_sitting for Pedestrian) are always ignored ground truth. Others do not take part.
 - A detection whose 2D height, truncated to an integer (the devkit stores it in an int32), is
-  below MIN_HEIGHT is *ignored*, whatever its class (a devkit quirk kept on purpose: such a
-  detection of another class can still be matched to ignored-as-well status). Otherwise a
-  detection of the class is valid and one of another class does not take part.
+  below MIN_HEIGHT is *ignored*, whatever its class. Kept on purpose although it is a devkit
+  quirk: a small detection of another class can thus be matched to an object of this class,
+  which then counts as neither TP nor FN. Otherwise a detection of the class is valid and one
+  of another class does not take part.
 - DontCare regions swallow unmatched valid detections whose overlap with them, measured as
   intersection over the detection's own area, exceeds the IoU threshold. In the devkit this only
   ever happens for the 2D `bbox` metric: DontCare boxes carry 3D location -1000 and size -1, so
