@@ -233,3 +233,28 @@ def test_bad_crops_fail_before_training(tmp_path):
     with pytest.raises(MissingDataError, match="2.png"):
         train_teacher(_tiny_cfg(), good, tmp_path / "run2", verbose=0)
     assert not (tmp_path / "run2").exists()
+
+
+def test_auc_hand_values():
+    from wspct3d_tf.training.teacher_trainer import _auc
+
+    assert _auc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([False, False, True, True])) == pytest.approx(0.75)
+    assert _auc(np.array([0.5, 0.5]), np.array([True, False])) == pytest.approx(0.5)
+    assert np.isnan(_auc(np.array([0.5]), np.array([True])))
+
+
+def test_cli_flags_override_config():
+    from wspct3d_tf.cli.train_teacher import build_parser, resolve
+
+    args = build_parser().parse_args(["--crops", "c", "--out", "o", "--architecture", "vs3d", "--epochs", "3",
+                                      "--set", "teacher.batch_size=8", "--seed", "4"])
+    teacher, seed = resolve(args)
+    assert (teacher.architecture, teacher.epochs, teacher.batch_size, seed) == ("vs3d", 3, 8, 4)
+    assert teacher.crop_size == 64 and teacher.viewpoint_variance == 0.1  # untouched defaults
+
+
+def test_cli_make_crops_reports_missing_root(tmp_path, capsys):
+    from wspct3d_tf.cli.make_crops import main
+
+    assert main(["--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 1
+    assert "none" in capsys.readouterr().err

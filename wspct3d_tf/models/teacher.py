@@ -290,6 +290,8 @@ class TeacherRotation:
 
         boxes2d = np.asarray(image_boxes, np.float32).reshape(-1, 4)  # [P, 4]
         p = len(boxes2d)
+        if image is None and p:
+            raise ValueError("TeacherRotation needs the frame's image (got None): load image_2")
         if p == 0:
             n = int(self.model.output["viewpoint_prob"].shape[-1])
             return {"class_prob": np.zeros((0, 2), np.float32), "full_prob": np.zeros((0, 2), np.float32),

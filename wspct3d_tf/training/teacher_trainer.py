@@ -90,7 +90,9 @@ def evaluate_teacher(model: keras.Model, index: CropIndex, batch_size: int = 64)
 
     Returns:
         {"n": crops, "class_accuracy": float, "full_accuracy": float (car crops),
-         "viewpoint_median_error_deg": float (car crops), "viewpoint_mean_error_deg": float}
+         "viewpoint_median_error_deg", "viewpoint_mean_error_deg": over all car crops,
+         "viewpoint_median_error_deg_whole": over whole-car crops (full = 1),
+         "score_auc": ROC AUC of the teacher score, whole cars vs everything else}
     """
     crop = int(model.input_shape[1])
     ds = make_crop_dataset(index, batch_size, training=False, crop_size=crop, cache=False)
@@ -102,12 +104,33 @@ def evaluate_teacher(model: keras.Model, index: CropIndex, batch_size: int = 64)
     o = {k: np.concatenate(v) for k, v in outs.items()}
     pred_cls = o["class_prob"].argmax(1)
     car = index.cls == 1
-    err = np.abs(np.angle(np.exp(1j * (o["viewpoint"][car] - index.azimuth[car])))) if car.any() else np.zeros(0)
+    whole = car & (index.full == 1)
+    err = np.abs(np.angle(np.exp(1j * (o["viewpoint"] - np.nan_to_num(index.azimuth)))))  # [N]
+
+    def deg(fn, mask):
+        return float(np.degrees(fn(err[mask]))) if mask.any() else float("nan")
+
     full_acc = float((o["full_prob"][car].argmax(1) == index.full[car]).mean()) if car.any() else float("nan")
     return {"n": int(len(index)), "class_accuracy": float((pred_cls == index.cls).mean()),
             "full_accuracy": full_acc,
-            "viewpoint_median_error_deg": float(np.degrees(np.median(err))) if err.size else float("nan"),
-            "viewpoint_mean_error_deg": float(np.degrees(np.mean(err))) if err.size else float("nan")}
+            "viewpoint_median_error_deg": deg(np.median, car),
+            "viewpoint_mean_error_deg": deg(np.mean, car),
+            "viewpoint_median_error_deg_whole": deg(np.median, whole),
+            "score_auc": _auc(np.minimum(o["class_prob"][:, 1], o["full_prob"][:, 1]), whole)}
+
+
+def _auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """ROC AUC by the rank statistic (ties averaged); NaN with one class only."""
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="mergesort")
+    ranks = np.empty(len(score))
+    ranks[order] = np.arange(1, len(score) + 1)
+    _, inv, counts = np.unique(score, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, weights=ranks)
+    ranks = (sums / counts)[inv]  # average rank of tied scores
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def _as_index(crops) -> CropIndex:
@@ -196,3 +219,46 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
     atomic_write_json(out / "metrics.json", metrics)
     return {"model": model, "history": dict(hist.history), "epochs": epochs_run, "metrics": metrics,
             "train_seconds": train_s}
+
+
+def benchmark_teacher(architecture: str = "vgg16", crop_size: int = 64, batch_size: int = 128,
+                      repeats: int = 3, train_steps: int = 3, seed: int = 0) -> dict:
+    """Teacher speed on random crops: inference (per frame's proposals) and training.
+
+    Inference: `model(x, training=False)` under `tf.function` on `batch_size` crops
+    (VS3D keeps at most 128 proposals per frame), 1 warm-up + `repeats` timed.
+    Training: `train_steps` timed `train_on_batch` steps after one warm-up step.
+    `tools/benchmark.py` can call this as a stage.
+
+    Returns:
+        {"architecture", "crop_size", "batch_size", "params", "infer_ms_per_batch",
+         "infer_crops_per_s", "train_crops_per_s"}
+    """
+    import tensorflow as tf
+
+    from wspct3d_tf.models.teacher import soft_bin_target_tf
+
+    keras.utils.set_random_seed(seed)
+    rng = np.random.default_rng(seed)
+    cfg = TeacherConfig(architecture=architecture, crop_size=crop_size)
+    model = compile_teacher(build_teacher(architecture, crop_size), cfg)
+    x = rng.uniform(0, 255, (batch_size, crop_size, crop_size, 3)).astype(np.float32)
+    az = rng.uniform(-np.pi, np.pi, batch_size).astype(np.float32)
+    y = {"class_prob": np.eye(2, dtype=np.float32)[rng.integers(0, 2, batch_size)],
+         "full_prob": np.eye(2, dtype=np.float32)[rng.integers(0, 2, batch_size)],
+         "viewpoint_prob": soft_bin_target_tf(az, cfg.viewpoint_bins, cfg.viewpoint_variance).numpy(),
+         "viewpoint": az}
+    infer = tf.function(lambda t: model(t, training=False))
+    infer(x)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        keras.ops.convert_to_numpy(infer(x)["viewpoint"])
+    infer_s = (time.perf_counter() - t0) / repeats
+    model.train_on_batch(x, y)
+    t0 = time.perf_counter()
+    for _ in range(train_steps):
+        model.train_on_batch(x, y)
+    train_s = (time.perf_counter() - t0) / train_steps
+    return {"architecture": architecture, "crop_size": crop_size, "batch_size": batch_size,
+            "params": int(model.count_params()), "infer_ms_per_batch": 1000 * infer_s,
+            "infer_crops_per_s": batch_size / infer_s, "train_crops_per_s": batch_size / train_s}
