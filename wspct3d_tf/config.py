@@ -242,6 +242,7 @@ class SyntheticConfig:
     reflectance_noise: float = 0.03       # std of per-point reflectance noise (ours)
     sensor_height: float = 1.73           # m (KITTI mount)
     # --- road
+    foliage_dropout: float = 0.35         # extra drop-out on tree crowns: leaves return partly (ours)
     max_road_tilt_deg: float = 1.0        # per axis (pitch, roll): <= ~1.4 deg overall (ours)
     max_road_offset: float = 0.05         # m, random road height offset under the sensor (ours)
     lane_width: float = 3.5               # m, typical urban lane
@@ -256,6 +257,7 @@ class SyntheticConfig:
     # --- sizes h, w, l (m): KITTI training-set means and spreads
     car_size_mean: list = dataclasses.field(default_factory=lambda: [1.53, 1.63, 3.88])
     car_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.1, 0.4])
+    trees_per_frame: list = dataclasses.field(default_factory=lambda: [0, 10])
     van_size_mean: list = dataclasses.field(default_factory=lambda: [2.21, 1.90, 5.08])
     van_size_std: list = dataclasses.field(default_factory=lambda: [0.15, 0.1, 0.4])
     pedestrian_size_mean: list = dataclasses.field(default_factory=lambda: [1.76, 0.66, 0.84])
