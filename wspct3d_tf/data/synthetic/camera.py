@@ -41,7 +41,7 @@ TAILLIGHT = np.array([200, 20, 20.0])
 GRILLE = np.array([30, 30, 32.0])
 PLATE = np.array([230, 230, 225.0])
 SKIN = np.array([200, 160, 130.0])
-BIKE = np.array([38, 38, 44.0])
+DARK = np.array([52, 44, 40.0])  # bike frames, tree trunks
 
 # Faces of the box corner order (geometry.boxes): (c0, c1, c2, c3) with c0->c1 along
 # the face horizontally and c0->c3 upwards; local outward normal (object frame).
@@ -99,8 +99,10 @@ def _pixel_rays(P2_bytes: bytes, h: int, w: int) -> np.ndarray:
 
 
 def _value_noise(rng: np.random.Generator, size: int = 128, blur: float = 2.0) -> np.ndarray:
+    """[size, size] tileable smooth noise (zero mean, unit std): blurred with wrap-around padding."""
     n = rng.random((size, size)).astype(np.float32)
-    n = cv2.GaussianBlur(n, (0, 0), blur, borderType=cv2.BORDER_REFLECT)
+    pad = int(np.ceil(3 * blur))
+    n = cv2.GaussianBlur(np.pad(n, pad, mode="wrap"), (0, 0), blur)[pad:pad + size, pad:pad + size]
     n = (n - n.mean()) / (n.std() + 1e-6)
     return n
 
@@ -230,7 +232,7 @@ def render_image(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: np
         scratch_used = False
         for pi_, part in enumerate(obj.parts):
             style = obj.styles[pi_]
-            base = SKIN if style == STYLE_SKIN else (BIKE if style == STYLE_DARK else obj.color)
+            base = SKIN if style == STYLE_SKIN else (DARK if style == STYLE_DARK else obj.color)
             for name, (idx, n_local) in FACES.items():
                 face = corners[pi_][list(idx)]  # [4, 3]
                 normal = rot[pi_] @ np.array(n_local)

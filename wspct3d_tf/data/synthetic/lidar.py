@@ -20,7 +20,7 @@ import numpy as np
 
 from wspct3d_tf.config import SyntheticConfig
 from wspct3d_tf.data.calibration import Calibration
-from wspct3d_tf.data.synthetic.scene import STYLE_CABIN, Scene
+from wspct3d_tf.data.synthetic.scene import STYLE_CABIN, STYLE_FOLIAGE, Scene
 from wspct3d_tf.geometry.boxes import Box3D, corners_3d
 
 PAIR_CHUNK = 1 << 20  # (part, ray) pairs slab-tested at once: ~100 MB of temporaries
@@ -289,12 +289,15 @@ def simulate_lidar(scene: Scene, calib: Calibration, cfg: SyntheticConfig, rng: 
     n_parts = len(parts)
     n_rays = len(t)
     keep = np.isfinite(t) & (t >= cfg.min_range)
-    # drop-outs: random, much more on car glass (cabin side and front/back faces)
+    # drop-outs: random, much more on car glass (cabin side and front/back faces) and foliage
     p_drop = np.full(n_rays, cfg.dropout)
     is_part = (hit >= 0) & (hit < n_parts)
     glass = np.zeros(n_rays, bool)
     glass[is_part] = (part_style[hit[is_part]] == STYLE_CABIN) & (axis[is_part] != 1)
     p_drop[glass] = 1.0 - (1.0 - cfg.dropout) * (1.0 - cfg.glass_dropout)
+    leaves = np.zeros(n_rays, bool)
+    leaves[is_part] = part_style[hit[is_part]] == STYLE_FOLIAGE
+    p_drop[leaves] = 1.0 - (1.0 - cfg.dropout) * (1.0 - cfg.foliage_dropout)
     u_drop = rng.random(n_rays)
     noise = rng.normal(0.0, cfg.range_noise, n_rays)
     u_refl = rng.normal(0.0, cfg.reflectance_noise, n_rays)

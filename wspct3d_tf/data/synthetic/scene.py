@@ -27,7 +27,7 @@ from wspct3d_tf.geometry.boxes import BEV, Box3D, bev_corners
 LABELLED_KINDS = ("Car", "Van", "Pedestrian", "Cyclist")
 
 # Part styles: how the renderer paints a part and how the LiDAR sees it.
-STYLE_PLAIN, STYLE_BODY, STYLE_CABIN, STYLE_BUILDING, STYLE_SKIN, STYLE_DARK = range(6)
+STYLE_PLAIN, STYLE_BODY, STYLE_CABIN, STYLE_BUILDING, STYLE_SKIN, STYLE_DARK, STYLE_FOLIAGE = range(7)
 
 # Car paint palette (RGB): the common KITTI colours (white, silver, grey, black, ...).
 CAR_COLORS = np.array([
@@ -49,7 +49,7 @@ class SceneObject:
     """One object of a scene.
 
     Attributes:
-        kind: "Car", "Van", "Pedestrian", "Cyclist", "Building", "Pole", "Clutter" or "Wall".
+        kind: "Car", "Van", "Pedestrian", "Cyclist", "Building", "Pole", "Clutter", "Tree" or "Wall".
         box: [7] bounding box (Box3D layout); the label box of labelled kinds.
         parts: [P, 7] boxes whose union is the object (each inside `box`).
         styles: [P] int part styles (STYLE_*).
@@ -195,6 +195,25 @@ def make_person(kind: str, box: np.ndarray, rng: np.random.Generator, margin: fl
     styles = [STYLE_DARK if kind == "Cyclist" else STYLE_PLAIN, STYLE_PLAIN, STYLE_SKIN]  # bike frame is dark
     return SceneObject(kind, box, inset_parts(np.stack(parts), box, margin), np.array(styles),
                        color, float(rng.uniform(0.15, 0.4)))
+
+
+def make_tree(x: float, y: float, z: float, rng: np.random.Generator) -> SceneObject:
+    """Trunk + a crown of 4-6 randomly yawed cubes (irregular returns, like foliage)."""
+    diameter = rng.uniform(2.0, 4.0)
+    trunk_h = rng.uniform(2.3, 3.5)
+    height = trunk_h + rng.uniform(1.5, 4.0)
+    box = _round(np.array([x, y, z, height, diameter, diameter, 0.0]))
+    parts = [_part(box, 0.0, 0.0, 0.0, trunk_h + 0.4, 0.3, 0.3)]
+    for _ in range(int(rng.integers(4, 7))):
+        s = rng.uniform(0.4, 0.65) * min(diameter, height - trunk_h)
+        reach = max((diameter - s * 1.42) / 2, 0.0)
+        blob = _part(box, rng.uniform(-reach, reach), rng.uniform(trunk_h, height - s), rng.uniform(-reach, reach),
+                     s, s, s)
+        blob[Box3D.RY] = rng.uniform(-np.pi, np.pi)
+        parts.append(blob)
+    color = np.clip(rng.normal([62, 100, 48], 10), 0, 255)
+    styles = [STYLE_DARK] + [STYLE_FOLIAGE] * (len(parts) - 1)
+    return SceneObject("Tree", box, np.stack(parts), np.array(styles), color, float(rng.uniform(0.1, 0.3)))
 
 
 def _plain(kind: str, box: np.ndarray, color, reflectance: float, style: int = STYLE_PLAIN) -> SceneObject:
@@ -345,6 +364,17 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         color = rng.normal([60, 95, 45], 10) if bush else rng.normal([90, 90, 85], 20)
         placer.try_add(lambda b, c=color: _plain("Clutter", b, np.clip(c, 0, 255), float(rng.uniform(0.1, 0.5))),
                        clutter_proposal, tries=5)
+
+    for _ in range(int(rng.integers(cfg.trees_per_frame[0], cfg.trees_per_frame[1] + 1))):
+        side = int(rng.integers(2))
+        lo, hi = sorted([road.road_edges[side], road.sidewalk_edges[side]])
+        for _try in range(5):  # only the trunk must stay clear: crowns overhang cars and poles
+            x, z = float(rng.uniform(lo + 0.5, hi - 0.5)), float(rng.uniform(-40, 80))
+            trunk = np.round(np.array([x, z, 0.6, 0.6, 0.0]), 2)
+            if not bev_overlaps(trunk, np.array(placer.rects)):
+                placer.rects.append(trunk)
+                scene.objects.append(make_tree(x, float(scene.road_y(x, z)), z, rng))
+                break
 
     # --- buildings (or a low wall) along both sides, no overlap check needed beyond the sidewalk
     for side in (0, 1):
