@@ -40,6 +40,12 @@ def test_same_seed_gives_byte_identical_files_and_frames_are_independent(synthet
         assert (out / rel).read_bytes() == (synthetic_root / rel).read_bytes(), rel
 
 
+def test_parallel_workers_write_the_same_bytes(synthetic_root, tmp_path):
+    out = generate_dataset(tmp_path / "par", frames=2, seed=SEED, workers=2)
+    for rel in _files(out):
+        assert (out / rel).read_bytes() == (synthetic_root / rel).read_bytes(), rel
+
+
 def test_frame_content_depends_only_on_seed_and_index(synthetic_root):
     # frame 4 drawn alone (no render: the LiDAR uses its own random stream) equals the file
     frame = generate_frame(SEED, 4, render=False)

@@ -143,7 +143,8 @@ def generate_dataset(out: str | Path, frames: int = 40, seed: int = 0, val_fract
         (out / "training" / sub).mkdir(parents=True, exist_ok=True)
     jobs = [(str(out), seed, i, cfg) for i in range(frames)]
     if workers > 1:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
+        # spawn, not fork: the caller may hold TensorFlow's threads, which do not survive a fork
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
             it = pool.imap_unordered(_write_frame, jobs)
             for _ in (progress(it, total=frames, desc="synthetic") if show_progress else it):
                 pass
