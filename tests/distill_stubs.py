@@ -129,27 +129,13 @@ def batch_dataset(batch: dict) -> tf.data.Dataset:
 
 
 def prepare_cache(root, cache, cfg, split: str = "train", modes=("train", "test")) -> list:
-    """XYZ maps and UPM proposals of a split in the cache layout `tools/prepare_data.py` writes.
+    """XYZ maps, planes and UPM proposals of a split (proposals.prepare.prepare_dataset).
 
-    Returns the frame ids. (Test helper: uses UPM with its geometric rotation.)
+    Returns the frame ids. Uses UPM's geometric rotation (no teacher).
     """
-    from pathlib import Path
-
     from wspct3d_tf.data.dataset import KittiDataset
-    from wspct3d_tf.proposals.plane import ground_plane
-    from wspct3d_tf.proposals.upm import UPM
-    from wspct3d_tf.proposals.xyz_map import build_xyz_map
-    from wspct3d_tf.training.pipeline import proposals_path, xyz_map_path
-    from wspct3d_tf.utils.io import atomic_save_npy
+    from wspct3d_tf.proposals.prepare import prepare_dataset
 
     ds = KittiDataset(root, split=split)
-    upm = UPM(cfg.upm, cfg.xyz_map)
-    for fid in ds.frame_ids:
-        m = build_xyz_map(ds.points(fid), cfg.xyz_map)
-        atomic_save_npy(xyz_map_path(Path(cache), fid), m)
-        plane = ground_plane(ds, fid, cfg.plane)
-        calib = ds.calib(fid)
-        for mode in modes:
-            upm.propose(m, plane, calib, ds.image_shape(fid), training=mode == "train",
-                        max_anchors=cfg.distill.max_anchors).save(proposals_path(Path(cache), "upm", mode, fid))
+    prepare_dataset(ds, cfg, cache, modes=modes, workers=1, show_progress=False)
     return ds.frame_ids

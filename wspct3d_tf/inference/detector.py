@@ -161,16 +161,9 @@ class Detector:
         return ground_plane(dataset, frame_id, self.cfg.plane, cache=self._frame_cache())
 
     def _frame_cache(self):
-        if self.cache_dir is None:
-            return None
-        try:
-            from wspct3d_tf.proposals.cache import FrameCache
-        except ImportError:
-            return None
-        try:
-            return FrameCache(self.cache_dir)
-        except TypeError:
-            return None
+        from wspct3d_tf.proposals.cache import FrameCache
+
+        return FrameCache(self.cache_dir) if self.cache_dir is not None else None
 
     def proposals(self, dataset: KittiDataset, frame_id: str, xyz_map: np.ndarray, calib,
                   image_shape) -> Proposals:
@@ -288,18 +281,20 @@ def flatten_ap(results: dict, difficulties=("easy", "moderate", "hard")) -> dict
     names = {"bbox": "AP2D", "bev": "APBEV", "3d": "AP3D", "aos": "AOS"}
     flat = {}
     for _cls, by_iou in results.items():
+        if by_iou is None:  # class not trained / no ground truth
+            continue
         for iou, by_metric in by_iou.items():
             for metric, by_kind in by_metric.items():
                 for kind, values in by_kind.items():
-                    vals = np.asarray(values, np.float64).reshape(-1)
-                    for d, v in zip(difficulties, vals):
-                        flat[f"{names.get(kind, kind)}_{metric}_{float(iou):g}_{d}"] = float(v)
+                    for d, v in zip(difficulties, values or ()):
+                        if v is not None:  # None: no ground truth at that difficulty
+                            flat[f"{names.get(kind, kind)}_{metric}_{float(iou):g}_{d}"] = float(v)
     return flat
 
 
 def evaluate_detections(dataset: KittiDataset, detections: dict, cfg: Config) -> dict:
     """KITTI AP of {frame_id: ObjectLabels} against the frames' labels (evaluation only)."""
-    from wspct3d_tf.evaluation import evaluate
+    from wspct3d_tf.evaluation.kitti_eval import evaluate
 
     ids = list(detections)
     gt = [dataset.labels(fid) for fid in ids]

@@ -77,7 +77,7 @@ class ProgressLogger(keras.callbacks.Callback):
         eta = elapsed / done * max(total - step, 0)
         vals = " ".join(f"{k}={float(v):.4g}" for k, v in (logs or {}).items()
                         if k in ("loss", "class_loss", "rotation_loss", "mask_loss", "learning_rate")
-                        or k.startswith("val_AP"))
+                        or (k.startswith("val_ap_") and "_3d_" in k and k.endswith("moderate")))
         self.stream.write(f"{prefix} step {step}/{total} {vals} ({elapsed:.0f}s, eta {eta:.0f}s)\n")
         self.stream.flush()
 
@@ -89,47 +89,37 @@ class ProgressLogger(keras.callbacks.Callback):
         self._line(logs, f"epoch {epoch + 1}/{self.epochs}")
 
 
-class DetectionEvalCallback(keras.callbacks.Callback):
-    """KITTI val AP of the student every N epochs, written into the epoch logs.
+def make_eval_callback(cfg, data_root: str | Path, cache_dir: str | Path, every_epochs: int = 1,
+                       max_frames: int | None = None):
+    """KITTI val AP every N epochs (evaluation.callback.KittiEvalCallback on the detector's output).
 
-    Runs `inference.detector.Detector` on the val split with the model's student and
-    evaluates with `evaluation.evaluate` (R11 and R40, the config's IoU thresholds).
-    Log keys look like `val_AP3D_R11_0.5_moderate`. Labels are read here only.
+    Returns None (and logs why) when the val split is missing or has no labels. Log
+    keys look like `val_ap_car_3d_r11_iou0.5_moderate`. Labels are read here only.
     """
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.errors import MissingDataError
+    from wspct3d_tf.evaluation.callback import KittiEvalCallback
 
-    def __init__(self, cfg, data_root: str | Path, cache_dir: str | Path, every_epochs: int = 1,
-                 max_frames: int | None = None):
-        super().__init__()
-        self.cfg = cfg
-        self.data_root = Path(data_root)
-        self.cache_dir = Path(cache_dir)
-        self.every = max(1, int(every_epochs))
-        self.max_frames = max_frames
-        self.last_results = None
+    try:
+        ds = KittiDataset(data_root, split=cfg.data.val_split)
+    except MissingDataError as e:
+        log.info("no val AP during training: %s", e)
+        return None
+    if not ds.has_labels:
+        log.info("no val AP during training: %s has no label_2", ds.dir)
+        return None
+    ids = ds.frame_ids[:max_frames] if max_frames else ds.frame_ids
+    holder = {}
 
-    @classmethod
-    def maybe_create(cls, cfg, data_root, cache_dir, every_epochs: int = 1, max_frames: int | None = None):
-        """The callback when the val split exists and has labels, else None (logged)."""
-        from wspct3d_tf.data.dataset import KittiDataset
-        from wspct3d_tf.errors import MissingDataError
+    def annotations():
+        from wspct3d_tf.inference.detector import Detector
 
-        try:
-            ds = KittiDataset(data_root, split=cfg.data.val_split)
-        except MissingDataError as e:
-            log.info("no val AP during training: %s", e)
-            return None
-        if not ds.has_labels:
-            log.info("no val AP during training: %s has no label_2", ds.dir)
-            return None
-        return cls(cfg, data_root, cache_dir, every_epochs, max_frames)
+        det = Detector(holder["callback"].model.student, cfg, cache_dir=cache_dir)
+        dets = det.detect(ds, ids, show_progress=False)
+        return [ds.labels(fid) for fid in ids], [dets[fid] for fid in ids]
 
-    def on_epoch_end(self, epoch, logs=None):
-        if (epoch + 1) % self.every:
-            return
-        from wspct3d_tf.inference.detector import evaluate_student
-
-        results, flat = evaluate_student(self.model.student, self.cfg, self.data_root, self.cache_dir,
-                                         split=self.cfg.data.val_split, max_frames=self.max_frames)
-        self.last_results = results
-        if logs is not None:
-            logs.update({f"val_{k}": v for k, v in flat.items()})
+    cb = KittiEvalCallback(annotations, every_n_epochs=max(1, int(every_epochs)), classes=cfg.eval.classes,
+                           iou_thresholds=cfg.eval.iou_thresholds, metrics=cfg.eval.metrics,
+                           kinds=("bbox", "bev", "3d"))
+    holder["callback"] = cb
+    return cb

@@ -27,7 +27,9 @@ import tensorflow as tf
 
 from wspct3d_tf.config import Config
 from wspct3d_tf.data.dataset import KittiDataset
-from wspct3d_tf.errors import DataFormatError, MissingDataError
+from wspct3d_tf.data.kitti import validate_frame_id
+from wspct3d_tf.errors import MissingDataError
+from wspct3d_tf.proposals.cache import FrameCache
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_save_npz
 from wspct3d_tf.utils.progress import progress
@@ -49,43 +51,34 @@ def cache_dir_for(cfg: Config, data_root: str | Path | None = None, cache_dir: s
 
 
 def xyz_map_path(cache: Path, frame_id: str) -> Path:
-    return Path(cache) / "xyz_map" / f"{frame_id}.npy"
+    return FrameCache(cache).xyz_map_path(frame_id)
 
 
 def proposals_path(cache: Path, module: str, mode: str, frame_id: str) -> Path:
     """`proposals_{module}_{train|test}/ID.npz` (module "upm" or "uvpm")."""
-    return Path(cache) / f"proposals_{module}_{mode}" / f"{frame_id}.npz"
+    return FrameCache(cache).proposals_path(module, mode, frame_id)
 
 
 def teacher_targets_path(cache: Path, module: str, frame_id: str) -> Path:
-    return Path(cache) / f"teacher_{module}_train" / f"{frame_id}.npz"
+    return Path(cache) / f"teacher_{module}_train" / f"{validate_frame_id(frame_id)}.npz"
 
 
 def load_xyz_map(cache: Path, frame_id: str, cfg: Config) -> np.ndarray:
-    """[H, W, C] float32 cached map; checks its shape against the config."""
-    p = xyz_map_path(cache, frame_id)
-    if not p.is_file():
-        raise MissingDataError(f"XYZ map not cached: {p} (run tools/prepare_data.py)")
-    try:
-        m = np.load(p, allow_pickle=False)
-    except (ValueError, OSError) as e:
-        raise DataFormatError(p, f"cannot read cached XYZ map: {e}") from None
-    want = (cfg.xyz_map.height, cfg.xyz_map.width, len(cfg.xyz_map.channels))
-    if m.shape != want:
-        raise DataFormatError(p, f"cached XYZ map has shape {m.shape}, config expects {want} "
-                                 "(re-run tools/prepare_data.py)")
-    return m.astype(np.float32)
+    """[H, W, C] float32 cached map (MissingDataError when absent; shape checked against cfg)."""
+    m = cfg.xyz_map
+    out = FrameCache(cache).load_xyz_map(frame_id, (m.height, m.width, len(m.channels)))
+    if out is None:
+        raise MissingDataError(f"XYZ map not cached: {xyz_map_path(cache, frame_id)} (run tools/prepare_data.py)")
+    return out
 
 
 def load_proposals(cache: Path, module: str, mode: str, frame_id: str) -> Proposals:
-    p = proposals_path(cache, module, mode, frame_id)
-    if not p.is_file():
-        raise MissingDataError(f"proposals not cached: {p} (run tools/prepare_data.py"
-                               f"{' and tools/train_uvpm.py' if module == 'uvpm' else ''})")
-    try:
-        return Proposals.load(p)
-    except (ValueError, OSError, KeyError) as e:
-        raise DataFormatError(p, f"cannot read cached proposals: {e}") from None
+    """Cached proposals (MissingDataError naming the file and the tool when absent)."""
+    props = FrameCache(cache).load_proposals(module, mode, frame_id)
+    if props is None:
+        raise MissingDataError(f"proposals not cached: {proposals_path(cache, module, mode, frame_id)} "
+                               f"(run tools/prepare_data.py{' and tools/train_uvpm.py' if module == 'uvpm' else ''})")
+    return props
 
 
 def select_train_proposals(props: Proposals, cfg: Config, module: str) -> Proposals:

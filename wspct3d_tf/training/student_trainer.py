@@ -26,7 +26,7 @@ import keras
 from wspct3d_tf.config import Config, save_config
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import CheckpointError
-from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, DetectionEvalCallback, ProgressLogger
+from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, make_eval_callback
 from wspct3d_tf.training.distill_model import DistillationModel
 from wspct3d_tf.training.pipeline import cache_dir_for, make_train_dataset, precompute_teacher_targets
 from wspct3d_tf.training.schedule import make_optimizer
@@ -166,7 +166,7 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
     else:
         log.warning("tensorboard is not installed: no RUN_DIR/logs (pip install tensorboard)")
     if evaluate and cfg.distill.eval_every_epochs > 0:
-        cb = DetectionEvalCallback.maybe_create(cfg, root, cache, every_epochs=cfg.distill.eval_every_epochs)
+        cb = make_eval_callback(cfg, root, cache, every_epochs=cfg.distill.eval_every_epochs)
         if cb is not None:
             callbacks.insert(1, cb)  # before the CSV logger so AP lands in the log
     callbacks += list(extra_callbacks)
