@@ -64,8 +64,9 @@ def generate_frame(seed: int, index: int, cfg: SyntheticConfig | None = None,
         index: frame index.
         cfg: scene / sensor config (defaults: `SyntheticConfig()`).
         calib: calibration (default: KITTI's real one).
-        render: also render the camera image. Without it, occlusion levels come
-            from LiDAR returns only (less exact) and `image` is None.
+        render: also render the camera image. Without it `image` is None, every
+            label has occluded = 0, and objects without LiDAR returns stand in
+            for the hidden ones (not labelled); the points are the same either way.
 
     Returns:
         A `SyntheticFrame`.
