@@ -81,7 +81,18 @@ def group_points(values, idx) -> tf.Tensor:
 
 
 def _chunked(queries: tf.Tensor, chunk_size: int, fn, out_dtypes):
-    """Apply fn([B, chunk, 3]) -> tensors [B, chunk, ...] over chunks of queries [B, S, 3]."""
+    """Apply fn([B, chunk, 3]) -> tensors [B, chunk, ...] over chunks of queries [B, S, 3].
+
+    With a static S the chunks are unrolled (cheaper to trace than a loop); with a
+    dynamic S they run in `tf.map_fn`. Either way one chunk's distance block is live
+    at a time per op.
+    """
+    static_s = queries.shape[1]
+    if static_s is not None:
+        parts = [fn(queries[:, i:i + chunk_size]) for i in range(0, static_s, chunk_size)]
+        if not parts:
+            parts = [fn(queries)]
+        return [tf.concat([p[j] for p in parts], axis=1) for j in range(len(out_dtypes))]
     s = tf.shape(queries)[1]
     nc = (s + chunk_size - 1) // chunk_size
     padded = tf.pad(queries, [[0, 0], [0, nc * chunk_size - s], [0, 0]])  # [B, nc*chunk, 3]

@@ -1,0 +1,319 @@
+"""UVPM: PointNet++ / VoteNet layers, the network, 58 anchor features, self-training, proposals."""
+
+from __future__ import annotations
+
+import shutil
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from wspct3d_tf.config import load_config
+from wspct3d_tf.data.calibration import default_calibration
+from wspct3d_tf.errors import ConfigError
+from wspct3d_tf.models.pointnet2 import FeaturePropagation, SetAbstraction, SharedMLP
+from wspct3d_tf.models.uvpm import build_uvpm, tiny_uvpm_config
+from wspct3d_tf.models.votenet import ProposalHead, VoteAggregation, VotingModule
+from wspct3d_tf.proposals.types import Proposals
+from wspct3d_tf.proposals.uvpm_features import (FEATURE_INDEX, NUM_FEATURES, anchor_features,
+                                                build_pseudo_cloud, select_anchors)
+from wspct3d_tf.training.uvpm_trainer import (PseudoTargets, UVPMTrainer, pseudo_targets,
+                                              rectify_score, uvpm_losses)
+
+N = 256
+
+
+def _inputs(rng, b=2, n=N, f=58):
+    xyz = rng.uniform(0, 8, (b, n, 3)).astype(np.float32)
+    xyz[..., 1] = 1.6  # anchors on a road plane
+    mask = np.ones((b, n), np.float32)
+    mask[1, n // 2:] = 0
+    return {"xyz": xyz, "features": rng.normal(size=(b, n, f)).astype(np.float32), "mask": mask}
+
+
+# --------------------------------------------------------------------------- layers
+
+LAYER_CASES = [
+    (lambda: SetAbstraction(32, 1.0, 8, [8, 16], chunk_size=16, name="sa"), ("xyz", "features", "mask")),
+    (lambda: VotingModule([16], name="vote"), ("xyz", "features")),
+    (lambda: VoteAggregation(8, 1.5, 4, [8, 8], chunk_size=16, name="agg"), ("xyz", "features", "mask")),
+    (lambda: ProposalHead([8], rotation_bins=16, name="head"), ("xyz", "features")),
+]
+
+
+@pytest.mark.parametrize("make,args", LAYER_CASES)
+def test_layer_config_eager_graph_gradient(make, args, rng):
+    x = _inputs(rng, n=64, f=6)
+    layer = make()
+    call_args = [tf.constant(x[a]) for a in args]
+    eager = layer(*call_args, training=False)
+    clone = layer.__class__.from_config(layer.get_config())
+    assert clone.get_config() == layer.get_config()
+    graph = tf.function(lambda *a: layer(*a, training=False))(*call_args)
+    for e, g in zip(tf.nest.flatten(eager), tf.nest.flatten(graph)):
+        np.testing.assert_allclose(np.asarray(e), np.asarray(g), rtol=1e-5, atol=1e-5)
+    with tf.GradientTape() as tape:
+        outs = layer(*call_args, training=True)
+        loss = sum(tf.reduce_sum(tf.cast(o, tf.float32) ** 2) for o in tf.nest.flatten(outs)
+                   if o.dtype.is_floating)
+    grads = tape.gradient(loss, layer.trainable_variables)
+    assert grads and all(g is not None for g in grads)
+    assert any(float(tf.reduce_sum(tf.abs(g))) > 0 for g in grads)
+
+
+def test_feature_propagation_interpolates_and_roundtrips(rng):
+    fp = FeaturePropagation([4], chunk_size=8, name="fp")
+    xyz1 = rng.uniform(size=(1, 10, 3)).astype(np.float32)
+    xyz2 = xyz1[:, :5]
+    f1 = rng.normal(size=(1, 10, 2)).astype(np.float32)
+    f2 = rng.normal(size=(1, 5, 3)).astype(np.float32)
+    out = fp(xyz1, xyz2, f1, f2, np.ones((1, 5), np.float32))
+    assert out.shape == (1, 10, 4)
+    assert FeaturePropagation.from_config(fp.get_config()).get_config() == fp.get_config()
+
+
+def test_shared_mlp_linear_last_layer():
+    mlp = SharedMLP([3, 2], final_activation=False)
+    y = mlp(-np.ones((1, 5, 4), np.float32) * 10)
+    assert y.shape == (1, 5, 2)
+    assert mlp.bn_layers[-1] is None  # the linear head has no BN / ReLU
+
+
+def test_set_abstraction_ignores_padded_points():
+    # padded points (mask 0) hold huge features; the max-pool must never see them
+    xyz = np.zeros((1, 8, 3), np.float32)
+    xyz[0, :, 0] = np.arange(8) * 0.1
+    feats = np.zeros((1, 8, 1), np.float32)
+    feats[0, 4:] = 1e6
+    mask = np.array([[1, 1, 1, 1, 0, 0, 0, 0]], np.float32)
+    sa = SetAbstraction(4, 10.0, 8, [1], use_xyz=False, name="sa")
+    new_xyz, new_f, new_valid, idx = sa(xyz, feats, mask)
+    assert set(idx.numpy()[0].tolist()) <= {0, 1, 2, 3}
+    assert np.abs(new_f.numpy()).max() < 1e3
+    np.testing.assert_array_equal(new_valid.numpy(), 1.0)
+
+
+# --------------------------------------------------------------------------- network
+
+def test_uvpm_model_shapes_save_load(rng, tmp_path):
+    cfg = tiny_uvpm_config()
+    model = build_uvpm(cfg)
+    x = _inputs(rng)
+    out = model(x, training=False)
+    k, m = cfg.num_clusters, cfg.num_seeds
+    assert out["center"].shape == (2, k, 3)
+    assert out["objectness"].shape == (2, k)
+    assert out["rotation_prob"].shape == (2, k, 16)
+    assert out["seed_xyz"].shape == (2, m, 3) and out["vote_xyz"].shape == (2, m, 3)
+    np.testing.assert_allclose(np.sum(out["rotation_prob"], -1), 1.0, rtol=1e-5)
+    # seeds of the half-padded frame are real points
+    seeds = np.asarray(out["seed_xyz"])[1]
+    real = x["xyz"][1][x["mask"][1] > 0]
+    assert np.min(np.abs(seeds[:, None] - real[None]).sum(-1), axis=1).max() < 1e-6
+    path = tmp_path / "uvpm.keras"
+    model.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    out2 = loaded(x, training=False)
+    for key in out:
+        np.testing.assert_allclose(np.asarray(out[key]), np.asarray(out2[key]), rtol=1e-5, atol=1e-6)
+
+
+def test_uvpm_config_checks():
+    with pytest.raises(ConfigError, match="num_seeds"):
+        build_uvpm(tiny_uvpm_config(num_seeds=99))
+    with pytest.raises(ConfigError, match="same length"):
+        build_uvpm(tiny_uvpm_config(sa_radii=[0.2]))
+
+
+# --------------------------------------------------------------------------- losses / targets
+
+def test_rectify_score_matches_vs3d():
+    s = np.array([1.0, 0.7, 0.0])
+    r = rectify_score(s)
+    alpha = np.exp(-0.3 / 0.15) + 1
+    np.testing.assert_allclose(r, [1.0, alpha / 2, alpha / (np.exp(0.7 / 0.15) + 1)], rtol=1e-12)
+
+
+def test_pseudo_targets_teacher_and_standalone():
+    cfg = tiny_uvpm_config()
+    boxes = np.zeros((3, 7), np.float32)
+    boxes[:, 0] = [0, 5, 10]
+    boxes[:, 2] = [10, 20, 30]
+    props = Proposals(boxes, np.ones(3, np.float32), np.array([0.5, 0.1, 0.35], np.float32),
+                      np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros((3, 3), np.float32))
+    t = pseudo_targets(props, cfg, teacher_scores=[0.9, 0.95, 0.5])
+    np.testing.assert_array_equal(t.centers[:, 0], [0, 5])
+    np.testing.assert_allclose(t.scores, rectify_score([0.9, 0.95]), rtol=1e-6)
+    s = pseudo_targets(props, cfg)  # stand-alone: D_c >= 0.3
+    np.testing.assert_array_equal(s.centers[:, 0], [0, 10])
+    pad = s.padded(4)
+    assert pad["mask"].tolist() == [1, 1, 0, 0]
+    np.testing.assert_allclose(pad["rotation_bins"][:2].sum(1), 1.0, rtol=1e-6)
+
+
+def test_losses_hand_case():
+    """One seed on a target, one far; one cluster on the target, one far."""
+    cfg = tiny_uvpm_config(positive_distance=1.0, near_distance=1.0, far_distance=2.0,
+                           vote_weight=1, seed_score_weight=0, objectness_weight=0, center_weight=0,
+                           rotation_weight=0)
+    f = np.float32
+    y = {"center": np.array([[[0, 0, 10], [0, 0, 0]]], f), "rotation_bins": np.full((1, 2, 16), 1 / 16, f),
+         "score": np.array([[1, 0]], f), "mask": np.array([[1, 0]], f)}
+    pred = {"seed_xyz": np.array([[[0.5, 0, 10], [5, 0, 10]]], f), "seed_mask": np.ones((1, 2), f),
+            "vote_xyz": np.array([[[0.2, 0.1, 10.3], [9, 9, 9]]], f),
+            "vote_score_logits": np.zeros((1, 2), f),
+            "cluster_xyz": np.array([[[0, 0, 10.5], [0, 0, 20]]], f), "cluster_mask": np.ones((1, 2), f),
+            "center": np.array([[[0, 0, 10.4], [0, 0, 20]]], f),
+            "objectness_logits": np.zeros((1, 2), f), "rotation_logits": np.zeros((1, 2, 16), f)}
+    terms = {k: float(v) for k, v in uvpm_losses(pred, y, cfg).items()}
+    np.testing.assert_allclose(terms["vote"], 0.2 + 0.1 + 0.3, rtol=1e-5)  # only the near seed
+    np.testing.assert_allclose(terms["vote_score"], np.log(2), rtol=1e-5)
+    np.testing.assert_allclose(terms["objectness"], np.log(2), rtol=1e-5)  # p=0.5 vs 1 and vs 0
+    np.testing.assert_allclose(terms["center"], 0.5 * 0.4 ** 2, rtol=1e-4)
+    np.testing.assert_allclose(terms["rotation"], np.log(16), rtol=1e-5)
+    np.testing.assert_allclose(terms["total"], terms["vote"], rtol=1e-6)
+
+
+def test_trainer_fit_reduces_loss(rng):
+    cfg = tiny_uvpm_config(learning_rate=1e-2)
+    keras.utils.set_random_seed(0)
+    x = _inputs(rng, b=2)
+    targets = PseudoTargets(x["xyz"][0, :3].copy(), np.zeros(3, np.float32), np.ones(3, np.float32)).padded(8)
+    y = {k: np.stack([v, v]) for k, v in targets.items()}
+    import dataclasses
+
+    trainer = UVPMTrainer(build_uvpm(cfg), dataclasses.asdict(cfg))
+    trainer.compile(optimizer=keras.optimizers.Adam(cfg.learning_rate))
+    hist = trainer.fit(x, y, batch_size=2, epochs=4, verbose=0)
+    loss = hist.history["loss"]
+    assert np.all(np.isfinite(loss)) and loss[-1] < loss[0]
+    assert "vote_loss" in hist.history
+
+
+# --------------------------------------------------------------------------- features
+
+def _car_scene():
+    """Flat road 1.65 m below the camera and a car-sized block of points at z = 15 m."""
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    cfg = load_config()
+    calib = default_calibration()
+    r = np.random.default_rng(0)
+    road = np.stack([r.uniform(-20, 20, 100000), np.full(100000, 1.65), r.uniform(2, 60, 100000)], 1)
+    u = r.uniform(-0.5, 0.5, (40000, 3))
+    car = np.stack([u[:, 0] * 4.0, 1.65 - (u[:, 1] + 0.5) * 1.45, 15.0 + u[:, 2] * 1.55], 1)
+    velo = calib.rect_to_velo_points(np.concatenate([road, car]))
+    pts = np.concatenate([velo, np.full((len(velo), 1), 0.3)], 1).astype(np.float32)
+    return cfg, calib, build_xyz_map(pts, cfg.xyz_map), np.array([0.0, -1.0, 0.0, 1.65])
+
+
+def test_features_58_finite_and_hand_case():
+    cfg, calib, xyz_map, plane = _car_scene()
+    anchors = np.array([[0.0, 1.65, 15.0], [8.0, 1.65, 20.0]])
+    f = anchor_features(xyz_map, anchors, np.array([0.9, 0.1]), plane, calib, cfg.xyz_map, cfg.upm, cfg.uvpm)
+    assert f.shape == (2, NUM_FEATURES) == (2, 58) and np.isfinite(f).all()
+    fi = FEATURE_INDEX
+    car, road = f[0], f[1]
+    assert car[fi["upm_score"]] == pytest.approx(0.9)
+    np.testing.assert_allclose(f[:, fi["anchor_range"]], np.linalg.norm(anchors, axis=1), rtol=1e-6)
+    np.testing.assert_allclose(f[:, fi["anchor_azimuth"]], np.arctan2(anchors[:, 0], anchors[:, 2]), atol=1e-7)
+    # the car lies along x (rotation_y 0): D_c is largest at rotation 0
+    assert car[fi["dc_rot_0"]] > car[fi["dc_rot_90"]] + 0.2
+    assert car[fi["dc_max"]] == pytest.approx(max(car[fi[f"dc_rot_{a}"]] for a in (0, 45, 90, 135)))
+    assert car[fi["dc_best_cos2"]] == pytest.approx(1.0) and car[fi["dc_best_sin2"]] == pytest.approx(0, abs=1e-6)
+    assert all(car[fi[f"dc_big_rot_{a}"]] >= car[fi[f"dc_rot_{a}"]] - 1e-6 for a in (0, 45, 90, 135))
+    assert car[fi["height_max"]] == pytest.approx(1.45, abs=0.05)
+    assert 0.2 < car[fi["height_min"]] < 0.3
+    assert car[fi["refl_mean"]] == pytest.approx(0.3, abs=1e-6) and car[fi["refl_std"]] < 1e-6
+    occ = car[fi["bev_occ_00"]:fi["bev_occ_33"] + 1]
+    assert occ.sum() == pytest.approx(car[fi["fp_fraction"]], rel=1e-5)
+    # the visible face is the near face (at dz = -0.78 m): BEV cells j = 0, 1 (near half)
+    assert occ.reshape(4, 4)[:, 2:].sum() < 0.05 * occ.sum()
+    hist = car[fi["hist_h_0.2_0.5"]:fi["hist_h_1.5_up"] + 1]
+    assert hist.sum() == pytest.approx(1.0, rel=1e-5)
+    normals = car[fi["normal_0"]:fi["normal_3"] + 1]
+    assert normals.sum() == pytest.approx(1.0, rel=1e-5) and np.argmax(normals) == 0  # face seen along z
+    # the empty-road anchor: nothing above the road, all road
+    assert road[fi["fp_fraction"]] == 0 and road[fi["height_max"]] == 0
+    assert road[fi["road_fraction"]] == pytest.approx(1.0, abs=0.02)
+    assert road[fi["dc_max"]] == 0
+
+
+def test_pseudo_cloud_selection_and_padding():
+    cfg, calib, xyz_map, plane = _car_scene()
+    anchors = np.array([[0.0, 1.65, 15.0], [1.0, 1.65, 15.0], [8.0, 1.65, 20.0], [9.0, 1.65, 20.0]])
+    scores = np.array([0.95, 0.85, 0.5, 0.99])
+    u = tiny_uvpm_config(num_input_points=8)
+    c = build_pseudo_cloud(xyz_map, anchors, scores, plane, calib, cfg.xyz_map, cfg.upm, u, training=False)
+    assert c.mask.tolist() == [1, 1, 1, 0, 0, 0, 0, 0]  # > 0.8
+    assert c.anchor_index[:3].tolist() == [0, 1, 3]
+    np.testing.assert_allclose(c.xyz[:3], anchors[[0, 1, 3]], rtol=1e-6)
+    assert np.all(c.features[3:] == 0) and np.isfinite(c.features).all()
+    ct = build_pseudo_cloud(xyz_map, anchors, scores, plane, calib, cfg.xyz_map, cfg.upm, u, training=True)
+    assert ct.mask.sum() == 2  # > 0.9
+    assert select_anchors(anchors, scores, 0.8, 2).tolist() == [0, 3]  # best two by score
+
+
+# --------------------------------------------------------------------------- training without labels / proposals
+
+def _small_cfg(tmp_root=None):
+    cfg = load_config(overrides={"uvpm.epochs": 1, "uvpm.batch_size": 2})
+    tiny = tiny_uvpm_config(epochs=1, batch_size=2)
+    cfg.uvpm = tiny
+    return cfg
+
+
+def test_training_runs_without_label_2(synthetic_root, tmp_path):
+    from wspct3d_tf.training.uvpm_trainer import load_uvpm, train_uvpm
+
+    root = tmp_path / "nolabels"
+    shutil.copytree(synthetic_root, root, ignore=shutil.ignore_patterns("label_2", "image_2"))
+    assert not (root / "training" / "label_2").exists()
+    ids = sorted(p.stem for p in (root / "training" / "velodyne").glob("*.bin"))[:2]
+    cfg = _small_cfg()
+    res = train_uvpm(cfg, root, tmp_path / "run", frame_ids=ids, epochs=1, verbose=0)
+    assert res["frames"] == 2 and np.isfinite(res["history"]["loss"]).all()
+    assert (tmp_path / "run" / "checkpoints" / "uvpm.weights.h5").is_file()
+    net = load_uvpm(res["model_path"])
+    assert net.output["center"].shape[1:] == (cfg.uvpm.num_clusters, 3)
+    # the prepared examples were cached and are read back unchanged
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.training.uvpm_trainer import prepare_frame
+
+    cached = sorted(p.name for p in (tmp_path / "run" / "cache" / "uvpm_standalone").glob("*.npz"))
+    assert cached == [f"{i}.npz" for i in ids]
+    ex = prepare_frame(KittiDataset(root, frame_ids=ids), ids[0], cfg, cache_dir=tmp_path / "run" / "cache")
+    assert int(ex["num_targets"]) == res["targets_per_frame"][0]
+    assert ex["features"].shape == (cfg.uvpm.num_input_points, 58)
+
+
+def test_proposer_returns_proposals_structure(synthetic_root):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    cfg = _small_cfg()
+    cfg.uvpm.objectness_threshold = 0.0  # untrained network: keep every cluster
+    keras.utils.set_random_seed(0)
+    proposer = make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
+    ds = KittiDataset(synthetic_root, split=None)
+    fid = ds.frame_ids[0]
+    pts, calib = ds.points(fid), ds.calib(fid)
+    plane = ground_plane(ds, fid, cfg.plane, points=pts, calib=calib)
+    xyz_map = build_xyz_map(pts, cfg.xyz_map)
+    props = proposer.propose(xyz_map, plane, calib, ds.image_shape(fid))
+    assert isinstance(props, Proposals)
+    p = len(props)
+    assert 0 < p <= min(cfg.upm.max_proposals, cfg.uvpm.num_clusters)
+    assert props.boxes.shape == (p, 7) and props.image_boxes.shape == (p, 4)
+    assert props.map_boxes.shape == (p, 4) and props.bottom_centers_velo.shape == (p, 3)
+    assert props.score.shape == props.density.shape == (p,)
+    assert all(getattr(props, k).dtype == np.float32 for k in ("boxes", "score", "density", "map_boxes"))
+    np.testing.assert_allclose(props.boxes[:, 3:6], np.tile(cfg.upm.box_size, (p, 1)), rtol=1e-6)
+    assert (props.density >= cfg.upm.density_threshold).all()
+    # bottom centres lie on the road plane
+    a, b, c, d = plane
+    np.testing.assert_allclose(props.boxes[:, 1], -(a * props.boxes[:, 0] + c * props.boxes[:, 2] + d) / b,
+                               atol=0.05)

@@ -1,0 +1,208 @@
+"""UVPM proposals: `UVPMProposer.propose` has UPM's signature and returns the same `Proposals`.
+
+Pipeline for one frame (DESIGN.md 4.2):
+
+1. UPM's anchor grid and density scores (`UPM.score_anchors`); the anchors above the
+   threshold (> 0.9 training, > 0.8 test) become the pseudo cloud with 58 features
+   (`uvpm_features.build_pseudo_cloud`).
+2. The UVPM network (PointNet++ -> votes -> K clusters) predicts per cluster a centre,
+   an objectness and a rotation distribution.
+3. Clusters with objectness > `objectness_threshold` are kept; each centre is projected
+   onto the road plane (bottom centre), gets the car size (1.45, 1.55, 4.00) and a yaw:
+   the rotation head's circular mean, or the rotation provider's (teacher) when given.
+4. UPM's point and rotation alignment (`UPM.align`), density D_c, the D_c < delta and
+   wholeness checks, as in `UPM.propose`.
+5. Test only: NMS on the projected image boxes (IoU 0.3) ordered by objectness x D_c,
+   at most 128 (VS3D).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from wspct3d_tf.config import Config, UVPMConfig
+from wspct3d_tf.geometry.angles import circular_mean, local_to_rotation_y
+from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image
+from wspct3d_tf.proposals.types import Proposals
+from wspct3d_tf.proposals.uvpm_features import PseudoCloud, build_pseudo_cloud
+
+
+class UVPMProposer:
+    """The UVPM proposal module, a drop-in for `UPM` wherever proposals are made.
+
+    Args:
+        model: the UVPM network (`models.uvpm.build_uvpm` or `load_uvpm`).
+        cfg: UVPM config section.
+        upm: a `proposals.upm.UPM` (anchors, scores, alignment, density, NMS settings).
+    """
+
+    def __init__(self, model: keras.Model, cfg: UVPMConfig, upm):
+        self.model = model
+        self.cfg = cfg
+        self.upm = upm
+        n = int(model.input["xyz"].shape[1]) if isinstance(model.input, dict) else cfg.num_input_points
+        if n != cfg.num_input_points:
+            raise ValueError(f"model takes {n} points but uvpm.num_input_points = {cfg.num_input_points}")
+        self._forward = tf.function(lambda x: model(x, training=False), reduce_retracing=True)
+
+    def pseudo_cloud(self, xyz_map: np.ndarray, plane: np.ndarray, calib, training: bool = False) -> PseudoCloud:
+        """The frame's padded anchor pseudo cloud (step 1)."""
+        anchors = self.upm.score_anchors(xyz_map, plane, calib)
+        return build_pseudo_cloud(xyz_map, anchors.centers, anchors.scores, plane, calib,
+                                  self.upm.map_cfg, self.upm.cfg, self.cfg, training=training)
+
+    def forward(self, cloud: PseudoCloud) -> dict:
+        """Network outputs for one cloud, batch axis removed (numpy)."""
+        out = self._forward({k: tf.constant(v) for k, v in cloud.as_inputs().items()})
+        return {k: np.asarray(v)[0] for k, v in out.items()}
+
+    def _align(self, frame, boxes: np.ndarray, scores: np.ndarray, plane: np.ndarray):
+        """UPM's alignment chain, as in `UPM.propose`: point alignment, merge of boxes moved
+        onto the same spot (best score kept), rotation alignment."""
+        boxes = self.upm.point_align(frame, boxes, plane)
+        if hasattr(self.upm, "dedupe"):
+            sel = self.upm.dedupe(boxes, scores)
+            if isinstance(sel, tuple):  # (keep, votes); UVPM ranks by objectness, not votes
+                sel = sel[0]
+            boxes, scores = boxes[sel], scores[sel]
+        return self.upm.rotation_align(frame, boxes), scores
+
+    def propose(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
+                image: np.ndarray | None = None, rotation_provider=None, training: bool = False,
+                timings: dict | None = None) -> Proposals:
+        """Proposals of one frame (module doc); same arguments and result as `UPM.propose`.
+
+        Args:
+            xyz_map: [H, W, C] dense XYZ map.
+            plane: [4] ground plane (camera frame).
+            calib: `Calibration`.
+            image_shape: (H, W) of the camera image.
+            image: [H, W, 3] RGB image for a teacher provider, or None.
+            rotation_provider: see proposals.rotation.RotationProvider; None = the
+                network's rotation head.
+            training: anchor threshold 0.9 and no NMS (as UPM) instead of 0.8 + NMS.
+            timings: optional dict receiving per-stage seconds.
+
+        Returns:
+            `Proposals` (possibly empty); `score` is the cluster objectness.
+        """
+        from wspct3d_tf.proposals.alignment import density, wholeness_ratio
+        from wspct3d_tf.proposals.plane import plane_height_at
+        from wspct3d_tf.proposals.upm import nms_2d
+        from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
+
+        ucfg = self.upm.cfg
+        t0 = time.perf_counter()
+        stamp: dict = {}
+        cloud = self.pseudo_cloud(xyz_map, plane, calib, training)
+        stamp["features"] = time.perf_counter() - t0
+        if cloud.mask.sum() == 0:
+            return Proposals.empty()
+        t = time.perf_counter()
+        out = self.forward(cloud)
+        stamp["network"] = time.perf_counter() - t
+        t = time.perf_counter()
+        keep = (out["cluster_mask"] > 0.5) & (out["objectness"] > self.cfg.objectness_threshold)
+        centers = out["center"][keep].astype(np.float64)  # [P, 3]
+        obj = out["objectness"][keep].astype(np.float64)
+        if len(centers) == 0:
+            return Proposals.empty()
+        centers[:, 1] = plane_height_at(plane, centers[:, 0], centers[:, 2])
+        boxes = self.upm.initial_boxes(centers, ucfg.box_size)
+        frame = self.upm.frame_map(xyz_map, calib)
+        if rotation_provider is not None:
+            first = self.upm.initial_boxes(centers, ucfg.first_crop_size)
+            first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
+            local = np.asarray(rotation_provider(image, first_img.astype(np.float32), first), np.float64)
+            boxes[:, Box3D.RY] = local_to_rotation_y(local.reshape(-1), centers[:, 0], centers[:, 2])
+        else:
+            boxes[:, Box3D.RY] = circular_mean(out["rotation_prob"][keep])
+        boxes, obj = self._align(frame, boxes, obj, plane)
+        dens = density(frame, boxes, ucfg.patch_size, ucfg.ground_margin)
+        ok = dens >= ucfg.density_threshold
+        ratio = wholeness_ratio(frame, boxes[ok], ucfg.align_patch_size, ucfg.ground_margin,
+                                ucfg.wholeness_epsilon)
+        ok[np.nonzero(ok)[0][ratio > ucfg.wholeness_ratio]] = False
+        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
+        ok &= valid
+        boxes, obj, dens, img_boxes = boxes[ok], obj[ok], dens[ok], img_boxes[ok]
+        if not training and len(boxes):
+            sel = nms_2d(img_boxes, obj * dens, ucfg.nms_iou, ucfg.max_proposals)
+            boxes, obj, dens, img_boxes = boxes[sel], obj[sel], dens[sel], img_boxes[sel]
+        stamp["postprocess"] = time.perf_counter() - t
+        if timings is not None:
+            timings.update(stamp)
+        if len(boxes) == 0:
+            return Proposals.empty()
+        f = np.float32
+        return Proposals(
+            boxes=boxes.astype(f), score=obj.astype(f), density=dens.astype(f),
+            image_boxes=img_boxes.astype(f), map_boxes=boxes_to_map_boxes(boxes, calib, self.upm.map_cfg),
+            bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
+
+
+def make_uvpm_proposer(model: keras.Model | str | Path, cfg: Config) -> UVPMProposer:
+    """A UVPMProposer from a network (or a saved `.keras` path) and the project config."""
+    from wspct3d_tf.proposals.upm import UPM
+    from wspct3d_tf.training.uvpm_trainer import load_uvpm
+
+    net = load_uvpm(model) if isinstance(model, (str, Path)) else model
+    return UVPMProposer(net, cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+
+
+def benchmark_uvpm(cfg: Config, model: keras.Model | str | Path | None = None, dataset=None,
+                   frame_ids=None, repeats: int = 5) -> dict:
+    """CPU median times (ms) of UVPM on real or synthetic frames.
+
+    Args:
+        cfg: project config (the network is built from cfg.uvpm when `model` is None).
+        model: a UVPM network or a saved path; None = freshly initialised weights (speed only).
+        dataset: a `KittiDataset`; None = one synthetic frame (data.synthetic).
+        frame_ids: frames to time (default: the first 3 of the dataset).
+        repeats: forward passes per frame (the first, tracing, is excluded).
+
+    Returns:
+        {"forward_ms" (network only, median), "features_ms", "propose_ms" (whole
+         propose, median), "anchors" (pseudo-cloud points, median), "proposals"}.
+    """
+    from wspct3d_tf.models.uvpm import build_uvpm
+    from wspct3d_tf.proposals.plane import fit_ground_plane
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    net = build_uvpm(cfg.uvpm) if model is None else model
+    proposer = make_uvpm_proposer(net, cfg)
+    frames = []
+    if dataset is None:
+        from wspct3d_tf.data.synthetic.generate import generate_frame
+
+        fr = generate_frame(cfg.seed, 0, cfg.synthetic, render=False)
+        frames.append((fr.points, fr.calib, fr.plane, (cfg.synthetic.image_height, cfg.synthetic.image_width)))
+    else:
+        for fid in (frame_ids or dataset.frame_ids[:3]):
+            pts, calib = dataset.points(fid), dataset.calib(fid)
+            plane = dataset.plane(fid)
+            if plane is None:
+                plane = fit_ground_plane(pts, calib, cfg.plane).plane
+            frames.append((pts, calib, plane, (375, 1242)))
+    rec: dict = {"forward_ms": [], "features_ms": [], "propose_ms": [], "anchors": [], "proposals": []}
+    for pts, calib, plane, shape in frames:
+        m = build_xyz_map(pts, cfg.xyz_map)
+        t = time.perf_counter()
+        cloud = proposer.pseudo_cloud(m, plane, calib)
+        rec["features_ms"].append(1e3 * (time.perf_counter() - t))
+        rec["anchors"].append(float(cloud.mask.sum()))
+        proposer.forward(cloud)  # trace
+        for _ in range(repeats):
+            t = time.perf_counter()
+            proposer.forward(cloud)
+            rec["forward_ms"].append(1e3 * (time.perf_counter() - t))
+        t = time.perf_counter()
+        props = proposer.propose(m, plane, calib, shape)
+        rec["propose_ms"].append(1e3 * (time.perf_counter() - t))
+        rec["proposals"].append(len(props))
+    return {k: float(np.median(v)) for k, v in rec.items()}

@@ -1,0 +1,439 @@
+"""Self-training of UVPM without 3D labels: pseudo targets from the UPM path.
+
+Scheme (DESIGN.md 4.2; the paper says only "pseudo targets from the UPM path"; the exact
+rules are ours and all thresholds are `UVPMConfig` values):
+
+* Pseudo targets of a frame come from UPM's test-mode proposals (aligned, NMS'ed, at
+  most 128) of that frame:
+    - teacher mode: the proposals the teacher scores as confident cars, teacher score
+      s > `teacher_threshold` (0.7, VS3D's positives); objectness target = the rectified
+      score s' = alpha / (exp(-(s - mu) / sigma) + 1) (VS3D, mu 0.7, sigma 0.15); rotation
+      target from the teacher's viewpoint (rotation_y = local + pi/2 - atan2(z, x)).
+    - stand-alone mode (no teacher): the proposals with normalised density
+      D_c >= `standalone_density` (0.3: about a third of the car box's patch filled with
+      points inside the box); objectness target 1; rotation target = UPM's aligned yaw.
+  At most `max_targets` (64) per frame, highest target score first, padded with a mask.
+* Vote loss (VoteNet): seeds within `positive_distance` (BEV) of a target regress their
+  vote to its centre (L1, averaged over those seeds); other seeds give no vote loss.
+* Vote score (the 4th channel of the (2048, 4) voting output): BCE, label = seed within
+  `positive_distance` of a target.
+* Objectness: clusters whose (vote) centre lies within `near_distance` of a target are
+  positive with target s', beyond `far_distance` negative (target 0), between: ignored.
+* Centre: positive clusters regress the predicted centre to the nearest target (Huber).
+* Rotation: positive clusters, cross-entropy against the soft 16-bin target of the
+  target's rotation (geometry.angles.soft_bin_target, variance 0.1, VS3D), weighted by s'.
+
+No code here reads `label_2`: frames are read through `KittiDataset.points / calib /
+image / plane` only (a test trains on a root whose label_2 folder is removed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from pathlib import Path
+
+import keras
+import numpy as np
+import tensorflow as tf
+from keras import ops
+
+from wspct3d_tf.config import Config, UVPMConfig
+from wspct3d_tf.errors import CheckpointError, DataFormatError
+from wspct3d_tf.geometry.angles import local_to_rotation_y, soft_bin_target
+from wspct3d_tf.geometry.boxes import Box3D
+from wspct3d_tf.proposals.types import Proposals
+
+log = logging.getLogger(__name__)
+
+TARGET_KEYS = ("center", "rotation_bins", "score", "mask")
+INPUT_KEYS = ("xyz", "features", "mask")
+
+
+# --------------------------------------------------------------------------- pseudo targets
+
+def rectify_score(s, mu: float = 0.70, sigma: float = 0.15) -> np.ndarray:
+    """VS3D's rectified teacher score s' = alpha / (exp(-(s - mu) / sigma) + 1), s = 1 -> 1."""
+    s = np.asarray(s, np.float64)
+    alpha = np.exp(-(1.0 - mu) / sigma) + 1.0
+    return alpha / (np.exp(-(s - mu) / sigma) + 1.0)
+
+
+@dataclasses.dataclass
+class PseudoTargets:
+    """One frame's pseudo targets (T of them, unpadded).
+
+    Attributes:
+        centers: [T, 3] float32 aligned bottom centres (camera frame).
+        rotations: [T] float32 rotation_y.
+        scores: [T] float32 objectness targets in [0, 1].
+    """
+
+    centers: np.ndarray
+    rotations: np.ndarray
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.centers)
+
+    def padded(self, max_targets: int, bins: int = 16, variance: float = 0.1) -> dict:
+        """Fixed-shape arrays {"center" [T', 3], "rotation_bins" [T', n], "score" [T'],
+        "mask" [T']} with T' = max_targets (the highest-scoring targets if more)."""
+        order = np.argsort(-self.scores, kind="stable")[:max_targets]
+        k = len(order)
+        out = {"center": np.zeros((max_targets, 3), np.float32),
+               "rotation_bins": np.zeros((max_targets, bins), np.float32),
+               "score": np.zeros((max_targets,), np.float32), "mask": np.zeros((max_targets,), np.float32)}
+        out["center"][:k] = self.centers[order]
+        out["rotation_bins"][:k] = soft_bin_target(self.rotations[order], bins, variance)
+        out["score"][:k] = self.scores[order]
+        out["mask"][:k] = 1.0
+        return out
+
+
+def pseudo_targets(proposals: Proposals, cfg: UVPMConfig, teacher_scores=None,
+                   teacher_local=None) -> PseudoTargets:
+    """Pseudo targets from a frame's (cached) UPM proposals and optional teacher outputs.
+
+    This is the function the distillation trainer calls too.
+
+    Args:
+        proposals: the frame's UPM proposals (test mode: aligned, NMS'ed).
+        cfg: UVPM config (thresholds, rectification).
+        teacher_scores: [P] teacher score s per proposal, or None (stand-alone mode).
+        teacher_local: [P] teacher local angle (viewpoint) per proposal, or None to keep
+            the proposals' own rotation.
+
+    Returns:
+        PseudoTargets (module doc for the rules).
+    """
+    boxes = np.asarray(proposals.boxes, np.float64).reshape(-1, 7)
+    if teacher_scores is not None:
+        s = np.asarray(teacher_scores, np.float64).reshape(-1)
+        if len(s) != len(boxes):
+            raise ValueError(f"teacher_scores has {len(s)} entries for {len(boxes)} proposals")
+        keep = s > cfg.teacher_threshold
+        score = rectify_score(s, cfg.score_mu, cfg.score_sigma)
+    else:
+        keep = np.asarray(proposals.density, np.float64) >= cfg.standalone_density
+        score = np.ones(len(boxes))
+    rot = boxes[:, Box3D.RY].copy()
+    if teacher_local is not None:
+        loc = np.asarray(teacher_local, np.float64).reshape(-1)
+        rot = local_to_rotation_y(loc, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+    f = np.float32
+    return PseudoTargets(boxes[keep][:, Box3D.CENTER].astype(f), rot[keep].astype(f),
+                         np.clip(score[keep], 0, 1).astype(f))
+
+
+# --------------------------------------------------------------------------- losses
+
+def _nearest_target(points, centers, tmask):
+    """BEV nearest target of each point.
+
+    Args:
+        points [B, P, 3]; centers [B, T, 3]; tmask [B, T].
+
+    Returns:
+        dist [B, P] BEV distance (1e5 when the frame has no target), onehot [B, P, T].
+    """
+    dx = points[:, :, None, 0] - centers[:, None, :, 0]
+    dz = points[:, :, None, 2] - centers[:, None, :, 2]
+    d2 = dx * dx + dz * dz  # [B, P, T]
+    d2 = ops.where(tmask[:, None, :] > 0.5, d2, 1e10)
+    idx = ops.argmin(d2, axis=-1)  # [B, P]
+    onehot = ops.one_hot(idx, ops.shape(centers)[1])  # [B, P, T]
+    return ops.sqrt(ops.min(d2, axis=-1)), onehot
+
+
+def _bce(labels, logits):
+    """Elementwise binary cross-entropy with logits (soft labels allowed)."""
+    return ops.relu(logits) - logits * labels + ops.log1p(ops.exp(-ops.abs(logits)))
+
+
+def uvpm_losses(y_pred: dict, y: dict, cfg: UVPMConfig) -> dict:
+    """The UVPM self-training loss terms (module doc).
+
+    Args:
+        y_pred: the network's output dict (models/uvpm.py).
+        y: padded targets {"center" [B, T, 3], "rotation_bins" [B, T, n], "score" [B, T],
+            "mask" [B, T]}.
+        cfg: weights and distances.
+
+    Returns:
+        {"vote", "vote_score", "objectness", "center", "rotation", "total"} scalars.
+    """
+    tc, tbins = ops.cast(y["center"], "float32"), ops.cast(y["rotation_bins"], "float32")
+    tscore, tmask = ops.cast(y["score"], "float32"), ops.cast(y["mask"], "float32")
+
+    # seeds and votes
+    seed_xyz, seed_mask = y_pred["seed_xyz"], y_pred["seed_mask"]  # [B, M, 3], [B, M]
+    d_seed, oh_seed = _nearest_target(seed_xyz, tc, tmask)
+    pos_seed = ops.cast(d_seed < cfg.positive_distance, "float32") * seed_mask  # [B, M]
+    seed_target = ops.einsum("bmt,btc->bmc", oh_seed, tc)  # [B, M, 3]
+    vote_l1 = ops.sum(ops.abs(y_pred["vote_xyz"] - seed_target), axis=-1)  # [B, M]
+    vote = ops.sum(vote_l1 * pos_seed) / ops.maximum(ops.sum(pos_seed), 1.0)
+    vs = _bce(pos_seed, y_pred["vote_score_logits"])
+    vote_score = ops.sum(vs * seed_mask) / ops.maximum(ops.sum(seed_mask), 1.0)
+
+    # clusters
+    cxyz, cmask = y_pred["cluster_xyz"], y_pred["cluster_mask"]  # [B, K, 3], [B, K]
+    d_cl, oh_cl = _nearest_target(cxyz, tc, tmask)
+    pos = ops.cast(d_cl < cfg.near_distance, "float32") * cmask
+    neg = ops.cast(d_cl > cfg.far_distance, "float32") * cmask
+    cl_score = ops.einsum("bkt,bt->bk", oh_cl, tscore)  # [B, K]
+    obj = _bce(pos * cl_score, y_pred["objectness_logits"])
+    objectness = ops.sum(obj * (pos + neg)) / ops.maximum(ops.sum(pos + neg), 1.0)
+    npos = ops.maximum(ops.sum(pos), 1.0)
+    cl_center = ops.einsum("bkt,btc->bkc", oh_cl, tc)
+    err = ops.abs(y_pred["center"] - cl_center)
+    huber = ops.sum(ops.where(err < 1.0, 0.5 * err * err, err - 0.5), axis=-1)  # delta 1 m
+    center = ops.sum(huber * pos) / npos
+    cl_bins = ops.einsum("bkt,btn->bkn", oh_cl, tbins)
+    logp = ops.log_softmax(y_pred["rotation_logits"], axis=-1)
+    ce = -ops.sum(cl_bins * logp, axis=-1)  # [B, K]
+    rotation = ops.sum(ce * pos * cl_score) / npos
+
+    total = (cfg.vote_weight * vote + cfg.seed_score_weight * vote_score
+             + cfg.objectness_weight * objectness + cfg.center_weight * center
+             + cfg.rotation_weight * rotation)
+    return {"vote": vote, "vote_score": vote_score, "objectness": objectness, "center": center,
+            "rotation": rotation, "total": total}
+
+
+@keras.saving.register_keras_serializable(package="wspct3d")
+class UVPMTrainer(keras.Model):
+    """Wraps the UVPM network for `model.fit`: `compute_loss` holds the self-training loss.
+
+    Args:
+        network: the functional UVPM model (`build_uvpm`).
+        uvpm_config: dict of UVPMConfig fields (weights and distances of the loss).
+
+    fit() data: (x, y) with x = {"xyz", "features", "mask"} and y = the padded pseudo
+    targets {"center", "rotation_bins", "score", "mask"} (`PseudoTargets.padded`).
+    """
+
+    def __init__(self, network: keras.Model, uvpm_config: dict | None = None, **kwargs):
+        super().__init__(**kwargs)
+        self.network = network
+        self.uvpm_config = dict(uvpm_config or {})
+        self.cfg = UVPMConfig(**self.uvpm_config)
+        self._trackers = {k: keras.metrics.Mean(name=f"{k}_loss")
+                          for k in ("vote", "vote_score", "objectness", "center", "rotation")}
+        # the functional network is built at construction; mark the wrapper built so that
+        # BackupAndRestore / ModelCheckpoint can see its weights before the first step
+        self.built = bool(network.built)
+
+    def call(self, inputs, training=False):
+        return self.network(inputs, training=training)
+
+    def compute_loss(self, x=None, y=None, y_pred=None, sample_weight=None, training=True):
+        terms = uvpm_losses(y_pred, y, self.cfg)
+        for k, tr in self._trackers.items():
+            tr.update_state(terms[k])
+        return terms["total"] + ops.sum(self.losses) if self.losses else terms["total"]
+
+    @property
+    def metrics(self):
+        return super().metrics + list(self._trackers.values())
+
+    def get_config(self):
+        return {"network": keras.saving.serialize_keras_object(self.network),
+                "uvpm_config": self.uvpm_config, "name": self.name}
+
+    @classmethod
+    def from_config(cls, config):
+        config = dict(config)
+        config["network"] = keras.saving.deserialize_keras_object(config["network"])
+        return cls(**config)
+
+
+# --------------------------------------------------------------------------- frame preparation
+
+def _frame_cache_path(cache_dir: str | Path | None, frame_id: str, tag: str) -> Path | None:
+    return None if not cache_dir else Path(cache_dir) / f"uvpm_{tag}" / f"{frame_id}.npz"
+
+
+def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
+                  cache_dir: str | Path | None = None) -> dict:
+    """One frame's training example: padded pseudo cloud + padded pseudo targets.
+
+    Reads velodyne, calib, planes (optional) and, with a teacher, image_2; never label_2.
+
+    Args:
+        dataset: `KittiDataset`.
+        frame_id: frame id.
+        cfg: project config (xyz_map, plane, upm, uvpm sections).
+        upm: a `proposals.upm.UPM` (built from cfg when None).
+        teacher: a `models.teacher.TeacherRotation` (teacher mode) or None (stand-alone).
+        cache_dir: when given, the example is cached as `cache_dir/uvpm_{mode}/ID.npz`
+            (delete it after changing the UPM / UVPM config).
+
+    Returns:
+        {"xyz" [N, 3], "features" [N, 58], "mask" [N], "t_center" [T, 3],
+         "t_rotation_bins" [T, n], "t_score" [T], "t_mask" [T]} float32, plus
+        "num_targets" (int).
+    """
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.upm import UPM
+    from wspct3d_tf.proposals.uvpm_features import build_pseudo_cloud
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+    from wspct3d_tf.utils.io import atomic_save_npz
+
+    tag = "teacher" if teacher is not None else "standalone"
+    path = _frame_cache_path(cache_dir, frame_id, tag)
+    if path is not None and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError) as e:
+            raise DataFormatError(path, f"corrupt UVPM frame cache ({e}); delete it to rebuild") from None
+    upm = upm or UPM(cfg.upm, cfg.xyz_map)
+    u = cfg.uvpm
+    points, calib = dataset.points(frame_id), dataset.calib(frame_id)
+    plane = ground_plane(dataset, frame_id, cfg.plane, points=points, calib=calib)
+    xyz_map = build_xyz_map(points, cfg.xyz_map)
+    anchors = upm.score_anchors(xyz_map, plane, calib)
+    cloud = build_pseudo_cloud(xyz_map, anchors.centers, anchors.scores, plane, calib, cfg.xyz_map,
+                               cfg.upm, u, training=True)
+    image = dataset.image(frame_id) if teacher is not None else None
+    shape = image.shape[:2] if image is not None else _image_shape(dataset, frame_id)
+    props = upm.propose(xyz_map, plane, calib, shape, image=image,
+                        rotation_provider=teacher, training=False)
+    if teacher is not None and len(props):
+        out = teacher.predict(image, props.image_boxes)
+        from wspct3d_tf.models.teacher import teacher_score
+
+        targets = pseudo_targets(props, u, teacher_score(out), out["viewpoint"])
+    else:
+        targets = pseudo_targets(props, u)
+    pad = targets.padded(u.max_targets, u.rotation_bins, u.rotation_variance)
+    ex = {"xyz": cloud.xyz, "features": cloud.features, "mask": cloud.mask,
+          "t_center": pad["center"], "t_rotation_bins": pad["rotation_bins"], "t_score": pad["score"],
+          "t_mask": pad["mask"], "num_targets": np.int64(len(targets))}
+    if path is not None:
+        atomic_save_npz(path, **ex)
+    return ex
+
+
+def _image_shape(dataset, frame_id: str) -> tuple[int, int]:
+    try:
+        return dataset.image_shape(frame_id)
+    except Exception:  # no image_2: KITTI's image size (boxes are only clipped to it)
+        return (375, 1242)
+
+
+def make_uvpm_dataset(examples: list[dict], batch_size: int, shuffle: bool = True, seed: int = 0,
+                      shuffle_buffer: int = 64) -> tf.data.Dataset:
+    """tf.data pipeline of (x, y) from prepared frames (fixed shapes, seeded shuffle)."""
+    if not examples:
+        raise ValueError("no frames to train on")
+    x = {k: np.stack([e[k] for e in examples]).astype(np.float32) for k in INPUT_KEYS}
+    y = {k: np.stack([e[f"t_{k}"] for e in examples]).astype(np.float32) for k in TARGET_KEYS}
+    ds = tf.data.Dataset.from_tensor_slices((x, y))
+    if shuffle:
+        ds = ds.shuffle(min(shuffle_buffer, len(examples)), seed=seed, reshuffle_each_iteration=True)
+    return ds.batch(batch_size).prefetch(tf.data.AUTOTUNE)
+
+
+# --------------------------------------------------------------------------- training
+
+def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: str = "train",
+               teacher_path: str | Path | None = None, epochs: int | None = None,
+               cache_dir: str | Path | None = None, frame_ids: list[str] | None = None,
+               verbose: int = 1) -> dict:
+    """Prepare pseudo clouds + targets, train UVPM with model.fit, save `uvpm.keras`.
+
+    Output folder: `config.yaml` (resolved config), `checkpoints/uvpm.weights.h5`
+    (ModelCheckpoint, every epoch), `backup/` (BackupAndRestore: an interrupted run
+    resumes), `uvpm.keras` (the network, written atomically), `history.json`.
+
+    Args:
+        cfg: project config; cfg.seed seeds weights and shuffling.
+        data_root: KITTI-format root (label_2 not needed and never read).
+        out_dir: run folder.
+        split: ImageSets split name.
+        teacher_path: a saved teacher `.keras`, or None for stand-alone pseudo targets.
+        epochs: overrides cfg.uvpm.epochs.
+        cache_dir: per-frame example cache (default out_dir/cache).
+        frame_ids: explicit frames (overrides split).
+        verbose: keras fit verbosity.
+
+    Returns:
+        {"model_path", "history" (dict of lists), "frames", "targets_per_frame"}.
+    """
+    from wspct3d_tf.config import save_config
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.models.uvpm import build_uvpm
+    from wspct3d_tf.proposals.upm import UPM
+    from wspct3d_tf.utils.io import atomic_write_json
+    from wspct3d_tf.utils.progress import progress
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    u = cfg.uvpm
+    ds = KittiDataset(data_root, split=split, frame_ids=frame_ids, require_images=teacher_path is not None)
+    teacher = None
+    if teacher_path:
+        from wspct3d_tf.models.teacher import TeacherRotation
+
+        teacher = TeacherRotation(teacher_path)
+    upm = UPM(cfg.upm, cfg.xyz_map)
+    cache = cache_dir if cache_dir is not None else out / "cache"
+    examples = [prepare_frame(ds, fid, cfg, upm, teacher, cache)
+                for fid in progress(ds.frame_ids, desc="uvpm frames")]
+    n_targets = [int(e["num_targets"]) for e in examples]
+    keras.utils.set_random_seed(cfg.seed)
+    network = build_uvpm(u)
+    trainer = UVPMTrainer(network, dataclasses.asdict(u))
+    trainer.compile(optimizer=keras.optimizers.Adam(u.learning_rate))
+    data = make_uvpm_dataset(examples, u.batch_size, True, cfg.seed, u.shuffle_buffer)
+    ckpt = out / "checkpoints"
+    ckpt.mkdir(exist_ok=True)
+    callbacks = [keras.callbacks.ModelCheckpoint(str(ckpt / "uvpm.weights.h5"), save_weights_only=True),
+                 keras.callbacks.BackupAndRestore(str(out / "backup"))]
+    hist = trainer.fit(data, epochs=int(epochs if epochs is not None else u.epochs), callbacks=callbacks,
+                       shuffle=False, verbose=verbose)  # the tf.data pipeline shuffles (seeded)
+    model_path = out / "uvpm.keras"
+    save_network(network, model_path)
+    history = {k: [float(v) for v in vals] for k, vals in hist.history.items()}
+    atomic_write_json(out / "history.json", {"history": history, "frames": len(examples),
+                                              "targets_per_frame": n_targets})
+    return {"model_path": str(model_path), "history": history, "frames": len(examples),
+            "targets_per_frame": n_targets}
+
+
+def save_network(network: keras.Model, path: str | Path) -> None:
+    """Save the UVPM network as `.keras` atomically (temporary file + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.keras")
+    try:
+        network.save(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_uvpm(path: str | Path) -> keras.Model:
+    """Load a saved UVPM network (`safe_mode=True`).
+
+    Raises:
+        CheckpointError: missing or unreadable file, or not a UVPM network.
+    """
+    import wspct3d_tf.models.uvpm  # noqa: F401  (registers the layers)
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"UVPM model file not found: {p}")
+    try:
+        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
+    except Exception as e:
+        raise CheckpointError(f"{p}: cannot load UVPM model: {e}") from e
+    names = set(model.output.keys()) if isinstance(model.output, dict) else set()
+    if not {"center", "objectness", "rotation_prob"} <= names:
+        raise CheckpointError(f"{p}: not a UVPM network: outputs {sorted(names)}")
+    return model
