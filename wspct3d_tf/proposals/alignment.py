@@ -20,7 +20,7 @@ import numpy as np
 
 from wspct3d_tf.config import XYZMapConfig
 from wspct3d_tf.geometry.boxes import Box3D, corners_3d
-from wspct3d_tf.proposals.xyz_map import map_coords, xyz_channel_indices
+from wspct3d_tf.proposals.xyz_map import extrapolated_mask, map_coords, xyz_channel_indices
 
 
 # --------------------------------------------------------------------------- per-frame map data
@@ -33,53 +33,62 @@ class FrameMap:
         calib: `Calibration` of the frame.
         map_cfg: map geometry.
         normal_col_offset: column offset of the central differences for normals.
+        normal_max_jump: m; longer row tangents are silhouettes, not faces.
 
     Attributes:
         xyz_cam: [H * W, 3] float32 camera-frame point of each cell.
-        valid: [H * W] bool, the cell holds a point (its column has data).
+        valid: [H * W] bool, the cell holds a real or interpolated point (see xyz_map.extrapolated_mask).
         normal_angle: [H * W] float32 BEV angle atan2(n_z, n_x) of the surface normal.
-        normal_horizontal: [H * W] float32 |horizontal part| of the unit normal.
+        normal_valid: [H * W] bool, the cell has a BEV surface normal.
     """
 
-    def __init__(self, xyz_map: np.ndarray, calib, map_cfg: XYZMapConfig, normal_col_offset: int = 2):
+    def __init__(self, xyz_map: np.ndarray, calib, map_cfg: XYZMapConfig, normal_col_offset: int = 2,
+                 normal_max_jump: float = 1.0):
         self.cfg = map_cfg
         self.calib = calib
         h, w = xyz_map.shape[:2]
         self.shape = (h, w)
         velo = xyz_map[..., xyz_channel_indices(map_cfg)].reshape(-1, 3).astype(np.float64)  # [HW, 3]
-        self.valid = np.any(velo != 0, axis=1)
+        # a cell holds a point unless its column is empty or dense fill copied it past a column end
+        self.valid = np.any(velo != 0, axis=1) & ~extrapolated_mask(xyz_map).reshape(-1)
         self.xyz_cam = calib.velo_to_rect_points(velo).astype(np.float32)  # [HW, 3]
         self.xyz_cam[~self.valid] = np.nan  # never inside any box
         self.x, self.y, self.z = (np.ascontiguousarray(self.xyz_cam[:, i]) for i in range(3))  # [HW] each
-        self.normal_angle, self.normal_horizontal = surface_normals(
-            self.xyz_cam.reshape(h, w, 3), normal_col_offset)
+        self.normal_angle, self.normal_valid = surface_normals(
+            self.xyz_cam.reshape(h, w, 3), normal_col_offset, normal_max_jump)
 
 
-def surface_normals(xyz_cam: np.ndarray, col_offset: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Surface normals of a front-view map by central differences (VS3D rotation_align).
+def surface_normals(xyz_cam: np.ndarray, col_offset: int = 2, max_jump: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Bird's-eye-view surface normals of a front-view map (for VS3D rotation_align).
+
+    A scan line (a map row) crossing a vertical face traces that face's outline in
+    BEV, so the face normal is the row tangent turned by 90 degrees. The tangent is
+    the central difference over +-`col_offset` columns; it is not a normal where it is
+    a depth jump (longer than `max_jump`, an object's silhouette), zero (duplicated
+    filled cells) or undefined (empty cells). Rows give no help here: at 40 m one
+    row spans 0.3 m vertically, so vertical differences mix car, road and background.
 
     Args:
         xyz_cam: [H, W, 3] camera-frame points (NaN where empty).
-        col_offset: half-width of the column difference (rows use 1).
+        col_offset: half-width of the column difference.
+        max_jump: m; longer tangents are silhouettes.
 
     Returns:
-        angle: [H * W] float32 BEV angle atan2(n_z, n_x) (sign of n is irrelevant mod pi).
-        horizontal: [H * W] float32 norm of the unit normal's (x, z) part; 0 where undefined.
+        angle: [H * W] float32 BEV normal angle atan2(n_z, n_x) (defined mod pi).
+        valid: [H * W] bool, a normal exists.
     """
     p = np.asarray(xyz_cam, np.float32)
     k = max(int(col_offset), 1)
-    dc = np.zeros_like(p)
-    dr = np.zeros_like(p)
-    dc[:, k:-k] = p[:, 2 * k:] - p[:, :-2 * k]  # [H, W, 3]
-    dr[1:-1] = p[2:] - p[:-2]
-    n = np.cross(dc, dr)  # [H, W, 3]
-    norm = np.linalg.norm(n, axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        horiz = np.hypot(n[..., 0], n[..., 2]) / norm
-    horiz = np.where(np.isfinite(horiz), horiz, 0.0).astype(np.float32)
-    angle = np.arctan2(n[..., 2], n[..., 0])
-    angle = np.where(np.isfinite(angle), angle, 0.0).astype(np.float32)
-    return angle.reshape(-1), horiz.reshape(-1)
+    dx = np.full(p.shape[:2], np.nan, np.float32)
+    dz = np.full(p.shape[:2], np.nan, np.float32)
+    dx[:, k:-k] = p[:, 2 * k:, 0] - p[:, :-2 * k, 0]  # [H, W]
+    dz[:, k:-k] = p[:, 2 * k:, 2] - p[:, :-2 * k, 2]
+    length = np.hypot(dx, dz)
+    with np.errstate(invalid="ignore"):
+        valid = (length > 1e-3) & (length < max_jump)  # NaN compares False
+    angle = np.arctan2(dx, -dz)  # tangent (dx, dz) turned by 90 deg: normal (-dz, dx) -> atan2(dx, -dz)
+    angle = np.where(valid, angle, 0.0).astype(np.float32)
+    return angle.reshape(-1), valid.reshape(-1)
 
 
 # --------------------------------------------------------------------------- crops
@@ -259,7 +268,7 @@ def point_alignment(frame: FrameMap, boxes: np.ndarray, plane: np.ndarray, patch
 # --------------------------------------------------------------------------- rotation alignment
 
 def rotation_alignment(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: float,
-                       step: float, steps: int, normal_cos: float, min_horizontal: float) -> np.ndarray:
+                       step: float, steps: int, normal_cos: float) -> np.ndarray:
     """Refine yaw from the crop's surface normals (VS3D rotation_align).
 
     For each candidate r + k * step, k in -steps..steps, count the inside crop normals
@@ -276,7 +285,6 @@ def rotation_alignment(frame: FrameMap, boxes: np.ndarray, patch_size: int, grou
         ground_margin: m; road points are not inside.
         step, steps: candidate spacing (rad) and count each side (VS3D: 0.03, 4).
         normal_cos: VS3D: 0.8.
-        min_horizontal: normals whose horizontal part is smaller (road, roofs) are ignored.
 
     Returns:
         [P, 7] float64 boxes with refined ry.
@@ -285,7 +293,7 @@ def rotation_alignment(frame: FrameMap, boxes: np.ndarray, patch_size: int, grou
     if len(b) == 0:
         return b
     idx, local = crop(frame, b, patch_size)
-    use = inside_box(local, b, ground_margin) & (frame.normal_horizontal[idx] >= min_horizontal)  # [P, K]
+    use = inside_box(local, b, ground_margin) & frame.normal_valid[idx]  # [P, K]
     beta = frame.normal_angle[idx]  # [P, K]; face normals sit at -ry + m pi/2 in atan2(z, x)
     quarter = np.float32(np.pi / 2)
     d0 = (beta + b[:, Box3D.RY, None].astype(np.float32) + quarter / 2) % quarter - quarter / 2  # [P, K]

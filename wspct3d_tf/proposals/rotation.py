@@ -70,7 +70,7 @@ class GeometricRotation:
         sq[:, Box3D.RY] = 0.0
         idx, local = crop(self.frame, sq, cfg.align_patch_size)
         inside = inside_box(local, sq, cfg.ground_margin)  # [P, K]
-        use = inside & (self.frame.normal_horizontal[idx] >= cfg.normal_min_horizontal)
+        use = inside & self.frame.normal_valid[idx]
         beta = self.frame.normal_angle[idx].astype(np.float64)  # [P, K]
         w = use.astype(np.float64)
         # circular mean of 4 beta: face directions modulo pi / 2
@@ -93,7 +93,7 @@ class GeometricRotation:
         side_visible = np.maximum(std_a, std_b) > cfg.short_face_std
         along_a = np.where(side_visible, long_a, ~long_a)
         ry = np.where(along_a, r0, r0 + np.pi / 2)
-        ry = np.where(use.any(1), ry, 0.0)
+        ry = np.where(use.any(1), ry, cfg.default_rotation_y)
         return (ry + np.pi / 2) % np.pi - np.pi / 2
 
     def __call__(self, image, image_boxes, boxes) -> np.ndarray:

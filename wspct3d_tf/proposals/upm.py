@@ -16,8 +16,10 @@ Pipeline of `UPM.propose` for one frame:
 6. Density D_c; drop D_c < delta and boxes whose (1 + epsilon) enlargement holds
    more than `wholeness_ratio` times the points (partial objects).
 7. Test only: NMS on the projected image boxes (IoU 0.3), at most 128.
-   The NMS order is score * D_c (ours: among the many anchors scoring ~1 it prefers
-   those that hold the object, see DESIGN.md 4.1).
+   The NMS order is votes * D_c (ours): votes = how many anchors point alignment
+   moved onto (nearly) the same box (`UPM.dedupe`), D_c = how much of the box the
+   object fills. The density score itself is ~1 for hundreds of anchors per frame
+   and cannot tell a well-aligned box from its neighbours.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from wspct3d_tf.proposals.alignment import (FrameMap, density, point_alignment, 
 from wspct3d_tf.proposals.plane import plane_height_at
 from wspct3d_tf.proposals.rotation import GeometricRotation
 from wspct3d_tf.proposals.types import Proposals
-from wspct3d_tf.proposals.xyz_map import bilinear_sample, boxes_to_map_boxes, channel_index, map_coords
+from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes, channel_index, extrapolated_mask
 
 
 @dataclasses.dataclass
@@ -120,26 +122,40 @@ class UPM:
         # cheap field-of-view pre-filter on azimuth (no trig): x > 0, |y| < x tan(max_azimuth)
         fov = (velo[:, 0] > 0) & (np.abs(velo[:, 1]) < velo[:, 0] * np.tan(mc.max_azimuth))
         idx = np.nonzero(fov)[0]
-        v = velo[idx]
-        rng_ch = channel_index(mc, "range")
-        range_map = xyz_map[..., rng_ch]
-        best = np.zeros(len(idx), np.float64)
+        v = velo[idx].astype(np.float32)  # [A', 3]
+        range_map = np.ascontiguousarray(xyz_map[..., channel_index(mc, "range")], dtype=np.float32)
+        h, w = range_map.shape
+        flat = range_map.reshape(-1)
+        real = ((range_map > 0) & ~extrapolated_mask(xyz_map)).reshape(-1)  # probe only real surfaces
+        best = np.zeros(len(idx), np.float32)
+        inv_2s2 = np.float32(1.0 / (2 * cfg.range_sigma ** 2))
         for lift in (cfg.anchor_lift - cfg.lift_jitter, cfg.anchor_lift, cfg.anchor_lift + cfg.lift_jitter):
-            p = v + lift * up  # [A', 3]
-            rows, cols = map_coords(p, mc)
-            inside = (rows >= 0) & (rows < mc.height) & (cols >= 0) & (cols < mc.width)
-            r_map, nb = bilinear_sample(range_map, rows, cols)
-            inside &= (range_map.reshape(-1)[nb] > 0).all(1)  # all four neighbours hold data
-            r_anchor = np.linalg.norm(p, axis=1)
-            s = np.exp(-((r_map + cfg.range_offset - r_anchor) ** 2) / (2 * cfg.range_sigma ** 2))
-            best = np.maximum(best, np.where(inside, s, 0.0))
+            p = v + (lift * up).astype(np.float32)  # [A', 3]
+            rxy = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
+            r_anchor = np.sqrt(rxy ** 2 + p[:, 2] ** 2)
+            rows = mc.zero_row - np.arctan2(p[:, 2], rxy) / np.float32(mc.v_res)  # map_coords, float32
+            cols = mc.center_col - np.arctan2(p[:, 1], p[:, 0]) / np.float32(mc.h_res)
+            inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+            # bilinear between cell centres (i + 0.5), as crop_and_resize with a 1 x 1 crop
+            y = np.clip(rows - 0.5, 0, h - 1)
+            x = np.clip(cols - 0.5, 0, w - 1)
+            y0 = np.minimum(y.astype(np.int64), h - 2)
+            x0 = np.minimum(x.astype(np.int64), w - 2)
+            fy, fx = y - y0, x - x0
+            i0 = y0 * w + x0
+            top = flat[i0] * (1 - fx) + flat[i0 + 1] * fx
+            bot = flat[i0 + w] * (1 - fx) + flat[i0 + w + 1] * fx
+            r_map = top * (1 - fy) + bot * fy
+            inside &= real[i0] & real[i0 + 1] & real[i0 + w] & real[i0 + w + 1]
+            s = np.exp(-((r_map + np.float32(cfg.range_offset) - r_anchor) ** 2) * inv_2s2)
+            best = np.maximum(best, np.where(inside, s, np.float32(0)))
         scores[idx] = best
         return AnchorSet(centers, scores)
 
     # ------------------------------------------------------------------ boxes
     def frame_map(self, xyz_map: np.ndarray, calib) -> FrameMap:
         """Per-frame crop data (camera-frame XYZ and normals) for the alignment steps."""
-        return FrameMap(xyz_map, calib, self.map_cfg, self.cfg.normal_col_offset)
+        return FrameMap(xyz_map, calib, self.map_cfg, self.cfg.normal_col_offset, self.cfg.normal_max_jump)
 
     def initial_boxes(self, centers: np.ndarray, size) -> np.ndarray:
         """[P, 3] bottom centres -> [P, 7] boxes of `size` (h, w, l) at rotation 0."""
@@ -158,21 +174,34 @@ class UPM:
         """Rotation alignment of [P, 7] boxes (VS3D rotation_align)."""
         cfg = self.cfg
         return rotation_alignment(frame, boxes, cfg.align_patch_size, cfg.ground_margin, cfg.rotation_step,
-                                  cfg.rotation_steps, cfg.normal_cos, cfg.normal_min_horizontal)
+                                  cfg.rotation_steps, cfg.normal_cos)
 
-    def dedupe(self, boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
-        """Indices of the best-scoring box among boxes that alignment moved onto the same spot.
+    def dedupe(self, boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Merge boxes that alignment moved onto the same spot, and count each spot's votes.
 
         Boxes whose (x, z) agree within `dedupe_step` and yaw within `dedupe_angle` cells
-        are one box; the survivor is the best scoring (ties: lower index).
+        are one box; the survivor is the best scoring (ties: lower index). Its votes are
+        the number of anchors whose aligned box falls into its coarser `vote_step` cell:
+        point alignment pulls the anchors all around an object onto the same box, so a
+        well-aligned box collects many votes.
+
+        Returns:
+            keep: [K] indices into `boxes`, ascending.
+            votes: [K] int64 votes of the kept boxes.
         """
         cfg = self.cfg
-        order = np.argsort(-scores, kind="stable")
-        b = boxes[order]
-        keys = np.stack([np.round(b[:, Box3D.X] / cfg.dedupe_step), np.round(b[:, Box3D.Z] / cfg.dedupe_step),
-                         np.round(b[:, Box3D.RY] / cfg.dedupe_angle)], -1).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
-        return np.sort(order[first])
+        b = np.asarray(boxes, np.float64)
+
+        def cells(step):
+            return np.stack([np.round(b[:, Box3D.X] / step), np.round(b[:, Box3D.Z] / step),
+                             np.round(b[:, Box3D.RY] / cfg.dedupe_angle)], -1).astype(np.int64)
+
+        _, inv, counts = np.unique(cells(cfg.vote_step), axis=0, return_inverse=True, return_counts=True)
+        votes = counts[inv.reshape(-1)]
+        order = np.argsort(-np.asarray(scores), kind="stable")
+        _, first = np.unique(cells(cfg.dedupe_step)[order], axis=0, return_index=True)
+        keep = np.sort(order[first])
+        return keep, votes[keep]
 
     def density(self, xyz_map: np.ndarray, boxes: np.ndarray, calib, frame: FrameMap | None = None) -> np.ndarray:
         """Normalised density D_c of [P, 7] boxes ([P] in [0, 1]); see alignment.density."""
@@ -233,7 +262,7 @@ class UPM:
         boxes[:, Box3D.RY] = local_to_rotation_y(local, centers[:, 0], centers[:, 2])
         lap("rotation")
         boxes = self.point_align(frame, boxes, plane)
-        sel = self.dedupe(boxes, scores)
+        sel, votes = self.dedupe(boxes, scores)
         boxes, scores = boxes[sel], scores[sel]
         boxes = self.rotation_align(frame, boxes)
         lap("align")
@@ -243,10 +272,10 @@ class UPM:
         ok[np.nonzero(ok)[0][ratio > cfg.wholeness_ratio]] = False
         img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
         ok &= valid
-        boxes, scores, dens, img_boxes = boxes[ok], scores[ok], dens[ok], img_boxes[ok]
+        boxes, scores, dens, img_boxes, votes = boxes[ok], scores[ok], dens[ok], img_boxes[ok], votes[ok]
         lap("density")
         if not training and len(boxes):
-            sel = nms_2d(img_boxes, scores * dens, cfg.nms_iou, cfg.max_proposals)
+            sel = nms_2d(img_boxes, votes * dens, cfg.nms_iou, cfg.max_proposals)
             boxes, scores, dens, img_boxes = boxes[sel], scores[sel], dens[sel], img_boxes[sel]
         lap("nms")
         if timings is not None:

@@ -132,6 +132,30 @@ def dense_fill(values: np.ndarray, filled: np.ndarray) -> np.ndarray:
     return np.where(any_col, out, values).astype(np.float32)
 
 
+def extrapolated_mask(xyz_map: np.ndarray) -> np.ndarray:
+    """Cells that dense fill copied above a column's first or below its last real point.
+
+    Dense fill gives those cells the value of the nearest real cell, so they repeat
+    it exactly; such a cell is not a surface (above the top return there is sky or
+    nothing within range), and UPM does not probe or count it. Recovered from the
+    map alone (the maximal run of rows equal to their neighbour at each column end),
+    so cached maps need no extra channel.
+
+    Args:
+        xyz_map: [H, W, C] dense map.
+
+    Returns:
+        [H, W] bool.
+    """
+    m = np.asarray(xyz_map)
+    same = np.all(m[1:] == m[:-1], axis=-1)  # [H-1, W]: row r equals row r+1
+    top = np.zeros(m.shape[:2], bool)
+    bottom = np.zeros(m.shape[:2], bool)
+    top[:-1] = np.cumprod(same, axis=0).astype(bool)  # rows 0..r all equal to the row below
+    bottom[1:] = np.cumprod(same[::-1], axis=0)[::-1].astype(bool)  # rows r..H-1 equal to the row above
+    return top | bottom
+
+
 def build_xyz_map_with_mask(points: np.ndarray, cfg: XYZMapConfig) -> tuple[np.ndarray, np.ndarray]:
     """Like `build_xyz_map`, also returning which cells hold a real (not filled) point.
 
