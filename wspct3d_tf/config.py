@@ -249,6 +249,7 @@ class SyntheticConfig:
     max_road_offset: float = 0.05         # m, random road height offset under the sensor (ours)
     lane_width: float = 3.5               # m, typical urban lane
     parking_width: float = 2.3            # m, parked-car strip beside the outer lanes
+    max_street_yaw_deg: float = 10.0      # street direction vs the ego heading, +- (ours: gentle bends)
     # --- objects per frame, [min, max] inclusive
     cars_per_frame: list = dataclasses.field(default_factory=lambda: [4, 12])
     vans_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
