@@ -80,6 +80,7 @@ def ray_grid(cfg: SyntheticConfig) -> RayGrid:
 def road_surface(scene: Scene, x: np.ndarray, z: np.ndarray) -> np.ndarray:
     """[N] surface class (SURF_*) of the ground at camera (x, z)."""
     road = scene.road
+    x, z = scene.to_street(x, z)
     surf = np.full(x.shape, SURF_GRASS, np.int8)
     side = (x >= road.sidewalk_edges[0]) & (x <= road.sidewalk_edges[1])
     surf[side] = SURF_SIDEWALK

@@ -6,9 +6,9 @@ inside its label box, so that the ray caster, the renderer and the labels agree
 exactly. Cars and vans are two boxes (lower body + cabin), pedestrians three (legs,
 torso, head), cyclists three (bike, rider, head).
 
-The street runs along the camera z axis (forward): lanes of `lane_width`, parking
-strips, sidewalks, then building blocks. Right-hand traffic: lanes left of the ego
-lane carry oncoming cars.
+The street runs along its own z axis, turned by a small random `street_yaw` from
+the camera's (forward): lanes of `lane_width`, parking strips, sidewalks, then
+building blocks. Right-hand traffic: lanes left of the ego lane carry oncoming cars.
 
 Geometry values are rounded to 0.01 (the precision of a KITTI label line), so a label
 written to text describes exactly the object that was ray-cast and rendered.
@@ -90,16 +90,33 @@ class RoadLayout:
 
 @dataclasses.dataclass
 class Scene:
-    """A road plane (camera frame, `a x + b y + c z + d = 0`, b < 0) and objects."""
+    """A road plane (camera frame, `a x + b y + c z + d = 0`, b < 0) and objects.
+
+    The street layout (`road`) lives in the street frame: the camera frame turned
+    by `street_yaw` about y (the street runs along street z).
+    """
 
     plane: np.ndarray
     road: RoadLayout
     objects: list
+    street_yaw: float = 0.0
 
     def road_y(self, x, z) -> np.ndarray:
-        """Camera y of the road surface below (x, z)."""
+        """Camera y of the road surface below camera (x, z)."""
         a, b, c, d = self.plane
         return -(a * np.asarray(x) + c * np.asarray(z) + d) / b
+
+    def to_camera(self, xs, zs) -> tuple[np.ndarray, np.ndarray]:
+        """Street (x, z) -> camera (x, z); a street-frame yaw becomes yaw + street_yaw."""
+        c, s = np.cos(self.street_yaw), np.sin(self.street_yaw)
+        xs, zs = np.asarray(xs), np.asarray(zs)
+        return c * xs + s * zs, -s * xs + c * zs
+
+    def to_street(self, x, z) -> tuple[np.ndarray, np.ndarray]:
+        """Camera (x, z) -> street (x, z)."""
+        c, s = np.cos(self.street_yaw), np.sin(self.street_yaw)
+        x, z = np.asarray(x), np.asarray(z)
+        return c * x - s * z, s * x + c * z
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -254,11 +271,13 @@ class _Placer:
         self.rects = [EGO_BEV]
 
     def try_add(self, make, propose, tries: int = 25) -> bool:
+        """Place `make(box)` at the first of `tries` street-frame proposals (x, z, size, ry) that is free."""
         for _ in range(tries):
-            x, z, size, ry = propose()
+            xs, zs, size, ry = propose()
             h, w, l = size
+            x, z = (float(v) for v in self.scene.to_camera(xs, zs))
             y = float(self.scene.road_y(x, z))
-            box = _round(np.array([x, y, z, h, w, l, ry]))
+            box = _round(np.array([x, y, z, h, w, l, _wrap(ry + self.scene.street_yaw)]))
             rect = box[[Box3D.X, Box3D.Z, Box3D.L, Box3D.W, Box3D.RY]]
             if not bev_overlaps(rect, np.array(self.rects)):
                 self.rects.append(rect)
@@ -283,7 +302,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         A `Scene`; labelled objects come first in drawing order of placement.
     """
     road = sample_road(rng, cfg)
-    scene = Scene(plane=sample_plane(rng, cfg, calib), road=road, objects=[])
+    scene = Scene(plane=sample_plane(rng, cfg, calib), road=road, objects=[],
+                  street_yaw=float(np.deg2rad(rng.uniform(-cfg.max_street_yaw_deg, cfg.max_street_yaw_deg))))
     placer = _Placer(scene)
     lw = cfg.lane_width
     lanes = np.arange(-int(round(-road.edge_lines[0] / lw - 0.5)), int(round(road.edge_lines[1] / lw - 0.5)) + 1) * lw
@@ -369,7 +389,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         side = int(rng.integers(2))
         lo, hi = sorted([road.road_edges[side], road.sidewalk_edges[side]])
         for _try in range(5):  # only the trunk must stay clear: crowns overhang cars and poles
-            x, z = float(rng.uniform(lo + 0.5, hi - 0.5)), float(rng.uniform(-40, 80))
+            x, z = (float(v) for v in scene.to_camera(rng.uniform(lo + 0.5, hi - 0.5), rng.uniform(-40, 80)))
             trunk = np.round(np.array([x, z, 0.6, 0.6, 0.0]), 2)
             if not bev_overlaps(trunk, np.array(placer.rects)):
                 placer.rects.append(trunk)
@@ -383,8 +403,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         if rng.random() < 0.2:
             h = rng.uniform(0.8, 2.0)
             z0, z1 = -60.0, 100.0
-            x = edge + sign * 0.2
-            box = _round(np.array([x, scene.road_y(x, 20.0), 20.0, h, 0.4, z1 - z0, -np.pi / 2]))
+            x, z = scene.to_camera(edge + sign * 0.2, 20.0)
+            box = _round(np.array([x, scene.road_y(x, z), z, h, 0.4, z1 - z0, -np.pi / 2 + scene.street_yaw]))
             scene.objects.append(_plain("Wall", box, rng.normal([150, 145, 135], 10), 0.3))
             edge = edge + sign * rng.uniform(3.0, 10.0)
         z = -60.0
@@ -393,9 +413,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
             depth = rng.uniform(8.0, 15.0)
             setback = rng.uniform(0.0, 3.0)
             h = rng.uniform(4.0, 16.0)
-            x = edge + sign * (setback + depth / 2)
-            zc = z + length / 2
-            box = _round(np.array([x, scene.road_y(x, zc), zc, h, depth, length, -np.pi / 2]))
+            x, zc = scene.to_camera(edge + sign * (setback + depth / 2), z + length / 2)
+            box = _round(np.array([x, scene.road_y(x, zc), zc, h, depth, length, -np.pi / 2 + scene.street_yaw]))
             color = BUILDING_COLORS[rng.integers(len(BUILDING_COLORS))] + rng.normal(0, 8, 3)
             scene.objects.append(_plain("Building", box, np.clip(color, 0, 255), float(rng.uniform(0.15, 0.4)),
                                         STYLE_BUILDING))
