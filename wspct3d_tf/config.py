@@ -244,8 +244,7 @@ class SyntheticConfig:
     reflectance_noise: float = 0.03       # std of per-point reflectance noise (ours)
     sensor_height: float = 1.73           # m (KITTI mount)
     # --- road
-    foliage_dropout: float = 0.35         # extra drop-out on tree crowns: leaves return partly (ours)
-    max_road_tilt_deg: float = 1.0        # per axis (pitch, roll): <= ~1.4 deg overall (ours)
+    max_road_tilt_deg: float = 0.5        # per axis (pitch, roll): <= ~0.7 deg overall (ours: KITTI roads are near level)
     max_road_offset: float = 0.05         # m, random road height offset under the sensor (ours)
     lane_width: float = 3.5               # m, typical urban lane
     parking_width: float = 2.3            # m, parked-car strip beside the outer lanes
