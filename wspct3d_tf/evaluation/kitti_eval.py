@@ -70,52 +70,69 @@ class EvalResult:
         return dataclasses.asdict(self)
 
 
+PAIR_CHUNK = 1 << 20  # candidate pairs scored per batch (bounds memory: ~60 MB per [chunk, 7] array)
+
+
+def _pair_overlaps(gb: np.ndarray, db: np.ndarray, g2d: np.ndarray, d2d: np.ndarray, kinds: set) -> dict:
+    """Overlaps of aligned (gt, det) pairs for each kind. gb, db: [P, 7]; g2d, d2d: [P, 4] -> {kind: [P]}."""
+    out = {}
+    if "bbox" in kinds:
+        out["bbox"] = iou_2d_pairs(d2d, g2d)
+    if kinds & {"bev", "3d"}:
+        ra = 0.5 * np.hypot(gb[:, Box3D.L], gb[:, Box3D.W])
+        rb = 0.5 * np.hypot(db[:, Box3D.L], db[:, Box3D.W])
+        near = np.hypot(gb[:, Box3D.X] - db[:, Box3D.X], gb[:, Box3D.Z] - db[:, Box3D.Z]) <= (ra + rb) * (1 + 1e-9)
+        inter = np.zeros(len(gb))
+        inter[near] = bev_intersection_pairs(db[near][:, _BEV_OF_BOX], gb[near][:, _BEV_OF_BOX])
+        if "bev" in kinds:
+            den = gb[:, Box3D.L] * gb[:, Box3D.W] + db[:, Box3D.L] * db[:, Box3D.W] - inter
+            out["bev"] = np.divide(inter, den, out=np.zeros(len(gb)), where=den > 0)
+        if "3d" in kinds:
+            num = inter * vertical_overlap(db, gb)
+            den = np.prod(gb[:, Box3D.SIZE], 1) + np.prod(db[:, Box3D.SIZE], 1) - num
+            out["3d"] = np.divide(num, den, out=np.zeros(len(gb)), where=den > 0)
+    return out
+
+
 def _class_pairs(gt: FrameSet, dt: FrameSet, cls: str, kinds_needed: set, min_thr: float) -> dict:
     """Candidate pairs of one class and their overlaps for each needed kind.
 
+    Every (object, detection) pair of a frame is scored, in chunks of `PAIR_CHUNK`; only pairs
+    with overlap > `min_thr` are kept.
+
     Returns:
         {"g": [G] gt indices, "d": [D] det indices, "dc_overlap": [D] max DontCare overlap
-         (area of detection), KIND: (pair_gt, pair_det, overlap, rank)}.
+         (area of detection), KIND: (pair_gt, pair_det, overlap, rank) each [P_kind]}.
     """
     g = np.flatnonzero((gt.name == cls) | np.isin(gt.name, P.NEIGHBOURS.get(cls, ())))  # [G]
     # detections of another class take part as ignored ones when small (devkit quirk)
     small = np.trunc(np.abs(dt.height)) < max(P.MIN_HEIGHT)
     d = np.flatnonzero((dt.name == cls) | small)                                       # [D]
     out = {"g": g, "d": d}
+    gb, db = gt.boxes3d[g], dt.boxes3d[d]                                              # [G, 7], [D, 7]
+    g2d, d2d = gt.bbox[g], dt.bbox[d]                                                  # [G, 4], [D, 4]
     ia, ib = frame_pairs(gt.frame[g], dt.frame[d], gt.num_frames)                      # [P]
+    kept = {k: ([], [], []) for k in kinds_needed}
+    for s in range(0, len(ia), PAIR_CHUNK):
+        ca, cb = ia[s:s + PAIR_CHUNK], ib[s:s + PAIR_CHUNK]
+        ovs = _pair_overlaps(gb[ca], db[cb], g2d[ca], d2d[cb], kinds_needed)
+        for kind, ov in ovs.items():
+            keep = ov > min_thr
+            kept[kind][0].append(ca[keep])
+            kept[kind][1].append(cb[keep])
+            kept[kind][2].append(ov[keep])
+    for kind, (pa, pb, po) in kept.items():
+        pa, pb, po = (np.concatenate(x) if x else np.zeros((0,)) for x in (pa, pb, po))
+        pa, pb = pa.astype(np.int64), pb.astype(np.int64)
+        out[kind] = (pa, pb, po, overlap_ranks(pa, po))
     if "bbox" in kinds_needed:
-        ov = iou_2d_pairs(dt.bbox[d][ib], gt.bbox[g][ia])
-        keep = ov > min_thr
-        out["bbox"] = (ia[keep], ib[keep], ov[keep], overlap_ranks(ia[keep], ov[keep]))
         # DontCare: intersection over the detection's own area, max over the frame's regions
         dc = np.flatnonzero(gt.name == P.DONTCARE)
         dd, dg = frame_pairs(dt.frame[d], gt.frame[dc], gt.num_frames)
-        dc_ov = iou_2d_pairs(dt.bbox[d][dd], gt.bbox[dc][dg], criterion="a")
+        dc_ov = iou_2d_pairs(d2d[dd], gt.bbox[dc][dg], criterion="a")
         best = np.zeros(len(d))
         np.maximum.at(best, dd, dc_ov)
         out["dc_overlap"] = best
-    if kinds_needed & {"bev", "3d"}:
-        bg, bd = gt.boxes3d[g][ia], dt.boxes3d[d][ib]                                  # [P, 7]
-        ra = 0.5 * np.hypot(bg[:, Box3D.L], bg[:, Box3D.W])
-        rb = 0.5 * np.hypot(bd[:, Box3D.L], bd[:, Box3D.W])
-        near = (np.hypot(bg[:, Box3D.X] - bd[:, Box3D.X], bg[:, Box3D.Z] - bd[:, Box3D.Z])
-                <= (np.abs(ra) + np.abs(rb)) * (1 + 1e-9))
-        inter = np.zeros(len(ia))
-        inter[near] = bev_intersection_pairs(bd[near][:, _BEV_OF_BOX], bg[near][:, _BEV_OF_BOX])
-        area_g = bg[:, Box3D.L] * bg[:, Box3D.W]
-        area_d = bd[:, Box3D.L] * bd[:, Box3D.W]
-        for kind in ("bev", "3d"):
-            if kind not in kinds_needed:
-                continue
-            if kind == "bev":
-                num, den = inter, area_g + area_d - inter
-            else:
-                num = inter * vertical_overlap(bd, bg)
-                den = np.prod(bg[:, Box3D.SIZE], 1) + np.prod(bd[:, Box3D.SIZE], 1) - num
-            ov = np.zeros(len(ia))
-            np.divide(num, den, out=ov, where=den > 0)
-            keep = ov > min_thr
-            out[kind] = (ia[keep], ib[keep], ov[keep], overlap_ranks(ia[keep], ov[keep]))
     return out
 
 

@@ -9,9 +9,12 @@ one still-unassigned candidate detection (overlap > threshold):
 
 Ties go to the detection that comes first in the file. Order matters only where two objects of a
 frame compete for one detection, so this module works on the sparse list of candidate pairs of
-all frames together: objects whose candidates nobody else wants are matched in one vectorised
-step; competing objects are resolved in rounds (round r takes the r-th competing object of every
-frame), and pass 2 carries all thresholds as a second axis. No Python loop over frames or pairs.
+all frames together. Objects whose candidates nobody else wants are matched in one vectorised
+step for all thresholds (their choice at threshold t is the best-ranked candidate scoring >= t:
+one sorted search per object and threshold). Competing objects are resolved in rounds (round r
+takes the r-th competing object of every frame) with the thresholds as a second axis. No Python
+loop over frames or pairs; the rounds loop runs as often as the most crowded frame has
+competing objects.
 """
 
 from __future__ import annotations
@@ -113,15 +116,20 @@ def _ranges(start: np.ndarray, length: np.ndarray) -> np.ndarray:
     return np.repeat(start - (np.cumsum(length) - length), length) + np.arange(total)
 
 
-def greedy_assign(pair_gt: np.ndarray, pair_det: np.ndarray, key: np.ndarray, available: np.ndarray,
-                  gt_frame: np.ndarray, num_det: int) -> tuple[np.ndarray, np.ndarray]:
+def greedy_assign(pair_gt: np.ndarray, pair_det: np.ndarray, key: np.ndarray, pair_score: np.ndarray,
+                  thresholds: np.ndarray | None, gt_frame: np.ndarray, num_det: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Sequential greedy assignment (each object in order takes its best free candidate).
+
+    At threshold t a pair is available when its detection's score >= thresholds[t] and no earlier
+    object of the frame took that detection.
 
     Args:
         pair_gt: [P] object index of each candidate pair, sorted ascending (objects in file order).
         pair_det: [P] detection index; within an object's pairs, in file order.
         key: [P] preference (higher wins; ties: the earlier pair).
-        available: [P, T] whether the pair may be used at each of T thresholds.
+        pair_score: [P] score of the pair's detection.
+        thresholds: [T] score thresholds, or None for one pass without a threshold (T = 1).
         gt_frame: [G] frame of each object (objects of one frame are consecutive).
         num_det: number of detections (range of pair_det).
 
@@ -129,40 +137,93 @@ def greedy_assign(pair_gt: np.ndarray, pair_det: np.ndarray, key: np.ndarray, av
         seg_gt: [S] the objects that have at least one pair.
         chosen: [S, T] chosen pair index, -1 where the object took nothing.
     """
-    p, t = available.shape
+    t = 1 if thresholds is None else len(thresholds)
     seg_start, seg_len = _segments(pair_gt)
     seg_gt = pair_gt[seg_start]
     chosen = np.full((len(seg_start), t), -1, np.int64)
-    if p == 0:
+    if len(pair_gt) == 0 or t == 0:
         return seg_gt, chosen
     # objects that compete for a detection with another object must go in file order
     shared = np.bincount(pair_det, minlength=num_det)[pair_det] > 1         # [P]
     competing = np.logical_or.reduceat(shared, seg_start)                   # [S]
-    fr = gt_frame[seg_gt]
-    c = competing.astype(np.int64)
-    before = np.cumsum(c) - c                                               # competing objects before
-    first_of_frame = np.r_[True, fr[1:] != fr[:-1]]
-    base = np.maximum.accumulate(np.where(first_of_frame, before, 0))
-    rnd = np.where(competing, before - base, 0)                             # [S] round of each object
+    alone = np.flatnonzero(~competing)
+    if len(alone):
+        chosen[alone] = _assign_alone(seg_start[alone], seg_len[alone], key, pair_score, thresholds)
+    rivals = np.flatnonzero(competing)
+    if len(rivals):
+        chosen[rivals] = _assign_in_rounds(seg_start[rivals], seg_len[rivals], gt_frame[seg_gt[rivals]],
+                                           pair_det, key, pair_score, thresholds, num_det)
+    return seg_gt, chosen
+
+
+def _assign_alone(start: np.ndarray, length: np.ndarray, key: np.ndarray, score: np.ndarray,
+                  thresholds: np.ndarray | None) -> np.ndarray:
+    """Objects whose candidates nobody else wants: at threshold t each takes its best-key pair
+    among those with score >= t, found by one sorted search per (object, threshold).
+
+    Returns:
+        [S, T] chosen pair index or -1.
+    """
+    s = len(start)
+    pidx = _ranges(start, length)                                           # [p]
+    sid = np.repeat(np.arange(s), length)                                   # [p] local object id
+    order = np.lexsort((pidx, -key[pidx], sid))                             # best key first per object
+    pidx_sorted = pidx[order]
+    first = np.cumsum(length) - length                                      # [S] local starts
+    if thresholds is None:
+        return pidx_sorted[first][:, None]
+    # the first pair in key order with score >= thr is the first where the running max of the
+    # scores reaches thr; dense ranks of scores and thresholds make that an integer search
+    values, inverse = np.unique(np.r_[score[pidx_sorted], thresholds], return_inverse=True)
+    r = len(values)
+    rank = inverse[:len(pidx)].astype(np.int64)                             # [p]
+    rank_thr = inverse[len(pidx):].astype(np.int64)                         # [T]
+    running = np.maximum.accumulate(sid * r + rank)                         # [p] resets per object
+    query = np.arange(s)[:, None] * r + rank_thr[None, :]                   # [S, T]
+    pos = np.searchsorted(running, query, side="left")                      # [S, T]
+    ok = pos < (first + length)[:, None]
+    return np.where(ok, pidx_sorted[np.minimum(pos, len(pidx) - 1)], -1)
+
+
+def _assign_in_rounds(start: np.ndarray, length: np.ndarray, frame: np.ndarray, pair_det: np.ndarray,
+                      key: np.ndarray, score: np.ndarray, thresholds: np.ndarray | None,
+                      num_det: int) -> np.ndarray:
+    """Competing objects: round r resolves the r-th competing object of every frame at once.
+
+    Args:
+        start, length: [S] pair ranges of the objects, in file order.
+        frame: [S] their frames.
+
+    Returns:
+        [S, T] chosen pair index or -1.
+    """
+    s = len(start)
+    t = 1 if thresholds is None else len(thresholds)
+    first_of_frame = np.r_[True, frame[1:] != frame[:-1]]
+    idx = np.arange(s)
+    rnd = idx - np.maximum.accumulate(np.where(first_of_frame, idx, 0))     # [S] rank within frame
     assigned = np.zeros((num_det, t), bool)
+    chosen = np.full((s, t), -1, np.int64)
     keyf = key.astype(np.float64)
     for r in range(int(rnd.max()) + 1):
         segs = np.flatnonzero(rnd == r)
-        lens = seg_len[segs]
-        pidx = _ranges(seg_start[segs], lens)                               # [p_r]
+        lens = length[segs]
+        pidx = _ranges(start[segs], lens)                                   # [p_r]
         loc = np.cumsum(lens) - lens                                        # [s_r] local starts
-        av = available[pidx] & ~assigned[pair_det[pidx]]                    # [p_r, T]
+        av = ~assigned[pair_det[pidx]]                                      # [p_r, T]
+        if thresholds is not None:
+            av &= score[pidx][:, None] >= thresholds[None, :]
         k = np.where(av, keyf[pidx][:, None], -np.inf)
         best = np.maximum.reduceat(k, loc, axis=0)                          # [s_r, T]
         hit = av & (k == np.repeat(best, lens, axis=0))
         pos = np.where(hit, np.arange(len(pidx))[:, None], len(pidx))
-        first = np.minimum.reduceat(pos, loc, axis=0)                       # [s_r, T]
-        ok = first < len(pidx)
-        pick = np.where(ok, pidx[np.minimum(first, len(pidx) - 1)], -1)
+        firsthit = np.minimum.reduceat(pos, loc, axis=0)                    # [s_r, T]
+        ok = firsthit < len(pidx)
+        pick = np.where(ok, pidx[np.minimum(firsthit, len(pidx) - 1)], -1)
         chosen[segs] = pick
         rows, cols = np.nonzero(ok)
         assigned[pair_det[pick[rows, cols]], cols] = True
-    return seg_gt, chosen
+    return chosen
 
 
 @dataclasses.dataclass
@@ -195,8 +256,8 @@ def first_pass_scores(pair_gt, pair_det, gt_flag, det_flag, det_score, gt_frame)
     Returns:
         [K] scores of the matches of valid objects with valid detections.
     """
-    avail = np.ones((len(pair_gt), 1), bool)
-    seg_gt, chosen = greedy_assign(pair_gt, pair_det, det_score[pair_det], avail, gt_frame, len(det_flag))
+    seg_gt, chosen = greedy_assign(pair_gt, pair_det, det_score[pair_det], det_score[pair_det], None, gt_frame,
+                                   len(det_flag))
     c = chosen[:, 0]
     m = c >= 0
     d = pair_det[c[m]]
@@ -227,8 +288,8 @@ def second_pass(pair_gt, pair_det, overlap_rank, gt_flag, det_flag, det_score, g
     # valid candidates by overlap, before any ignored one (then the first ignored in file order)
     valid_pair = det_flag[pair_det] == 0
     key = np.where(valid_pair, 2 * big - overlap_rank, big - np.arange(p))
-    avail = det_score[pair_det][:, None] >= thresholds[None, :]              # [P, T]
-    seg_gt, chosen = greedy_assign(pair_gt, pair_det, key, avail, gt_frame, len(det_flag))
+    seg_gt, chosen = greedy_assign(pair_gt, pair_det, key, det_score[pair_det], thresholds, gt_frame,
+                                   len(det_flag))
     took = chosen >= 0                                                       # [S, T]
     cd = pair_det[np.where(took, chosen, 0)]                                 # [S, T] chosen detection
     g_valid = (gt_flag[seg_gt] == 0)[:, None]
