@@ -241,6 +241,7 @@ class SyntheticConfig:
     range_noise: float = 0.02             # m, 2 cm (HDL-64E datasheet accuracy)
     dropout: float = 0.05                 # random ray drop-outs (ours)
     glass_dropout: float = 0.6            # extra drop-out on car windows: glass returns little (ours)
+    foliage_dropout: float = 0.35         # extra drop-out on tree crowns: leaves return partly (ours)
     reflectance_noise: float = 0.03       # std of per-point reflectance noise (ours)
     sensor_height: float = 1.73           # m (KITTI mount)
     # --- road
