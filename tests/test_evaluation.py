@@ -533,3 +533,13 @@ def test_small_detection_quirks_of_the_devkit():
         res = _one_frame(gt, [{**small, "score": 0.7}, {**valid, "score": 0.8}], iou_thresholds=(0.5,),
                          kinds=("bev",))
         assert ap_of(res.ap, "bev", 0.5, "R11")[0] == pytest.approx(100 / 11), small_type
+
+
+def test_benchmark_function_runs_on_a_few_frames():
+    from wspct3d_tf.evaluation.benchmark import benchmark_evaluation, synthetic_annotations
+
+    gts, dts = synthetic_annotations(8, seed=3)
+    assert len(gts) == len(dts) == 8 and sum(len(g) for g in gts) > 0
+    out = benchmark_evaluation(num_frames=8, seed=3)
+    assert out["frames"] == 8 and out["wall_s"] > 0 and out["peak_rss_mb"] > 0
+    assert 0.0 <= out["ap_moderate_3d_R40_0.5"] <= 100.0
