@@ -247,9 +247,9 @@ class SyntheticConfig:
     # --- road
     max_road_tilt_deg: float = 0.5        # per axis (pitch, roll): <= ~0.7 deg overall (ours: KITTI roads are near level)
     max_road_offset: float = 0.05         # m, random road height offset under the sensor (ours)
+    max_street_yaw_deg: float = 10.0      # street direction vs the ego heading, +- (ours: gentle bends)
     lane_width: float = 3.5               # m, typical urban lane
     parking_width: float = 2.3            # m, parked-car strip beside the outer lanes
-    max_street_yaw_deg: float = 10.0      # street direction vs the ego heading, +- (ours: gentle bends)
     # --- objects per frame, [min, max] inclusive
     cars_per_frame: list = dataclasses.field(default_factory=lambda: [4, 12])
     vans_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
@@ -257,10 +257,10 @@ class SyntheticConfig:
     cyclists_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
     poles_per_frame: list = dataclasses.field(default_factory=lambda: [2, 8])
     clutter_per_frame: list = dataclasses.field(default_factory=lambda: [2, 8])
+    trees_per_frame: list = dataclasses.field(default_factory=lambda: [0, 10])
     # --- sizes h, w, l (m): KITTI training-set means and spreads
     car_size_mean: list = dataclasses.field(default_factory=lambda: [1.53, 1.63, 3.88])
     car_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.1, 0.4])
-    trees_per_frame: list = dataclasses.field(default_factory=lambda: [0, 10])
     van_size_mean: list = dataclasses.field(default_factory=lambda: [2.21, 1.90, 5.08])
     van_size_std: list = dataclasses.field(default_factory=lambda: [0.15, 0.1, 0.4])
     pedestrian_size_mean: list = dataclasses.field(default_factory=lambda: [1.76, 0.66, 0.84])
@@ -276,8 +276,8 @@ class SyntheticConfig:
     dontcare_max_height_px: float = 20.0  # 2D box shorter than this ...
     dontcare_max_points: int = 30         # ... and fewer LiDAR returns -> DontCare
     min_visible_fraction: float = 0.05    # objects less visible in the image are not labelled
-    occlusion_levels: list = dataclasses.field(default_factory=lambda: [0.15, 0.5])
     label_margin: float = 0.05            # m, object surfaces sit this far inside the label box (ours)
+    occlusion_levels: list = dataclasses.field(default_factory=lambda: [0.15, 0.5])
     # ^ occluded pixel fraction below [0] -> 0 (visible), below [1] -> 1 (partly), else 2
     # --- camera
     image_noise: float = 3.0              # grey levels, sensor noise std (ours)
