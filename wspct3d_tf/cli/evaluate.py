@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.config import load_config
 from wspct3d_tf.errors import WSPCT3DError
 
 
@@ -15,15 +16,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder of NNNNNN.txt result files (or its data/ subfolder, devkit layout); "
                         "a frame without a file has no detections")
     p.add_argument("--split", default=None, help="split file (frame ids); default: every label file")
-    p.add_argument("--classes", nargs="+", default=["Car"], help="classes to report (default: Car)")
+    p.add_argument("--config", default=None, help="YAML config whose eval: section gives the defaults")
+    p.add_argument("--classes", nargs="+", default=None, help="classes to report (default: eval.classes, Car)")
     p.add_argument("--trained-classes", nargs="+", default=None,
                    help="classes the detector was trained for (default: those in the results); "
                         "others are reported as 'not trained'")
-    p.add_argument("--iou", nargs="+", type=float, default=[0.3, 0.5], help="IoU thresholds (default 0.3 0.5)")
-    p.add_argument("--metric", choices=["R11", "R40", "both"], default="both",
-                   help="R11 (11 recall points, VS3D / paper tables) or R40 (40 points) or both")
-    p.add_argument("--kinds", nargs="+", default=["bbox", "bev", "3d", "aos"],
-                   choices=["bbox", "bev", "3d", "aos"], help="what to evaluate (default: all)")
+    p.add_argument("--iou", nargs="+", type=float, default=None,
+                   help="IoU thresholds (default: eval.iou_thresholds, 0.3 0.5)")
+    p.add_argument("--metric", choices=["R11", "R40", "both"], default=None,
+                   help="R11 (11 recall points, VS3D / paper tables), R40 (40 points) or both "
+                        "(default: eval.metrics, both)")
+    p.add_argument("--kinds", nargs="+", default=None, choices=["bbox", "bev", "3d", "aos"],
+                   help="what to evaluate (default: eval.kinds, all four)")
     p.add_argument("--json", default=None, help="write results (AP, curves, counts) to this JSON file")
     p.add_argument("--plot-dir", default=None, help="write PR curves as PNG here")
     return p
@@ -34,11 +38,15 @@ def main(argv: list[str] | None = None) -> int:
     from wspct3d_tf.evaluation.kitti_eval import run_evaluation
     from wspct3d_tf.evaluation.report import format_table, write_json
 
-    metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
     try:
-        res = run_evaluation(args.label_dir, args.result_dir, args.split, classes=args.classes,
-                             iou_thresholds=args.iou, metrics=metrics, kinds=args.kinds,
-                             trained_classes=args.trained_classes)
+        cfg = load_config(args.config).eval
+        if args.metric is None:
+            metrics = list(cfg.metrics)
+        else:
+            metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
+        res = run_evaluation(args.label_dir, args.result_dir, args.split, classes=args.classes or cfg.classes,
+                             iou_thresholds=args.iou or cfg.iou_thresholds, metrics=metrics,
+                             kinds=args.kinds or cfg.kinds, trained_classes=args.trained_classes)
         print(format_table(res))
         if args.json:
             write_json(res, args.json)
