@@ -56,3 +56,17 @@ def test_nms_2d_tf_matches_numpy(rng):
     ref = nms_2d(boxes, scores, 0.5, max_output=10)
     got = np.asarray(nms_2d_tf(boxes, scores, 0.5, 10))
     np.testing.assert_array_equal(got, ref)
+
+
+def test_nms_row_mode_equals_matrix_mode(rng, monkeypatch):
+    import wspct3d_tf.geometry.nms as nms_mod
+
+    xy = rng.uniform(0, 200, (300, 2))
+    boxes = np.c_[xy, xy + rng.uniform(5, 40, (300, 2))]
+    bev = np.c_[rng.uniform(-20, 20, (300, 2)), rng.uniform(1, 5, (300, 2)), rng.uniform(-np.pi, np.pi, 300)]
+    scores = rng.uniform(size=300)
+    ref2d, refbev = nms_2d(boxes, scores, 0.3), nms_bev(bev, scores, 0.3)
+    monkeypatch.setattr(nms_mod, "MATRIX_MAX_BOXES", 10)
+    np.testing.assert_array_equal(nms_2d(boxes, scores, 0.3), ref2d)
+    np.testing.assert_array_equal(nms_bev(bev, scores, 0.3), refbev)
+    assert 10 < len(ref2d) < 300 and 10 < len(refbev) < 300

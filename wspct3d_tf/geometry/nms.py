@@ -4,9 +4,9 @@ Greedy NMS (the definition `tf.image.non_max_suppression` implements): visit box
 decreasing score (ties: lower index first), keep a box unless its IoU with an already kept box
 is strictly greater than `iou_threshold`, stop after `max_output` kept boxes.
 
-The numpy versions compute the [N, N] IoU matrix once (vectorised) and then walk the score
-order; the walk touches each kept box once and each suppressed box once, all as vectorised row
-operations, so there is no Python loop over box pairs. `nms_2d_tf` is the graph version for
+The numpy versions compute the [N, N] IoU matrix once (vectorised; for more than
+`MATRIX_MAX_BOXES` boxes one IoU row per kept box instead, so memory stays O(N)) and then walk
+the score order with vectorised row operations: no Python loop over box pairs. `nms_2d_tf` is the graph version for
 `tf.data` / `tf.function` code.
 """
 
@@ -18,14 +18,22 @@ from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.geometry.iou import iou_2d, rotated_iou_bev
 
 
-def _greedy(iou: np.ndarray, scores: np.ndarray, iou_threshold: float, max_output: int | None,
+MATRIX_MAX_BOXES = 2048  # above this, IoU rows are computed per kept box (memory O(N), not O(N^2))
+
+
+def _greedy(iou_rows, n: int, scores: np.ndarray, iou_threshold: float, max_output: int | None,
             score_threshold: float | None) -> np.ndarray:
-    """Greedy walk over a precomputed [N, N] IoU matrix -> kept indices [K] int64."""
-    n = len(scores)
+    """Greedy walk by decreasing score -> kept indices [K] int64.
+
+    Args:
+        iou_rows: callable(index array [R]) -> [R, N] IoU of those boxes with all boxes.
+        n: number of boxes N.
+    """
     order = np.argsort(-scores, kind="stable")                 # [N] best first, ties by index
     if score_threshold is not None:
         order = order[scores[order] > score_threshold]
     limit = n if max_output is None else int(max_output)
+    full = iou_rows(np.arange(n)) if n <= MATRIX_MAX_BOXES else None  # [N, N] when small
     suppressed = np.zeros(n, dtype=bool)
     keep = []
     for i in order:
@@ -34,7 +42,8 @@ def _greedy(iou: np.ndarray, scores: np.ndarray, iou_threshold: float, max_outpu
         if suppressed[i]:
             continue
         keep.append(i)
-        suppressed |= iou[i] > iou_threshold
+        row = full[i] if full is not None else iou_rows(np.array([i]))[0]
+        suppressed |= row > iou_threshold
     return np.asarray(keep, dtype=np.int64)
 
 
@@ -65,7 +74,7 @@ def nms_2d(boxes, scores, iou_threshold: float, max_output: int | None = None,
     b, s = _check(boxes, scores, (4,), "nms_2d")
     if len(b) == 0:
         return np.zeros((0,), np.int64)
-    return _greedy(iou_2d(b, b), s, iou_threshold, max_output, score_threshold)
+    return _greedy(lambda idx: iou_2d(b[idx], b), len(b), s, iou_threshold, max_output, score_threshold)
 
 
 def nms_bev(boxes, scores, iou_threshold: float, max_output: int | None = None,
@@ -87,7 +96,8 @@ def nms_bev(boxes, scores, iou_threshold: float, max_output: int | None = None,
         b = b[:, [Box3D.X, Box3D.Z, Box3D.L, Box3D.W, Box3D.RY]]
     if len(b) == 0:
         return np.zeros((0,), np.int64)
-    return _greedy(rotated_iou_bev(b, b), s, iou_threshold, max_output, score_threshold)
+    return _greedy(lambda idx: rotated_iou_bev(b[idx], b), len(b), s, iou_threshold, max_output,
+                   score_threshold)
 
 
 def nms_2d_tf(boxes, scores, iou_threshold: float, max_output: int):
