@@ -250,6 +250,16 @@ class SyntheticConfig:
     max_street_yaw_deg: float = 10.0      # street direction vs the ego heading, +- (ours: gentle bends)
     lane_width: float = 3.5               # m, typical urban lane
     parking_width: float = 2.3            # m, parked-car strip beside the outer lanes
+    lanes_left: list = dataclasses.field(default_factory=lambda: [1, 2])   # lanes left of the ego lane
+    lanes_right: list = dataclasses.field(default_factory=lambda: [0, 1])  # lanes right of the ego lane
+    sidewalk_width: list = dataclasses.field(default_factory=lambda: [2.0, 4.0])  # m
+    wall_fraction: float = 0.2            # share of street sides with a low wall before the buildings
+    building_length: list = dataclasses.field(default_factory=lambda: [6.0, 25.0])  # m along the street
+    building_depth: list = dataclasses.field(default_factory=lambda: [8.0, 15.0])   # m
+    building_height: list = dataclasses.field(default_factory=lambda: [4.0, 16.0])  # m
+    building_setback: list = dataclasses.field(default_factory=lambda: [0.0, 3.0])  # m behind the sidewalk
+    pole_height: list = dataclasses.field(default_factory=lambda: [3.5, 7.0])       # m
+    furniture_z_range: list = dataclasses.field(default_factory=lambda: [-40.0, 80.0])  # m, poles/clutter/trees
     # --- objects per frame, [min, max] inclusive
     cars_per_frame: list = dataclasses.field(default_factory=lambda: [4, 12])
     vans_per_frame: list = dataclasses.field(default_factory=lambda: [0, 2])
@@ -271,7 +281,12 @@ class SyntheticConfig:
     min_distance: float = 5.0             # m, objects ahead placed 5..60 m away (ours)
     max_distance: float = 60.0
     behind_fraction: float = 0.2          # share of cars placed behind the ego car (unlabelled)
+    behind_max_distance: float = 40.0     # m, how far behind
     random_yaw_fraction: float = 0.15     # share of cars at a uniformly random yaw
+    driving_fraction: float = 0.4         # share of cars driving in lanes; the rest park
+    parked_forward_fraction: float = 0.7  # parked cars facing the ego direction
+    person_max_distance: float = 45.0     # m, pedestrians and cyclists placed up to here
+    crossing_fraction: float = 0.2        # pedestrians on the road instead of a sidewalk
     # --- labels (KITTI conventions)
     dontcare_max_height_px: float = 20.0  # 2D box shorter than this ...
     dontcare_max_points: int = 30         # ... and fewer LiDAR returns -> DontCare
