@@ -23,6 +23,11 @@ from wspct3d_tf.data.synthetic.scene import Scene
 from wspct3d_tf.geometry.boxes import alpha_from_rotation, project_boxes_to_image
 
 
+def _area(b: np.ndarray) -> np.ndarray:
+    """[M, 4] boxes -> [M] areas (0 for empty)."""
+    return np.maximum(b[:, 2] - b[:, 0], 0) * np.maximum(b[:, 3] - b[:, 1], 0)
+
+
 def make_labels(scene: Scene, calib: Calibration, cfg: SyntheticConfig, visible_px: np.ndarray,
                 own_px: np.ndarray, point_counts: np.ndarray) -> ObjectLabels:
     """Build the frame's labels.
@@ -45,8 +50,7 @@ def make_labels(scene: Scene, calib: Calibration, cfg: SyntheticConfig, visible_
     shape = (cfg.image_height, cfg.image_width)
     b2d, valid = project_boxes_to_image(boxes, calib.P2, shape)
     raw, _ = project_boxes_to_image(boxes, calib.P2, None)
-    area = lambda b: np.maximum(b[:, 2] - b[:, 0], 0) * np.maximum(b[:, 3] - b[:, 1], 0)  # noqa: E731
-    trunc = np.clip(1.0 - area(b2d) / np.maximum(area(raw), 1e-9), 0.0, 1.0)
+    trunc = np.clip(1.0 - _area(b2d) / np.maximum(_area(raw), 1e-9), 0.0, 1.0)
     own = own_px[idx].astype(np.float64)
     vis_frac = np.where(own > 0, visible_px[idx] / np.maximum(own, 1), 0.0)
     keep = valid & (own > 0) & (vis_frac >= cfg.min_visible_fraction)

@@ -10,6 +10,10 @@ The street runs along its own z axis, turned by a small random `street_yaw` from
 the camera's (forward): lanes of `lane_width`, parking strips, sidewalks, then
 building blocks. Right-hand traffic: lanes left of the ego lane carry oncoming cars.
 
+Layout numbers (lanes, distances, shares, building sizes) are `SyntheticConfig`
+values; the proportions inside one object (cabin length, wheel places, crown
+blobs) are fixed in its builder.
+
 Geometry values are rounded to 0.01 (the precision of a KITTI label line), so a label
 written to text describes exactly the object that was ray-cast and rendered.
 """
@@ -242,12 +246,13 @@ def _plain(kind: str, box: np.ndarray, color, reflectance: float, style: int = S
 
 def sample_road(rng: np.random.Generator, cfg: SyntheticConfig) -> RoadLayout:
     lw = cfg.lane_width
-    n_left, n_right = int(rng.integers(1, 3)), int(rng.integers(0, 2))
+    n_left = int(rng.integers(cfg.lanes_left[0], cfg.lanes_left[1] + 1))
+    n_right = int(rng.integers(cfg.lanes_right[0], cfg.lanes_right[1] + 1))
     lane_lines = np.array([-(k + 0.5) * lw for k in range(n_left)] + [(k + 0.5) * lw for k in range(n_right)])
     edges = np.array([-(n_left + 0.5) * lw, (n_right + 0.5) * lw])
     lane_lines = lane_lines[(lane_lines > edges[0] + 0.1) & (lane_lines < edges[1] - 0.1)]
     road = edges + np.array([-cfg.parking_width, cfg.parking_width])
-    sidewalk = road + np.array([-rng.uniform(2.0, 4.0), rng.uniform(2.0, 4.0)])
+    sidewalk = road + np.array([-rng.uniform(*cfg.sidewalk_width), rng.uniform(*cfg.sidewalk_width)])
     return RoadLayout(lane_lines=lane_lines, edge_lines=edges, road_edges=road, sidewalk_edges=sidewalk,
                       dash_phase=float(rng.uniform(0, 12)))
 
@@ -299,7 +304,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         calib: calibration (places the road under the LiDAR).
 
     Returns:
-        A `Scene`; labelled objects come first in drawing order of placement.
+        A `Scene`: labelled objects first (in placement order), then poles, clutter,
+        trees, walls and buildings.
     """
     road = sample_road(rng, cfg)
     scene = Scene(plane=sample_plane(rng, cfg, calib), road=road, objects=[],
@@ -311,7 +317,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
 
     def z_sample() -> float:
         if rng.random() < cfg.behind_fraction:
-            return float(-rng.uniform(cfg.min_distance, 40.0))
+            return float(-rng.uniform(cfg.min_distance, cfg.behind_max_distance))
         return float(rng.uniform(cfg.min_distance, cfg.max_distance))
 
     def vehicle_proposal(kind: str):
@@ -325,12 +331,12 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
             if r < cfg.random_yaw_fraction:
                 x = rng.uniform(road.edge_lines[0] - cfg.parking_width, road.edge_lines[1] + cfg.parking_width)
                 return x, z, size, rng.uniform(-np.pi, np.pi)
-            if r < 0.55:  # driving in a lane
+            if r < cfg.random_yaw_fraction + cfg.driving_fraction:  # driving in a lane
                 x = lanes[rng.integers(len(lanes))] + rng.normal(0, 0.25)
                 heading = np.pi / 2 if x < -lw / 2 else -np.pi / 2  # oncoming on the left
             else:  # parked
                 x = parking[rng.integers(2)] + rng.normal(0, 0.15)
-                heading = -np.pi / 2 if rng.random() < 0.7 else np.pi / 2
+                heading = -np.pi / 2 if rng.random() < cfg.parked_forward_fraction else np.pi / 2
             return x, z, size, _wrap(heading + rng.normal(0, 0.04))
         return propose
 
@@ -343,18 +349,19 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     def person_proposal():
         size = _size(rng, cfg.pedestrian_size_mean, cfg.pedestrian_size_std)
         side = int(rng.integers(2))
-        if rng.random() < 0.8:  # on a sidewalk
+        if rng.random() >= cfg.crossing_fraction:  # on a sidewalk
             x = rng.uniform(*sorted([road.road_edges[side], road.sidewalk_edges[side]]))
         else:  # crossing
             x = rng.uniform(road.edge_lines[0], road.edge_lines[1])
-        return x, float(rng.uniform(cfg.min_distance, 45.0)), size, rng.uniform(-np.pi, np.pi)
+        return x, float(rng.uniform(cfg.min_distance, cfg.person_max_distance)), size, rng.uniform(-np.pi, np.pi)
 
     def cyclist_proposal():
         size = _size(rng, cfg.cyclist_size_mean, cfg.cyclist_size_std)
         side = int(rng.integers(2))
         x = road.edge_lines[side] + (0.8 if side == 0 else -0.8) + rng.normal(0, 0.2)
         heading = np.pi / 2 if side == 0 else -np.pi / 2
-        return x, float(rng.uniform(cfg.min_distance, 45.0)), size, _wrap(heading + rng.normal(0, 0.1))
+        return (x, float(rng.uniform(cfg.min_distance, cfg.person_max_distance)), size,
+                _wrap(heading + rng.normal(0, 0.1)))
 
     for _ in range(int(rng.integers(cfg.pedestrians_per_frame[0], cfg.pedestrians_per_frame[1] + 1))):
         placer.try_add(lambda b: make_person("Pedestrian", b, rng, cfg.label_margin), person_proposal)
@@ -365,7 +372,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     def pole_proposal():
         side = int(rng.integers(2))
         x = road.road_edges[side] + (-0.4 if side == 0 else 0.4)
-        return x, float(rng.uniform(-40, 80)), np.array([rng.uniform(3.5, 7.0), 0.22, 0.22]), 0.0
+        return x, float(rng.uniform(*cfg.furniture_z_range)), np.array([rng.uniform(*cfg.pole_height), 0.22, 0.22]), 0.0
 
     def clutter_proposal():
         side = int(rng.integers(2))
@@ -375,7 +382,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         else:  # hedge / bush
             size = np.array([rng.uniform(0.5, 1.5), rng.uniform(0.6, 1.4), rng.uniform(1.0, 4.0)])
         x = np.clip(rng.uniform(lo, hi), lo + size[1] / 2, hi - size[1] / 2)
-        return x, float(rng.uniform(-40, 80)), size, _wrap(-np.pi / 2 + rng.normal(0, 0.1))
+        return x, float(rng.uniform(*cfg.furniture_z_range)), size, _wrap(-np.pi / 2 + rng.normal(0, 0.1))
 
     for _ in range(int(rng.integers(cfg.poles_per_frame[0], cfg.poles_per_frame[1] + 1))):
         placer.try_add(lambda b: _plain("Pole", b, [120, 122, 118], 0.35), pole_proposal, tries=5)
@@ -389,7 +396,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
         side = int(rng.integers(2))
         lo, hi = sorted([road.road_edges[side], road.sidewalk_edges[side]])
         for _try in range(5):  # only the trunk must stay clear: crowns overhang cars and poles
-            x, z = (float(v) for v in scene.to_camera(rng.uniform(lo + 0.5, hi - 0.5), rng.uniform(-40, 80)))
+            x, z = (float(v) for v in scene.to_camera(rng.uniform(lo + 0.5, hi - 0.5),
+                                                      rng.uniform(*cfg.furniture_z_range)))
             trunk = np.round(np.array([x, z, 0.6, 0.6, 0.0]), 2)
             if not bev_overlaps(trunk, np.array(placer.rects)):
                 placer.rects.append(trunk)
@@ -400,7 +408,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     for side in (0, 1):
         sign = -1.0 if side == 0 else 1.0
         edge = road.sidewalk_edges[side]
-        if rng.random() < 0.2:
+        if rng.random() < cfg.wall_fraction:
             h = rng.uniform(0.8, 2.0)
             z0, z1 = -60.0, 100.0
             x, z = scene.to_camera(edge + sign * 0.2, 20.0)
@@ -409,10 +417,10 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
             edge = edge + sign * rng.uniform(3.0, 10.0)
         z = -60.0
         while z < 110.0:
-            length = rng.uniform(6.0, 25.0)
-            depth = rng.uniform(8.0, 15.0)
-            setback = rng.uniform(0.0, 3.0)
-            h = rng.uniform(4.0, 16.0)
+            length = rng.uniform(*cfg.building_length)
+            depth = rng.uniform(*cfg.building_depth)
+            setback = rng.uniform(*cfg.building_setback)
+            h = rng.uniform(*cfg.building_height)
             x, zc = scene.to_camera(edge + sign * (setback + depth / 2), z + length / 2)
             box = _round(np.array([x, scene.road_y(x, zc), zc, h, depth, length, -np.pi / 2 + scene.street_yaw]))
             color = BUILDING_COLORS[rng.integers(len(BUILDING_COLORS))] + rng.normal(0, 8, 3)
