@@ -78,19 +78,21 @@ def draw_boxes_2d(img: np.ndarray, boxes2d, color=colors.DONTCARE, thickness: in
 
 
 def draw_points_on_image(img: np.ndarray, points_velo: np.ndarray, calib: Calibration, max_depth: float = 70.0,
-                         radius: int = 1) -> np.ndarray:
-    """Project LiDAR points into the image, coloured by depth (near red .. far blue). Returns a new image."""
+                         point_size: int = 2) -> np.ndarray:
+    """Project LiDAR points into the image as squares coloured by depth (near red .. far blue).
+
+    Far points are drawn first so near ones stay on top. Returns a new image.
+    """
     out = np.ascontiguousarray(img).copy()
     h, w = out.shape[:2]
     uv, depth = calib.velo_to_image(np.asarray(points_velo)[:, :3])
     ok = (depth > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    col = colors.height_colors(max_depth - depth[ok], 0.0, max_depth)
-    px = np.floor(uv[ok]).astype(np.int64)
-    if radius <= 1:
-        out[px[:, 1], px[:, 0]] = col
-    else:
-        for (x, y), c in zip(px, col):
-            cv2.circle(out, (int(x), int(y)), radius, tuple(int(v) for v in c), -1)
+    order = np.argsort(-depth[ok], kind="stable")
+    px = np.floor(uv[ok][order]).astype(np.int64)
+    col = colors.height_colors(max_depth - depth[ok][order], 0.0, max_depth)
+    for dy in range(point_size):
+        for dx in range(point_size):
+            out[np.minimum(px[:, 1] + dy, h - 1), np.minimum(px[:, 0] + dx, w - 1)] = col
     return out
 
 
