@@ -82,3 +82,15 @@ def test_frame_picture_and_save(tmp_path):
     path = save_picture(tmp_path / "p.png", pic, color_bits=5)
     back = read_image(path)
     assert back.shape == pic.shape and len(np.unique(back[..., 0] & 0x07)) == 1  # low bits constant
+
+
+def test_points_on_image_land_on_their_projection():
+    from wspct3d_tf.visualization.overlay import draw_points_on_image
+
+    calib = default_calibration()
+    rect = np.array([[2.0, 1.0, 10.0], [-3.0, 0.5, -5.0]])  # the second is behind the camera
+    velo = calib.rect_to_velo_points(rect)
+    out = draw_points_on_image(np.zeros((375, 1242, 3), np.uint8), np.c_[velo, [0.1, 0.1]], calib, point_size=1)
+    uv, _ = calib.rect_to_image(rect[:1])
+    u, v = np.floor(uv[0]).astype(int)
+    assert out[v, u].any() and np.count_nonzero(out.any(-1)) == 1
