@@ -29,7 +29,7 @@ from wspct3d_tf.geometry.boxes import BEV, Box3D, bev_corners
 _CRITERIA = ("union", "a", "b")
 _MAX_VERTS = 8          # 4 + one per clip edge: capacity of the clipped polygon
 _INSIDE_EPS = 1e-12     # relative tolerance of the half-plane test (numerical, ours)
-PAIR_CHUNK = 1 << 18    # pairs clipped per batch: 262k pairs x 8 verts x 2 floats ~ 34 MB per array
+PAIR_CHUNK = 1 << 18    # pairs clipped per batch: 262k pairs x 16 candidates ~ 34 MB per array
 DENSE_CHUNK = 1 << 22   # entries of an [M, N] block tested at once (~32 MB per float64 array)
 
 
@@ -102,57 +102,60 @@ def _iou_2d_block(a: np.ndarray, b: np.ndarray, criterion: str) -> np.ndarray:
 
 # --------------------------------------------------------------------------- rotated BEV
 
-def _clip_polygons(subject: np.ndarray, clip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sutherland-Hodgman: clip convex polygons by convex counter-clockwise quadrilaterals.
+def _clipped_area(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: area of convex polygons clipped by convex counter-clockwise quadrilaterals.
+
+    Polygons are kept as [P, 8] x and z arrays with a vertex count; slots past the count repeat
+    vertex 0, which adds nothing to the shoelace area. Each clip edge keeps, per polygon edge
+    (cur -> nxt), the crossing point when the edge crosses the line and `nxt` when it is inside,
+    then packs the survivors to the front (cumulative-sum positions).
 
     Args:
         subject: [P, 4, 2] counter-clockwise corners.
         clip: [P, 4, 2] counter-clockwise corners.
 
     Returns:
-        verts: [P, 8, 2] clipped polygon; slots past `count` repeat vertex 0 (zero-area padding).
-        count: [P] int vertex counts (0 for an empty intersection).
+        [P] intersection areas.
     """
     p = len(subject)
-    verts = np.zeros((p, _MAX_VERTS, 2))
-    verts[:, :4] = subject
-    verts[:, 4:] = subject[:, :1]
+    xs = np.empty((p, _MAX_VERTS))
+    zs = np.empty((p, _MAX_VERTS))
+    xs[:, :4], zs[:, :4] = subject[..., 0], subject[..., 1]
+    xs[:, 4:], zs[:, 4:] = subject[:, :1, 0], subject[:, :1, 1]
     count = np.full(p, 4)
     slot = np.arange(_MAX_VERTS)
     scale = np.abs(clip).max(axis=(1, 2)) + np.abs(subject).max(axis=(1, 2)) + 1.0  # [P]
+    eps = (_INSIDE_EPS * scale * scale)[:, None]          # cross products scale with length^2
     for e in range(4):
-        e0 = clip[:, e]                      # [P, 2]
-        ed = clip[:, (e + 1) % 4] - e0       # [P, 2]
-        eps = _INSIDE_EPS * scale * scale    # cross products scale with length^2
-        cur = verts                          # [P, 8, 2]
-        nxt = np.roll(verts, -1, axis=1)     # slot count-1 -> slot count holds vertex 0
-        nxt[:, -1] = verts[:, 0]
-        d_cur = ed[:, None, 0] * (cur[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (cur[..., 0] - e0[:, None, 0])
-        d_nxt = np.roll(d_cur, -1, axis=1)
-        d_nxt[:, -1] = d_cur[:, 0]
-        live = slot[None, :] < count[:, None]           # [P, 8]
-        in_cur = d_cur >= -eps[:, None]
-        in_nxt = d_nxt >= -eps[:, None]
-        cross = live & (in_cur != in_nxt)
-        den = d_cur - d_nxt
-        t = np.clip(np.divide(d_cur, den, out=np.zeros_like(den), where=den != 0), 0.0, 1.0)
-        inter = cur + t[..., None] * (nxt - cur)        # [P, 8, 2]
-        keep_nxt = live & in_nxt
-        cand = np.stack([inter, nxt], axis=2).reshape(p, 2 * _MAX_VERTS, 2)   # [P, 16, 2]
-        mask = np.stack([cross, keep_nxt], axis=2).reshape(p, 2 * _MAX_VERTS)  # [P, 16]
-        order = np.argsort(~mask, axis=1, kind="stable")[:, :_MAX_VERTS]
-        verts = np.take_along_axis(cand, order[..., None], axis=1)            # [P, 8, 2]
+        ex0, ez0 = clip[:, e, 0:1], clip[:, e, 1:2]       # [P, 1]
+        edx = clip[:, (e + 1) % 4, 0:1] - ex0
+        edz = clip[:, (e + 1) % 4, 1:2] - ez0
+        nx, nz = np.roll(xs, -1, axis=1), np.roll(zs, -1, axis=1)  # slot count-1 -> slot count = vertex 0
+        d = edx * (zs - ez0) - edz * (xs - ex0)           # [P, 8] > 0: left of the edge (inside)
+        dn = np.roll(d, -1, axis=1)
+        live = slot < count[:, None]
+        in_cur, in_nxt = d >= -eps, dn >= -eps
+        den = d - dn
+        t = np.clip(np.divide(d, den, out=np.zeros_like(den), where=den != 0), 0.0, 1.0)
+        mask = np.empty((p, 2 * _MAX_VERTS), bool)        # per slot: [crossing, nxt]
+        mask[:, 0::2] = live & (in_cur != in_nxt)
+        mask[:, 1::2] = live & in_nxt
+        cx = np.empty((p, 2 * _MAX_VERTS))
+        cz = np.empty((p, 2 * _MAX_VERTS))
+        cx[:, 0::2], cx[:, 1::2] = xs + t * (nx - xs), nx
+        cz[:, 0::2], cz[:, 1::2] = zs + t * (nz - zs), nz
+        pos = np.cumsum(mask, axis=1) - 1
+        r, c = np.nonzero(mask & (pos < _MAX_VERTS))
         count = np.minimum(mask.sum(axis=1), _MAX_VERTS)
-        pad = slot[None, :] >= count[:, None]
-        verts = np.where(pad[..., None], verts[:, :1], verts)
-    return verts, count
-
-
-def _polygon_area(verts: np.ndarray, count: np.ndarray) -> np.ndarray:
-    """Shoelace area of [P, K, 2] padded polygons (padding repeats vertex 0) -> [P]."""
-    x, y = verts[..., 0], verts[..., 1]
-    a = 0.5 * np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
-    return np.where(count >= 3, np.abs(a), 0.0)
+        xs = np.zeros((p, _MAX_VERTS))
+        zs = np.zeros((p, _MAX_VERTS))
+        xs[r, pos[r, c]] = cx[r, c]
+        zs[r, pos[r, c]] = cz[r, c]
+        pad = slot >= count[:, None]
+        xs = np.where(pad, xs[:, :1], xs)
+        zs = np.where(pad, zs[:, :1], zs)
+    area = 0.5 * np.sum(xs * np.roll(zs, -1, axis=1) - np.roll(xs, -1, axis=1) * zs, axis=1)
+    return np.where(count >= 3, np.abs(area), 0.0)
 
 
 def bev_intersection_pairs(a, b) -> np.ndarray:
@@ -171,8 +174,7 @@ def bev_intersection_pairs(a, b) -> np.ndarray:
     out = np.zeros(len(a))
     for s in range(0, len(a), PAIR_CHUNK):
         ca, cb = bev_corners(a[s:s + PAIR_CHUNK]), bev_corners(b[s:s + PAIR_CHUNK])  # [P, 4, 2]
-        verts, count = _clip_polygons(ca, cb)
-        out[s:s + PAIR_CHUNK] = _polygon_area(verts, count)
+        out[s:s + PAIR_CHUNK] = _clipped_area(ca, cb)
     return out
 
 
