@@ -286,6 +286,13 @@ def test_training_runs_without_label_2(synthetic_root, tmp_path):
     ex = prepare_frame(KittiDataset(root, frame_ids=ids), ids[0], cfg, cache_dir=tmp_path / "run" / "cache")
     assert int(ex["num_targets"]) == res["targets_per_frame"][0]
     assert ex["features"].shape == (cfg.uvpm.num_input_points, 58)
+    # the trained network serves `tools/proposals.py --module uvpm` through the registry
+    from wspct3d_tf.proposals.recall import PROPOSAL_MODULES, _load_optional_modules
+
+    _load_optional_modules()
+    cfg.uvpm.model_path = res["model_path"]
+    props = PROPOSAL_MODULES["uvpm"](KittiDataset(root, frame_ids=ids), ids[0], cfg, None, "test")
+    assert isinstance(props, Proposals) and props.boxes.shape == (len(props), 7)
 
 
 def test_proposer_returns_proposals_structure(synthetic_root):

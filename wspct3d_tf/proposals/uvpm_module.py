@@ -155,6 +155,80 @@ def make_uvpm_proposer(model: keras.Model | str | Path, cfg: Config) -> UVPMProp
     return UVPMProposer(net, cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
 
 
+_PROPOSERS: dict = {}  # (model path, mtime) -> UVPMProposer, so a run loads the network once
+
+
+def uvpm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = "test",
+                   proposer: UVPMProposer | None = None, use_cached: bool = True) -> Proposals:
+    """UVPM proposals of a frame, the `proposals.recall` module signature.
+
+    From the cache (`proposals_uvpm_{mode}/ID.npz`) when there, else computed with the
+    network at `cfg.uvpm.model_path` (or `proposer`); the cache's XYZ map and plane are
+    reused. `use_cached=False` ignores cached proposals (they are never written here;
+    `cache_uvpm_proposals` writes them).
+
+    Raises:
+        MissingDataError: no cached proposals and no `uvpm.model_path`.
+    """
+    from wspct3d_tf.errors import MissingDataError
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.prepare import _image_shape
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    if cache is not None and use_cached:
+        cached = cache.load_proposals("uvpm", mode, frame_id)
+        if cached is not None:
+            return cached
+    if proposer is None:
+        if not cfg.uvpm.model_path:
+            raise MissingDataError("UVPM proposals need a trained network: set uvpm.model_path "
+                                   "(e.g. --set uvpm.model_path=RUN/uvpm.keras from tools/train_uvpm.py)")
+        p = Path(cfg.uvpm.model_path)
+        key = (str(p.resolve()), p.stat().st_mtime if p.is_file() else 0.0)
+        if key not in _PROPOSERS:
+            _PROPOSERS[key] = make_uvpm_proposer(p, cfg)
+        proposer = _PROPOSERS[key]
+    mc = cfg.xyz_map
+    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels))) if cache is not None else None
+    points = None
+    if xyz is None:
+        points = dataset.points(frame_id)
+        xyz = build_xyz_map(points, mc)
+    calib = dataset.calib(frame_id)
+    plane = ground_plane(dataset, frame_id, cfg.plane, cache=cache, points=points, calib=calib)
+    return proposer.propose(xyz, plane, calib, _image_shape(dataset, frame_id), training=mode == "train")
+
+
+def cache_uvpm_proposals(dataset, cfg: Config, cache, proposer: UVPMProposer, modes=("train", "test"),
+                         frame_ids=None, overwrite: bool = False, show_progress: bool = True) -> int:
+    """Compute and cache `proposals_uvpm_{mode}/ID.npz` for the distillation trainer / detector.
+
+    Args:
+        dataset: `KittiDataset`.
+        cfg: project config.
+        cache: a `proposals.cache.FrameCache`.
+        proposer: the trained `UVPMProposer`.
+        modes: subset of ("train", "test").
+        frame_ids: frames (default: the dataset's).
+        overwrite: recompute frames already cached (after retraining the network).
+
+    Returns:
+        number of (frame, mode) files written.
+    """
+    from wspct3d_tf.utils.progress import progress
+
+    ids = list(frame_ids if frame_ids is not None else dataset.frame_ids)
+    written = 0
+    for fid in (progress(ids, desc="uvpm proposals") if show_progress else ids):
+        for mode in modes:
+            if not overwrite and cache.proposals_path("uvpm", mode, fid).is_file():
+                continue
+            props = uvpm_proposals(dataset, fid, cfg, cache, mode, proposer=proposer, use_cached=False)
+            cache.save_proposals("uvpm", mode, fid, props)
+            written += 1
+    return written
+
+
 def benchmark_uvpm(cfg: Config, model: keras.Model | str | Path | None = None, dataset=None,
                    frame_ids=None, repeats: int = 5) -> dict:
     """CPU median times (ms) of UVPM on real or synthetic frames.
