@@ -265,3 +265,18 @@ def test_show_frame_cli(synthetic_root, tmp_path):
     img = read_image(out)
     assert img.shape[1] == 800 and img.shape[0] > 800 * 375 / 1242 + 300  # image above the BEV
     assert main([str(synthetic_root), "../x", "--out", str(out)]) == 1  # typed error -> exit code 1
+
+
+def test_planes_written_on_request_match_the_road_returns(tmp_path):
+    from wspct3d_tf.data.kitti import read_plane
+
+    cfg = dataclasses.replace(SyntheticConfig(), write_planes=True)
+    out = generate_dataset(tmp_path / "pl", frames=1, seed=9, cfg=cfg)
+    plane = read_plane(out / "training" / "planes" / "000000.txt")
+    frame = generate_frame(9, 0, cfg, render=False)
+    np.testing.assert_allclose(plane, frame.plane / np.linalg.norm(frame.plane[:3]), atol=1e-6)
+    ground = frame.calib.velo_to_rect_points(frame.points[frame.object_index < 0, :3])
+    dist = ground @ plane[:3] + plane[3]
+    assert np.percentile(np.abs(dist), 95) < 0.06  # 2 cm range noise, along slanted rays
+    lidar = frame.calib.velo_to_rect_points(np.zeros((1, 3)))[0]
+    assert abs(abs(lidar @ plane[:3] + plane[3]) - cfg.sensor_height) <= cfg.max_road_offset + 0.01
