@@ -70,3 +70,11 @@ def test_only_write_modes():
     with pytest.raises(ValueError):
         with atomic_open("x", "a"):
             pass
+
+
+def test_atomic_files_get_the_usual_mode(tmp_path):
+    p = tmp_path / "x.txt"
+    atomic_write_text(p, "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)

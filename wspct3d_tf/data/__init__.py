@@ -1,0 +1,1 @@
+"""KITTI data layer: parsers, calibration, the dataset object and synthetic scenes."""

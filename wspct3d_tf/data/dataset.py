@@ -1,0 +1,129 @@
+"""`KittiDataset`: lazy per-frame access to a KITTI object-detection folder.
+
+Layout (KITTI's own)::
+
+    ROOT/ImageSets/{train,val,trainval,test}.txt
+    ROOT/training/{velodyne,calib,image_2}/   required
+    ROOT/training/label_2/                    optional (evaluation only)
+    ROOT/training/planes/                     optional (ground planes)
+    ROOT/testing/...                          the same without label_2
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from wspct3d_tf.data.calibration import Calibration, read_calibration
+from wspct3d_tf.data.kitti import (ObjectLabels, read_image, read_labels, read_plane, read_velodyne,
+                                   validate_frame_id)
+from wspct3d_tf.errors import MissingDataError
+
+REQUIRED_FOLDERS = ("velodyne", "calib")
+
+
+class KittiDataset:
+    """A KITTI root and a list of frames.
+
+    Args:
+        root: the KITTI object folder (holding `training/` and `ImageSets/`).
+        split: a split name (`ImageSets/{split}.txt`), a path to a split file,
+            or None for every frame in `velodyne/`.
+        subset: "training" or "testing".
+        frame_ids: explicit frame ids (overrides `split`).
+        require_images: also require `image_2/` (teacher and pictures need it).
+
+    Raises:
+        MissingDataError: a required folder or the split file is missing; the
+            message lists what is missing and what was expected.
+    """
+
+    def __init__(self, root: str | Path, split: str | Path | None = "train", subset: str = "training",
+                 frame_ids: list[str] | None = None, require_images: bool = False):
+        self.root = Path(root)
+        self.subset = subset
+        self.dir = self.root / subset
+        required = REQUIRED_FOLDERS + (("image_2",) if require_images else ())
+        missing = [name for name in required if not (self.dir / name).is_dir()]
+        if missing:
+            raise MissingDataError(
+                f"data root {self.root} is missing {', '.join(f'{subset}/{m}' for m in missing)}; "
+                f"expected {', '.join(f'{subset}/{r}/' for r in required)} "
+                f"(optional: {subset}/label_2/, {subset}/planes/, ImageSets/)")
+        if frame_ids is not None:
+            ids = list(frame_ids)
+        elif split is None:
+            ids = sorted(p.stem for p in (self.dir / "velodyne").glob("*.bin"))
+        else:
+            ids = read_split(self._split_path(split))
+        self.frame_ids = [validate_frame_id(i) for i in ids]
+
+    def _split_path(self, split: str | Path) -> Path:
+        p = Path(split)
+        if p.suffix == ".txt" or p.is_file():
+            if not p.is_file():
+                raise MissingDataError(f"split file not found: {p}")
+            return p
+        p = self.root / "ImageSets" / f"{split}.txt"
+        if not p.is_file():
+            raise MissingDataError(f"split file not found: {p} (expected ImageSets/{split}.txt)")
+        return p
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __iter__(self):
+        return iter(self.frame_ids)
+
+    def path(self, folder: str, frame_id: str, suffix: str) -> Path:
+        return self.dir / folder / f"{validate_frame_id(frame_id)}{suffix}"
+
+    @property
+    def has_labels(self) -> bool:
+        return (self.dir / "label_2").is_dir()
+
+    @property
+    def has_planes(self) -> bool:
+        return (self.dir / "planes").is_dir()
+
+    def points(self, frame_id: str) -> np.ndarray:
+        """[N, 4] float32 velodyne points (x, y, z, reflectance)."""
+        return read_velodyne(self.path("velodyne", frame_id, ".bin"))
+
+    def calib(self, frame_id: str) -> Calibration:
+        return read_calibration(self.path("calib", frame_id, ".txt"))
+
+    def image(self, frame_id: str) -> np.ndarray:
+        """[H, W, 3] uint8 RGB left colour image."""
+        return read_image(self.path("image_2", frame_id, ".png"))
+
+    def image_shape(self, frame_id: str) -> tuple[int, int]:
+        """(H, W) of the frame's image, read from the PNG header without decoding."""
+        p = self.path("image_2", frame_id, ".png")
+        if not p.is_file():
+            raise MissingDataError(f"image file not found: {p}")
+        with open(p, "rb") as f:
+            head = f.read(24)
+        if head[:8] == b"\x89PNG\r\n\x1a\n":
+            w = int.from_bytes(head[16:20], "big")
+            h = int.from_bytes(head[20:24], "big")
+            return h, w
+        return tuple(self.image(frame_id).shape[:2])  # type: ignore[return-value]
+
+    def plane(self, frame_id: str) -> np.ndarray | None:
+        """[4] ground plane (a, b, c, d) when `planes/` has this frame, else None."""
+        p = self.path("planes", frame_id, ".txt")
+        return read_plane(p) if p.is_file() else None
+
+    def labels(self, frame_id: str) -> ObjectLabels:
+        """Ground-truth objects. Evaluation and diagnostics only; never training."""
+        return read_labels(self.path("label_2", frame_id, ".txt"), allow_score=False)
+
+
+def read_split(path: str | Path) -> list[str]:
+    """Frame ids of a split file, one per line (blank lines ignored)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"split file not found: {path}")
+    return [validate_frame_id(line) for line in path.read_text().split()]
