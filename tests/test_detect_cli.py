@@ -1,0 +1,106 @@
+"""tools/detect.py: result files, pictures, testing subset, raw .bin + calib, run folders."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distill_stubs import tiny_student
+from wspct3d_tf.cli import detect as detect_cli
+from wspct3d_tf.cli import evaluate as evaluate_cli
+from wspct3d_tf.data.kitti import read_image, read_labels
+from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.inference.detect_tool import resolve_model
+
+FRAMES = ["000002", "000003"]  # one car each (34 m, 13 m)
+
+
+@pytest.fixture(scope="module")
+def student_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("student") / "tiny.keras"
+    tiny_student((64, 512, 5)).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")  # shared: later runs reuse maps / planes / proposals
+
+
+def _check_result_file(path, image_shape=(375, 1242)):
+    text = path.read_text()
+    for line in text.splitlines():
+        assert len(line.split()) == 16 and line.split()[0] == "Car"
+    labels = read_labels(path)
+    h, w = image_shape
+    assert np.all(labels.bbox[:, [0, 2]] >= 0) and np.all(labels.bbox[:, [0, 2]] <= w - 1)
+    assert np.all(labels.bbox[:, [1, 3]] >= 0) and np.all(labels.bbox[:, [1, 3]] <= h - 1)
+    assert np.all(np.isfinite(labels.location)) and np.all((labels.score >= 0.05) & (labels.score <= 1))
+    return labels
+
+
+@pytest.mark.large
+def test_detect_kitti_sample_results_pictures_and_evaluate(kitti_sample, student_file, cache_dir, tmp_path):
+    out = tmp_path / "results"
+    rc = detect_cli.main(["--model", str(student_file), "--proposals", "upm", "--data-root", str(kitti_sample),
+                          "--frames", *FRAMES, "--cache-dir", str(cache_dir), "--pictures", "--quiet",
+                          "--out", str(out)])
+    assert rc == 0
+    assert sorted(p.stem for p in out.glob("*.txt")) == FRAMES
+    total = sum(len(_check_result_file(out / f"{f}.txt")) for f in FRAMES)
+    assert total > 0  # the tiny student's scores pass 0.05 somewhere on two real frames
+    for f in FRAMES:
+        pic = read_image(out / "pictures" / f"{f}.png")
+        assert pic.shape[1] == 1242 and pic.shape[0] > 375  # camera overlay above the BEV
+    split = tmp_path / "ids.txt"
+    split.write_text("\n".join(FRAMES) + "\n")
+    assert evaluate_cli.main(["--label-dir", str(kitti_sample / "training" / "label_2"), "--result-dir", str(out),
+                              "--split", str(split), "--metric", "R11", "--kinds", "bbox"]) == 0
+
+
+@pytest.mark.large
+def test_detect_testing_subset_without_labels(kitti_sample, student_file, cache_dir, tmp_path):
+    root = tmp_path / "kitti"
+    (root / "testing").mkdir(parents=True)
+    for folder in ("velodyne", "calib", "image_2"):  # a KITTI `testing` layout: no label_2
+        (root / "testing" / folder).symlink_to(kitti_sample / "training" / folder)
+    out = tmp_path / "results"
+    rc = detect_cli.main(["--model", str(student_file), "--proposals", "upm", "--data-root", str(root),
+                          "--subset", "testing", "--frames", "000003", "--cache-dir", str(cache_dir),
+                          "--pictures", "--quiet", "--out", str(out)])
+    assert rc == 0
+    _check_result_file(out / "000003.txt")
+    assert (out / "pictures" / "000003.png").is_file()
+
+
+@pytest.mark.large
+def test_detect_raw_bin_and_calib(kitti_sample, student_file, cache_dir, tmp_path):
+    t = kitti_sample / "training"
+    out = tmp_path / "results"
+    rc = detect_cli.main(["--model", str(student_file), "--proposals", "upm", "--bin", str(t / "velodyne/000003.bin"),
+                          "--calib", str(t / "calib/000003.txt"), "--cache-dir", str(cache_dir), "--pictures",
+                          "--quiet", "--out", str(out)])
+    assert rc == 0
+    raw = _check_result_file(out / "000003.txt")
+    assert (out / "pictures" / "000003.png").is_file()  # BEV only (no image given)
+    assert len(raw) > 0
+
+
+def test_resolve_model_run_folder(tmp_path, student_file):
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(CheckpointError, match="student.keras"):
+        resolve_model(run)
+    (run / "student.keras").write_bytes(student_file.read_bytes())
+    (run / "config.yaml").write_text("student:\n  proposals: upm\n")
+    student, cfg = resolve_model(run)
+    assert student == run / "student.keras" and cfg == run / "config.yaml"
+    with pytest.raises(CheckpointError, match="not found"):
+        resolve_model(tmp_path / "nope.keras")
+
+
+def test_detect_cli_reports_missing_model(tmp_path, capsys):
+    rc = detect_cli.main(["--model", str(tmp_path / "missing"), "--data-root", str(tmp_path), "--out",
+                          str(tmp_path / "o")])
+    assert rc == 2
+    assert "missing" in capsys.readouterr().err

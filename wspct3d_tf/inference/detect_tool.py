@@ -1,0 +1,300 @@
+"""Library side of `tools/detect.py`: model resolution, raw-frame sources, frame loop, pictures.
+
+The loop's error policy (documented for users and tested in tests/test_hardening.py):
+a frame whose input is bad (a truncated or empty `.bin`, a malformed calib, a missing
+file) is reported with the error, which names the file, and skipped: no result file
+is written for it, the other frames are still processed, and the command exits
+non-zero listing the failed frames. Errors writing results (disk full, permission)
+stop the run at once: the result file being written is never left half-written
+(`utils.io.atomic_write_text`), and files from earlier frames stay intact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from wspct3d_tf.config import Config, load_config
+from wspct3d_tf.data.calibration import Calibration, read_calibration
+from wspct3d_tf.data.kitti import ObjectLabels, read_image, read_velodyne, validate_frame_id
+from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError, WSPCT3DError
+
+log = logging.getLogger(__name__)
+
+STUDENT_FILE = "student.keras"  # what train_student writes into its run folder
+CONFIG_FILE = "config.yaml"  # the resolved config train_student writes next to it
+KITTI_IMAGE_SHAPE = (375, 1242)  # (H, W) of most KITTI object frames; raw frames without an image
+
+
+# --------------------------------------------------------------------------- model + config
+
+def resolve_model(model: str | Path) -> tuple[Path, Path | None]:
+    """A student `.keras` file or a train_student run folder -> (student file, config file or None).
+
+    Args:
+        model: `RUN_DIR` (holding student.keras and config.yaml) or a `.keras` file
+            (its folder's config.yaml is used when present).
+
+    Raises:
+        CheckpointError: neither a `.keras` file nor a folder holding student.keras.
+    """
+    p = Path(model)
+    if p.is_dir():
+        student = p / STUDENT_FILE
+        if not student.is_file():
+            raise CheckpointError(f"run folder {p} holds no {STUDENT_FILE} (expected the folder "
+                                  "tools/train_student.py --out wrote, or a .keras file)")
+    elif p.is_file():
+        student = p
+    else:
+        raise CheckpointError(f"student model not found: {p} (a .keras file or a train_student run folder)")
+    cfg = student.parent / CONFIG_FILE
+    return student, (cfg if cfg.is_file() else None)
+
+
+def resolve_config(config: str | Path | None, model_config: Path | None, overrides: dict | None = None,
+                   proposals: str | None = None) -> Config:
+    """The detector's config: `--config`, else the run folder's config.yaml, else defaults.
+
+    `proposals` ("upm" / "uvpm") overrides `student.proposals` (the defaults say "uvpm",
+    variant 5).
+    """
+    cfg = load_config(config if config is not None else model_config, overrides)
+    if proposals is not None:
+        cfg.student.proposals = proposals
+    return cfg
+
+
+def make_detector(model: str | Path, cfg: Config, cache_dir: str | Path | None = None,
+                  uvpm_model: str | Path | None = None):
+    """A `Detector` on the student at `model` (file or run folder) with the config's proposer.
+
+    Args:
+        model: student `.keras` file (or run folder).
+        cfg: resolved config.
+        cache_dir: derived-data cache (maps, planes, proposals), or None.
+        uvpm_model: trained `uvpm.keras` for `student.proposals == "uvpm"` (default
+            `cfg.uvpm.model_path`); without one, cached UVPM test proposals are needed.
+    """
+    from wspct3d_tf.inference.detector import Detector, load_student
+
+    student_path, _ = resolve_model(model)
+    student = load_student(student_path)
+    proposer = None
+    if cfg.student.proposals == "uvpm":
+        path = uvpm_model or cfg.uvpm.model_path
+        if path:
+            from wspct3d_tf.proposals.upm import UPM
+            from wspct3d_tf.proposals.uvpm_module import UVPMProposer
+            from wspct3d_tf.training.uvpm_trainer import load_uvpm
+
+            if not Path(path).is_file():
+                raise CheckpointError(f"UVPM model file not found: {path}")
+            proposer = UVPMProposer(load_uvpm(path), cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+    return Detector(student, cfg, proposer=proposer, cache_dir=cache_dir)
+
+
+# --------------------------------------------------------------------------- raw frames
+
+class RawFrameSource:
+    """A single frame from a `.bin` + calib pair (and optional image): no KITTI layout needed.
+
+    Has the part of `KittiDataset`'s interface the detector and pictures use.
+
+    Args:
+        bin_path: velodyne `.bin` (float32 x4 per point).
+        calib_path: KITTI calib file.
+        image_path: camera image (PNG), or None (image boxes clipped to 375 x 1242).
+        frame_id: result file name; default the `.bin` stem.
+    """
+
+    has_labels = False
+    has_planes = False
+    subset = "raw"
+
+    def __init__(self, bin_path: str | Path, calib_path: str | Path, image_path: str | Path | None = None,
+                 frame_id: str | None = None):
+        self.bin_path = Path(bin_path)
+        self.calib_path = Path(calib_path)
+        self.image_path = Path(image_path) if image_path else None
+        for p in (self.bin_path, self.calib_path) + ((self.image_path,) if self.image_path else ()):
+            if not p.is_file():
+                raise MissingDataError(f"file not found: {p}")
+        self.frame_ids = [validate_frame_id(frame_id or self.bin_path.stem)]
+        # Detector looks for DIR/image_2 to decide whether images exist; the raw frame has none there
+        self.dir = self.bin_path.parent / ".no-kitti-layout"
+        self._image_shape = None
+
+    def __len__(self) -> int:
+        return 1
+
+    def _check(self, frame_id: str) -> None:
+        if frame_id != self.frame_ids[0]:
+            raise MissingDataError(f"raw frame source holds only {self.frame_ids[0]!r}, not {frame_id!r}")
+
+    def points(self, frame_id: str) -> np.ndarray:
+        self._check(frame_id)
+        return read_velodyne(self.bin_path)
+
+    def calib(self, frame_id: str) -> Calibration:
+        self._check(frame_id)
+        return read_calibration(self.calib_path)
+
+    @property
+    def has_image(self) -> bool:
+        return self.image_path is not None
+
+    def image(self, frame_id: str) -> np.ndarray:
+        self._check(frame_id)
+        if self.image_path is None:
+            raise MissingDataError(f"no image given for raw frame {frame_id} (pass --image)")
+        return read_image(self.image_path)
+
+    def image_shape(self, frame_id: str) -> tuple[int, int]:
+        self._check(frame_id)
+        if self.image_path is None:
+            return KITTI_IMAGE_SHAPE
+        if self._image_shape is None:
+            self._image_shape = tuple(self.image(frame_id).shape[:2])
+        return self._image_shape
+
+    def plane(self, frame_id: str) -> None:
+        return None  # estimated by RANSAC (fallback y = 1.73 m)
+
+    def labels(self, frame_id: str) -> ObjectLabels:
+        raise MissingDataError(f"raw frame {frame_id} has no labels")
+
+
+def source_has_image(source) -> bool:
+    """Whether the source (KittiDataset or RawFrameSource) has camera images."""
+    if isinstance(source, RawFrameSource):
+        return source.has_image
+    return (source.dir / "image_2").is_dir()
+
+
+# --------------------------------------------------------------------------- frame loop
+
+@dataclasses.dataclass
+class DetectReport:
+    """What a detection run did.
+
+    Attributes:
+        written: {frame_id: result file}.
+        detections: {frame_id: number of detections}.
+        pictures: written picture files.
+        failed: {frame_id: error message (names the offending file)}.
+    """
+
+    written: dict = dataclasses.field(default_factory=dict)
+    detections: dict = dataclasses.field(default_factory=dict)
+    pictures: list = dataclasses.field(default_factory=list)
+    failed: dict = dataclasses.field(default_factory=dict)
+
+
+def detect_frames(detector, source, frame_ids, out_dir: str | Path, pictures: bool = False,
+                  picture_dir: str | Path | None = None, show_progress: bool = True) -> DetectReport:
+    """Detect, write one KITTI result file per frame (16 fields, atomic), optionally pictures.
+
+    Bad input of one frame (DataFormatError / MissingDataError naming the file) is
+    recorded in `failed` and that frame skipped (module doc); write errors propagate.
+
+    Args:
+        detector: `inference.detector.Detector`.
+        source: `KittiDataset` or `RawFrameSource`.
+        frame_ids: frames to run.
+        out_dir: folder for NNNNNN.txt result files.
+        pictures: also write OUT/pictures/NNNNNN.png (camera + BEV overlay).
+        picture_dir: where pictures go (default OUT/pictures).
+        show_progress: progress bar.
+
+    Returns:
+        `DetectReport`.
+    """
+    from wspct3d_tf.inference.detector import write_results
+    from wspct3d_tf.utils.progress import progress
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pic_dir = Path(picture_dir) if picture_dir else out / "pictures"
+    report = DetectReport()
+    ids = list(frame_ids)
+    for fid in (progress(ids, desc="detect") if show_progress else ids):
+        try:
+            labels, props = detector.detect_frame(source, fid, return_proposals=True)
+        except (DataFormatError, MissingDataError) as e:
+            log.error("frame %s skipped: %s", fid, e)
+            report.failed[fid] = str(e)
+            continue
+        report.written[fid] = write_results(out, fid, labels)
+        report.detections[fid] = len(labels)
+        if pictures:
+            pic = detection_picture(source, fid, labels, props)
+            if pic is not None:
+                from wspct3d_tf.visualization.overlay import save_picture
+
+                report.pictures.append(save_picture(pic_dir / f"{fid}.png", pic))
+    return report
+
+
+def detection_picture(source, frame_id: str, detections: ObjectLabels | None = None, proposals=None,
+                      show_labels: bool = True, width: int | None = None) -> np.ndarray | None:
+    """Camera overlay above a BEV of one frame: GT (if labels exist), proposals, detections.
+
+    Without a camera image the picture is the BEV alone.
+
+    Returns:
+        [H, W, 3] uint8 RGB.
+    """
+    from wspct3d_tf.visualization import colors
+    from wspct3d_tf.visualization.bev import draw_bev
+    from wspct3d_tf.visualization.overlay import frame_picture
+
+    points = source.points(frame_id)
+    calib = source.calib(frame_id)
+    labels = source.labels(frame_id) if (show_labels and source.has_labels) else None
+    extra = []
+    if proposals is not None and len(proposals):
+        extra.append((np.asarray(proposals.boxes, np.float64), colors.PROPOSAL, f"proposals ({len(proposals)})"))
+    if detections is not None and len(detections):
+        extra.append((detections.boxes3d(), colors.PREDICTION, f"detections ({len(detections)})"))
+    if not source_has_image(source):
+        entries = ([(labels.boxes3d(), colors.GT, f"GT ({len(labels)})")] if labels is not None and len(labels)
+                   else [])
+        return draw_bev(points, calib, entries + extra)
+    return frame_picture(points, source.image(frame_id), calib, labels=labels, extra_boxes=extra, width=width)
+
+
+def run_detect(model, out_dir, data_root=None, split=None, frame_ids=None, subset: str = "training",
+               bin_path=None, calib_path=None, image_path=None, config=None, overrides=None,
+               proposals: str | None = None, cache_dir=None, uvpm_model=None, pictures: bool = False,
+               show_progress: bool = True) -> DetectReport:
+    """`tools/detect.py` as a function: dataset or raw `.bin` + calib -> result files (+ pictures).
+
+    Raises:
+        WSPCT3DError: bad model / config / data root (before any frame runs).
+    """
+    from wspct3d_tf.data.dataset import KittiDataset
+
+    _, model_cfg = resolve_model(model)
+    cfg = resolve_config(config, model_cfg, overrides, proposals)
+    if bin_path is not None:
+        if calib_path is None:
+            raise MissingDataError("--bin needs --calib (the frame's KITTI calib file)")
+        source = RawFrameSource(bin_path, calib_path, image_path)
+        ids = source.frame_ids
+    else:
+        if data_root is None:
+            raise MissingDataError("give --data-root D (KITTI layout) or --bin F.bin --calib C.txt")
+        source = KittiDataset(data_root, split=None if frame_ids else split, subset=subset, frame_ids=frame_ids)
+        ids = source.frame_ids
+    if cache_dir is not None:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+    detector = make_detector(model, cfg, cache_dir=cache_dir, uvpm_model=uvpm_model)
+    return detect_frames(detector, source, ids, out_dir, pictures=pictures, show_progress=show_progress)
+
+
+__all__ = ["DetectReport", "RawFrameSource", "WSPCT3DError", "detect_frames", "detection_picture",
+           "make_detector", "resolve_config", "resolve_model", "run_detect"]
