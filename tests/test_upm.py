@@ -123,7 +123,7 @@ def test_point_alignment_moves_an_offset_box_onto_the_car(scene, offset):
     box = car.copy()
     box[Box3D.X] += offset[0]
     box[Box3D.Z] += offset[1]  # too far back / too near
-    out = point_alignment(frame, box[None], PLANE, 16, 0.2, UPMConfig().align_search_margin)[0]
+    out = upm.point_align(frame, box[None], PLANE)[0]  # align_iterations passes of point_alignment
     err0 = np.hypot(box[0] - car[0], box[2] - car[2])
     err = np.hypot(out[0] - car[0], out[2] - car[2])
     assert err < 0.15 < err0

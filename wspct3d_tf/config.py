@@ -78,9 +78,9 @@ class UPMConfig:
     patch_size: int = 32                  # front-view patch side for D_c (VS3D crop)
     align_patch_size: int = 16            # crop side for alignment / rotation / wholeness (ours: speed)
     ground_margin: float = 0.2            # m; points lower than this above the box bottom are road (ours)
-    align_search_margin: float = 1.2      # m footprint growth when collecting points to align to (ours:
-    #                                       ~ range_offset + range_sigma - w / 2, so side faces are reached)
-    align_iterations: int = 1             # point-alignment passes (VS3D: one)
+    align_search_margin: float = 0.5      # m footprint growth when collecting points to align to (ours: small
+    #                                       steps do not jump onto a neighbour; measured on synthetic val)
+    align_iterations: int = 2             # point-alignment passes (ours; VS3D one): 2 x 0.5 m reach a side face
     dedupe_step: float = 0.1              # m; aligned boxes this close are one box (ours: speed)
     dedupe_angle: float = 0.05            # rad; ... with yaws this close (ours)
     vote_step: float = 0.2                # m; aligned boxes this close vote for each other (ours, NMS order)

@@ -20,7 +20,7 @@ import numpy as np
 
 from wspct3d_tf.config import XYZMapConfig
 from wspct3d_tf.geometry.boxes import Box3D, corners_3d
-from wspct3d_tf.proposals.xyz_map import extrapolated_mask, map_coords, xyz_channel_indices
+from wspct3d_tf.proposals.xyz_map import affine, extrapolated_mask, map_coords, xyz_channel_indices
 
 
 # --------------------------------------------------------------------------- per-frame map data
@@ -51,7 +51,7 @@ class FrameMap:
         velo = xyz_map[..., xyz_channel_indices(map_cfg)].reshape(-1, 3).astype(np.float64)  # [HW, 3]
         # a cell holds a point unless its column is empty or dense fill copied it past a column end
         self.valid = np.any(velo != 0, axis=1) & ~extrapolated_mask(xyz_map).reshape(-1)
-        self.xyz_cam = calib.velo_to_rect_points(velo).astype(np.float32)  # [HW, 3]
+        self.xyz_cam = affine(velo, calib.velo_to_rect).astype(np.float32)  # [HW, 3]
         self.xyz_cam[~self.valid] = np.nan  # never inside any box
         self.x, self.y, self.z = (np.ascontiguousarray(self.xyz_cam[:, i]) for i in range(3))  # [HW] each
         self.normal_angle, self.normal_valid = surface_normals(
@@ -98,7 +98,7 @@ def map_rects(boxes: np.ndarray, calib, cfg: XYZMapConfig) -> np.ndarray:
     b = np.asarray(boxes, np.float64).reshape(-1, 7)
     if len(b) == 0:
         return np.zeros((0, 4))
-    rows, cols = map_coords(calib.rect_to_velo_points(corners_3d(b).reshape(-1, 3)), cfg)
+    rows, cols = map_coords(affine(corners_3d(b).reshape(-1, 3), calib.rect_to_velo), cfg)
     rows, cols = rows.reshape(-1, 8), cols.reshape(-1, 8)  # [P, 8]
     r = np.stack([rows.min(1), cols.min(1), rows.max(1), cols.max(1)], -1)
     r[:, [0, 2]] = r[:, [0, 2]].clip(0, cfg.height)

@@ -18,6 +18,7 @@ import logging
 import numpy as np
 
 from wspct3d_tf.config import PlaneConfig
+from wspct3d_tf.proposals.xyz_map import affine
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,7 @@ def fit_ground_plane(points_velo: np.ndarray, calib, cfg: PlaneConfig) -> PlaneF
         return PlaneFit(fallback_plane(calib, cfg), 0.0, True)
     if len(low) > cfg.max_fit_points:  # scoring subset; the refit below uses it too
         low = low[rng.choice(len(low), cfg.max_fit_points, replace=False)]
-    cam = calib.velo_to_rect_points(low)  # [M, 3]
+    cam = affine(low, calib.velo_to_rect)  # [M, 3]
     tri = cam[rng.integers(0, len(cam), size=(cfg.ransac_iterations, 3))]  # [T, 3, 3]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # [T, 3]
     norm = np.linalg.norm(normal, axis=1)
@@ -110,7 +111,7 @@ def fit_ground_plane(points_velo: np.ndarray, calib, cfg: PlaneConfig) -> PlaneF
                     cfg.max_tilt_deg)
         return PlaneFit(fallback_plane(calib, cfg), 0.0, True)
     planes = planes[ok]
-    dist = np.abs(cam @ planes[:, :3].T + planes[:, 3])  # [M, T]
+    dist = np.abs(np.einsum("mj,tj->mt", cam, planes[:, :3]) + planes[:, 3])  # [M, T] (einsum: no BLAS threads)
     counts = (dist < cfg.inlier_threshold).sum(0)  # [T]
     best = planes[np.argmax(counts)]
     inliers = cam[np.abs(cam @ best[:3] + best[3]) < cfg.inlier_threshold]

@@ -37,7 +37,7 @@ from wspct3d_tf.proposals.alignment import (FrameMap, density, point_alignment, 
 from wspct3d_tf.proposals.plane import plane_height_at
 from wspct3d_tf.proposals.rotation import GeometricRotation
 from wspct3d_tf.proposals.types import Proposals
-from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes, channel_index, extrapolated_mask
+from wspct3d_tf.proposals.xyz_map import affine, boxes_to_map_boxes, channel_index, extrapolated_mask
 
 
 @dataclasses.dataclass
@@ -117,7 +117,7 @@ class UPM:
         centers = self.anchor_grid(plane)  # [A, 3]
         scores = np.zeros(len(centers), np.float32)
         t = calib.rect_to_velo  # [4, 4]
-        velo = centers @ t[:3, :3].T + t[:3, 3]  # [A, 3]
+        velo = affine(centers, t)  # [A, 3]
         up = t[:3, :3] @ np.array([0.0, -1.0, 0.0])  # camera "up" in the velodyne frame
         # cheap field-of-view pre-filter on azimuth (no trig): x > 0, |y| < x tan(max_azimuth)
         fov = (velo[:, 0] > 0) & (np.abs(velo[:, 1]) < velo[:, 0] * np.tan(mc.max_azimuth))
@@ -286,7 +286,7 @@ class UPM:
         return Proposals(
             boxes=boxes.astype(f), score=scores.astype(f), density=dens.astype(f),
             image_boxes=img_boxes.astype(f), map_boxes=boxes_to_map_boxes(boxes, calib, self.map_cfg),
-            bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
+            bottom_centers_velo=affine(boxes[:, Box3D.CENTER], calib.rect_to_velo).astype(f))
 
 
 def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3) -> dict:

@@ -36,6 +36,18 @@ CHANNEL_NAMES = ("x", "y", "z", "range", "reflectance", "height")
 _MARGIN = 1e-3  # rad; pre-filter slack so rounding never drops a point the exact test keeps
 
 
+def affine(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """[N, 3] points through a [4, 4] (or [3, 4]) affine transform -> [N, 3] float64.
+
+    Written as three broadcast multiply-adds rather than `points @ R.T`: with an inner
+    dimension of 3, BLAS threading costs more than it saves (tens of ms on a busy
+    machine for 100k points, against ~1 ms here).
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    t = np.asarray(transform, np.float64)
+    return p[:, 0:1] * t[:3, 0] + p[:, 1:2] * t[:3, 1] + p[:, 2:3] * t[:3, 2] + t[:3, 3]
+
+
 def channel_index(cfg: XYZMapConfig, name: str) -> int:
     """Index of channel `name` in maps built with `cfg` (raises KeyError naming the channels)."""
     chans = list(cfg.channels)
@@ -211,7 +223,7 @@ def to_crop_and_resize(rows: np.ndarray, cols: np.ndarray, cfg: XYZMapConfig) ->
 def boxes_to_map_boxes(boxes: np.ndarray, calib, cfg: XYZMapConfig) -> np.ndarray:
     """3D boxes -> their rectangles in the XYZ map, for `tf.image.crop_and_resize`.
 
-    The 8 corners are moved to the velodyne frame (`calib.rect_to_velo_points`), put
+    The 8 corners are moved to the velodyne frame (`calib.rect_to_velo`), put
     through `map_coords`, and the tight rectangle is clipped to the map.
 
     Args:
@@ -228,7 +240,7 @@ def boxes_to_map_boxes(boxes: np.ndarray, calib, cfg: XYZMapConfig) -> np.ndarra
     if len(b) == 0:
         return np.zeros((0, 4), np.float32)
     corners = corners_3d(b).reshape(-1, 3)  # [P * 8, 3]
-    rows, cols = map_coords(calib.rect_to_velo_points(corners), cfg)
+    rows, cols = map_coords(affine(corners, calib.rect_to_velo), cfg)
     ny, nx = to_crop_and_resize(rows, cols, cfg)
     ny, nx = ny.reshape(-1, 8), nx.reshape(-1, 8)  # [P, 8]
     out = np.stack([ny.min(1), nx.min(1), ny.max(1), nx.max(1)], axis=-1)
