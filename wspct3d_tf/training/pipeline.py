@@ -275,3 +275,39 @@ def _add_online_crops(ex: dict, dataset: KittiDataset, ids: list, index, cfg: Co
     boxes = ex.pop("image_boxes")  # [A, 4]
     ex["teacher_crops"] = crop_proposals(image, boxes, cfg.teacher.crop_size)  # [A, S, S, 3]
     return ex
+
+
+# --------------------------------------------------------------------------- other proposers
+
+def cache_proposals(dataset: KittiDataset, cfg: Config, cache: str | Path, proposer, module: str,
+                    modes=("train",), rotation_provider=None, overwrite: bool = False,
+                    show_progress: bool = True) -> int:
+    """Cache a proposer's proposals (e.g. UVPM's) next to UPM's, from the cached maps and planes.
+
+    `tools/prepare_data.py` writes the maps, planes and UPM proposals; this adds
+    `proposals_{module}_{mode}/ID.npz` for any object with UPM's `propose` signature
+    (`proposals.uvpm_module.UVPMProposer`). Frames already cached are skipped.
+
+    Returns:
+        number of frames computed.
+    """
+    from wspct3d_tf.proposals.plane import ground_plane
+
+    fc = FrameCache(cache)
+    done = 0
+    ids = list(dataset.frame_ids)
+    for fid in progress(ids, desc=f"{module} proposals", stream=None if show_progress else _NullStream()):
+        todo = [m for m in modes if overwrite or not fc.proposals_path(module, m, fid).is_file()]
+        if not todo:
+            continue
+        xyz = load_xyz_map(Path(cache), fid, cfg)
+        calib = dataset.calib(fid)
+        plane = ground_plane(dataset, fid, cfg.plane, cache=fc, calib=calib)
+        image = dataset.image(fid) if rotation_provider is not None else None
+        shape = dataset.image_shape(fid)
+        for mode in todo:
+            props = proposer.propose(xyz, plane, calib, shape, image=image, rotation_provider=rotation_provider,
+                                     training=mode == "train")
+            fc.save_proposals(module, mode, fid, props)
+        done += 1
+    return done

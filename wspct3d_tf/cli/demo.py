@@ -1,0 +1,45 @@
+"""`tools/demo.py`: the end-to-end demo on synthetic data (what `make demo` runs).
+
+    tools/demo.py --out runs/demo [--variant 5] [--frames N] [--quick]
+
+Stages (synthetic data, teacher crops, teacher, prepare, UVPM, student, evaluation,
+pictures) are skipped when already done, so an interrupted demo resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+
+from wspct3d_tf.errors import WSPCT3DError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="demo folder (resumable)")
+    p.add_argument("--variant", type=int, default=5, choices=range(0, 6))
+    p.add_argument("--frames", type=int, help="synthetic frames (default 24; 8 with --quick)")
+    p.add_argument("--steps", type=int, help="student training steps")
+    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every stage")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from wspct3d_tf.inference.demo import QUICK, DemoSize, run_demo
+
+    size = QUICK if args.quick else DemoSize()
+    if args.frames:
+        size = dataclasses.replace(size, frames=args.frames)
+    if args.steps:
+        size = dataclasses.replace(size, student_steps=args.steps)
+    try:
+        run_demo(args.out, variant=args.variant, size=size, seed=args.seed)
+    except WSPCT3DError as e:
+        print(f"demo: error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,212 @@
+"""The five-variant ablation (Tables 1 and 2 of the paper; DESIGN.md section 8).
+
+For each requested variant: train the student (or reuse a finished run folder),
+detect on the val split, evaluate (R11 and R40, IoU 0.3 and 0.5), and print the rows
+of the tables next to the paper's. Two reference rows are always added so users see
+what distillation buys: the *untrained* student (same architecture, random weights)
+and the *raw proposals* (cached test proposals as detections, score = density score /
+objectness).
+
+Tables are written as Markdown and JSON (atomic).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from wspct3d_tf.config import Config, load_config
+from wspct3d_tf.data.dataset import KittiDataset
+from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
+
+log = logging.getLogger(__name__)
+
+# (column name, IoU, evaluation kind): the columns of the paper's tables.
+COLUMNS = (("AP2D@0.3", 0.3, "bbox"), ("AP3D@0.3", 0.3, "3d"), ("AP2D@0.5", 0.5, "bbox"),
+           ("APBEV@0.5", 0.5, "bev"), ("AP3D@0.5", 0.5, "3d"))
+
+# Paper figures, Car, KITTI val, LiDAR input, AP in % (Easy, Moderate, Hard), R11 (DESIGN.md
+# section 8: VS3D's numbers are 11-point AP and the WSPCT3D tables compare against them).
+PAPER_ROWS = {
+    "VS3D LiDAR (paper)": {"AP2D@0.3": (78.64, 74.41, 66.24), "AP3D@0.3": (65.96, 59.76, 49.78),
+                           "AP2D@0.5": (74.54, 66.71, 57.55), "APBEV@0.5": None,
+                           "AP3D@0.5": (40.32, 37.36, 31.09)},
+    "variant 4 (paper)": {"AP2D@0.3": (83.02, 78.10, 69.02), "AP3D@0.3": (75.34, 65.15, 55.51),
+                          "AP2D@0.5": (78.24, 72.35, 63.65), "APBEV@0.5": (62.25, 53.52, 45.41),
+                          "AP3D@0.5": (52.82, 43.10, 36.12)},
+    "variant 5 (paper)": {"AP2D@0.3": (84.21, 79.65, 70.35), "AP3D@0.3": (74.04, 64.27, 54.70),
+                          "AP2D@0.5": (80.15, 72.66, 64.98), "APBEV@0.5": (64.27, 53.46, 46.98),
+                          "AP3D@0.5": (51.24, 44.35, 35.32)},
+}
+
+
+@dataclasses.dataclass
+class Row:
+    """One table row: a name and, per metric (R11 / R40), per column, (E, M, H) or None."""
+
+    name: str
+    values: dict  # {metric: {column: (e, m, h) | None}}
+    reference: bool = False  # a paper row (not measured here)
+
+
+def row_values(results: dict, metrics=("R11", "R40"), cls: str = "Car") -> dict:
+    """Nested evaluation results -> {metric: {column: (E, M, H)}} (None where not evaluated)."""
+    out = {}
+    per_iou = (results or {}).get(cls) or {}
+    for metric in metrics:
+        cols = {}
+        for name, iou, kind in COLUMNS:
+            by_metric = per_iou.get(f"{iou:g}") or per_iou.get(iou) or {}
+            vals = (by_metric.get(metric) or {}).get(kind)
+            cols[name] = None if vals is None else tuple(None if v is None else float(v) for v in vals)
+        out[metric] = cols
+    return out
+
+
+def paper_rows() -> list[Row]:
+    return [Row(name, {"R11": dict(cols)}, reference=True) for name, cols in PAPER_ROWS.items()]
+
+
+def _cell(vals) -> str:
+    if vals is None:
+        return "-"
+    return " ".join("-" if v is None else f"{v:.2f}" for v in vals)
+
+
+def format_table(rows: list[Row], metric: str) -> str:
+    """A Markdown table of `rows` for one metric (paper rows appear under R11 only)."""
+    head = "| | " + " | ".join(c[0] for c in COLUMNS) + " |"
+    lines = [f"AP ({metric}, Car, val; Easy Moderate Hard, %)", "", head,
+             "| --- |" + " --- |" * len(COLUMNS)]
+    for r in rows:
+        cols = r.values.get(metric)
+        if cols is None:
+            continue
+        lines.append(f"| {r.name} | " + " | ".join(_cell(cols.get(c[0])) for c in COLUMNS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(rows: list[Row], out_dir: str | Path, metrics=("R11", "R40"), extra: dict | None = None) -> str:
+    """Write `ablation.md` and `ablation.json` (atomic); return the Markdown."""
+    out = Path(out_dir)
+    md = "\n".join(format_table(rows, m) for m in metrics)
+    atomic_write_text(out / "ablation.md", md)
+    atomic_write_json(out / "ablation.json", {"rows": [dataclasses.asdict(r) for r in rows], **(extra or {})})
+    return md
+
+
+# --------------------------------------------------------------------------- measuring rows
+
+def evaluate_labels(dataset: KittiDataset, detections: dict, cfg: Config) -> dict:
+    from wspct3d_tf.inference.detector import evaluate_detections
+
+    return evaluate_detections(dataset, detections, cfg)
+
+
+def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
+                results_dir: Path | None = None) -> Row:
+    """Detect with a student on the val frames, evaluate, make a row."""
+    from wspct3d_tf.inference.detector import Detector
+
+    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir)
+    dets = det.detect(val, out_dir=results_dir, show_progress=True)
+    return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
+
+
+def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:
+    """Raw cached test proposals as detections (score = density score / objectness)."""
+    from wspct3d_tf.inference.detector import proposal_detections
+
+    dets = {fid: proposal_detections(val, fid, cfg, cache_dir, module) for fid in val.frame_ids}
+    return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
+
+
+def untrained_student(cfg: Config):
+    """The config's student with freshly initialised (seeded) weights."""
+    import keras
+
+    from wspct3d_tf.training.student_trainer import build_student_model
+
+    keras.utils.set_random_seed(cfg.seed)
+    return build_student_model(cfg)
+
+
+def variant_config(variant: int, overrides: dict | None = None) -> Config:
+    return load_config(f"variant{int(variant)}", overrides)
+
+
+def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, steps: int | None = None,
+           reuse: bool = False, overrides: dict | None = None, cache_dir: str | Path | None = None,
+           uvpm_model=None, baselines: bool = True) -> list[Row]:
+    """Train (or reuse) and evaluate each variant; write the tables; return the rows.
+
+    Args:
+        variants: variant numbers (1..5; 0 = VS3D's student).
+        data_root: KITTI root with the val split's labels (evaluation only).
+        out_dir: ablation folder; each variant trains in `out_dir/variantN`.
+        teacher: trained teacher (`.keras` path or model); not needed with `reuse` and
+            finished runs, or when the teacher outputs are cached.
+        steps: training steps per variant (default: config distill.steps).
+        reuse: keep a finished `variantN/student.keras` instead of retraining.
+        overrides: dotted config overrides for every variant (e.g. small crops).
+        cache_dir: prepared cache (maps, planes, UPM / UVPM proposals).
+        uvpm_model: UVPM network or path, for the val proposals of variant 5 when they are
+            not cached.
+        baselines: add the untrained-student and raw-proposal rows.
+    """
+    from wspct3d_tf.inference.detector import load_student
+    from wspct3d_tf.training.pipeline import cache_dir_for
+    from wspct3d_tf.training.student_trainer import STUDENT_FILE, train_student
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[Row] = []
+    modules_seen = []
+    for v in variants:
+        cfg = variant_config(v, overrides)
+        cfg.data.root = str(data_root)
+        cache = cache_dir_for(cfg, data_root, cache_dir)
+        run = out / f"variant{v}"
+        if reuse and (run / STUDENT_FILE).is_file():
+            log.info("variant %d: reusing %s", v, run / STUDENT_FILE)
+            student = load_student(run / STUDENT_FILE)
+        else:
+            student = train_student(cfg, run, teacher=teacher, data_root=data_root, cache_dir=cache,
+                                    steps=steps, evaluate=False).student_path
+            student = load_student(student)
+        val = KittiDataset(data_root, split=cfg.data.val_split)
+        proposer = _uvpm_proposer(uvpm_model, cfg) if cfg.student.proposals == "uvpm" else None
+        rows.append(student_row(f"variant {v} (ours)", student, cfg, val, cache, proposer, run / "results"))
+        if baselines:
+            if len([r for r in rows if r.name.startswith("untrained")]) == 0:
+                rows.append(student_row(f"untrained student (variant {v})", untrained_student(cfg), cfg, val,
+                                        cache, proposer))
+            if cfg.student.proposals not in modules_seen:
+                modules_seen.append(cfg.student.proposals)
+                rows.append(proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
+                                          cfg.student.proposals))
+        write_tables(rows + paper_rows(), out)  # after each variant, so a crash keeps what is done
+    md = write_tables(rows + paper_rows(), out, extra={"steps": steps, "variants": list(variants),
+                                                       "data_root": str(data_root)})
+    print(md)
+    return rows + paper_rows()
+
+
+def _uvpm_proposer(uvpm_model, cfg: Config):
+    if uvpm_model is None:
+        return None
+    from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+
+    return make_uvpm_proposer(uvpm_model, cfg)
+
+
+def beats(row: Row, other: Row, column: str = "AP3D@0.5", metric: str = "R11") -> bool | None:
+    """Whether `row` has a higher moderate AP than `other` in `column` (None if not evaluated)."""
+    a = (row.values.get(metric) or {}).get(column)
+    b = (other.values.get(metric) or {}).get(column)
+    if a is None or b is None or a[1] is None or b[1] is None:
+        return None
+    return bool(np.greater(a[1], b[1]))

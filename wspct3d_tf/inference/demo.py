@@ -1,0 +1,197 @@
+"""The end-to-end demo (`make demo`): synthetic data -> teacher -> (UVPM) -> student -> AP.
+
+Stages, each skipped when its marker `OUT/stages/NAME.done` exists (resumable)::
+
+    synthetic   generate a small synthetic KITTI folder (OUT/data)
+    crops       image-level teacher crops from the train scenes (OUT/crops)
+    teacher     train the teacher briefly (OUT/teacher/teacher.keras)
+    prepare     XYZ maps, planes, UPM proposals (train: training mode, val: test mode)
+    uvpm        (variant 5) train UVPM briefly, cache its proposals
+    student     distil the teacher into the student (OUT/student, label_2 never read)
+    evaluate    detect on val, KITTI AP of the student, the untrained student and the
+                raw proposals -> OUT/table.md, OUT/table.json, OUT/results/
+    pictures    BEV + image overlays of a few val frames (OUT/pictures/)
+
+Sizes are chosen for 2 CPU cores (small crops, few steps); `quick` shrinks them
+further (tests). The numbers of such a short run are a smoke check of the pipeline,
+not the paper's figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from wspct3d_tf.config import Config, load_config, save_config
+from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
+
+log = logging.getLogger(__name__)
+
+STAGES = ("synthetic", "crops", "teacher", "prepare", "uvpm", "student", "evaluate", "pictures")
+
+
+@dataclasses.dataclass
+class DemoSize:
+    """How big the demo is (frames, training lengths, crop sizes)."""
+
+    frames: int = 24             # synthetic frames (half train, half val)
+    teacher_epochs: int = 3
+    uvpm_epochs: int = 3
+    student_steps: int = 60
+    student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
+    mask_size: int = 16
+    sa_grid: int = 8
+    max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
+    pictures: int = 3
+
+
+QUICK = DemoSize(frames=8, teacher_epochs=1, uvpm_epochs=1, student_steps=6, pictures=1)
+
+
+def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
+    cfg = load_config(f"variant{int(variant)}", {
+        "data.root": str(out / "data"), "data.cache_dir": str(out / "cache"),
+        "student.crop_size": size.student_crop, "student.mask_size": size.mask_size,
+        "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
+        "distill.steps_per_epoch": max(1, size.student_steps // 3), "distill.eval_every_epochs": 0,
+        "teacher.epochs": size.teacher_epochs, "uvpm.epochs": size.uvpm_epochs,
+        "synthetic.frames": size.frames})
+    return cfg
+
+
+class _Stages:
+    def __init__(self, out: Path, stream):
+        self.dir = out / "stages"
+        self.stream = stream
+        self.times = {}
+
+    def done(self, name: str) -> bool:
+        return (self.dir / f"{name}.done").is_file()
+
+    def run(self, name: str, fn):
+        if self.done(name):
+            self.stream.write(f"[demo] {name}: done before, skipped\n")
+            return
+        self.stream.write(f"[demo] {name} ...\n")
+        self.stream.flush()
+        t = time.perf_counter()
+        fn()
+        self.times[name] = time.perf_counter() - t
+        atomic_write_text(self.dir / f"{name}.done", f"{self.times[name]:.1f} s\n")
+        self.stream.write(f"[demo] {name}: {self.times[name]:.1f} s\n")
+        self.stream.flush()
+
+
+def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None, seed: int = 0,
+             stream=None) -> dict:
+    """Run (or resume) every stage; returns the table rows as a dict and stage times."""
+    from wspct3d_tf.data.dataset import KittiDataset
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stream = stream or sys.stderr
+    size = size or DemoSize()
+    cfg = demo_config(variant, size, out)
+    cfg.seed = seed
+    save_config(cfg, out / "config.yaml")
+    data, cache = out / "data", out / "cache"
+    st = _Stages(out, stream)
+    teacher_path = out / "teacher" / "teacher.keras"
+    uvpm_path = out / "uvpm" / "uvpm.keras"
+    t0 = time.perf_counter()
+
+    def synthetic():
+        from wspct3d_tf.data.synthetic import generate_dataset
+
+        generate_dataset(data, frames=size.frames, seed=seed, val_fraction=0.5, cfg=cfg.synthetic,
+                         show_progress=True)
+
+    def crops():
+        from wspct3d_tf.data.crops import generate_crops_from_scenes
+
+        generate_crops_from_scenes(data, out / "crops", split=cfg.data.train_split, seed=seed,
+                                   crop_size=cfg.teacher.crop_size)
+
+    def teacher():
+        from wspct3d_tf.training.teacher_trainer import train_teacher
+
+        train_teacher(cfg.teacher, out / "crops", out / "teacher", seed=seed, verbose=2)
+
+    def prepare():
+        from wspct3d_tf.proposals.prepare import prepare_dataset
+
+        # Proposal yaw from UPM's geometric rotation: running the teacher on every anchor's
+        # crop here would cost more than the whole student training on 2 CPU cores. The
+        # teacher scores the kept anchors once, at distillation (pipeline.precompute_...).
+        prepare_dataset(KittiDataset(data, split=cfg.data.train_split), cfg, cache, modes=("train",))
+        prepare_dataset(KittiDataset(data, split=cfg.data.val_split), cfg, cache, modes=("test",))
+
+    def uvpm():
+        from wspct3d_tf.models.teacher import TeacherRotation
+        from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+        from wspct3d_tf.training.pipeline import cache_proposals
+        from wspct3d_tf.training.uvpm_trainer import train_uvpm
+
+        train_uvpm(cfg, data, out / "uvpm", split=cfg.data.train_split, teacher_path=teacher_path,
+                   cache_dir=out / "uvpm" / "cache")
+        proposer = make_uvpm_proposer(uvpm_path, cfg)
+        rot = TeacherRotation(teacher_path)
+        cache_proposals(KittiDataset(data, split=cfg.data.train_split), cfg, cache, proposer, "uvpm",
+                        modes=("train",), rotation_provider=rot)
+        cache_proposals(KittiDataset(data, split=cfg.data.val_split), cfg, cache, proposer, "uvpm",
+                        modes=("test",), rotation_provider=rot)
+
+    def student():
+        from wspct3d_tf.training.student_trainer import train_student
+
+        train_student(cfg, out / "student", teacher=teacher_path, data_root=data, cache_dir=cache,
+                      steps=size.student_steps, evaluate=False)
+
+    def evaluate():
+        from wspct3d_tf.inference.ablation import (paper_rows, proposals_row, student_row, untrained_student,
+                                                   write_tables)
+        from wspct3d_tf.inference.detector import load_student
+
+        val = KittiDataset(data, split=cfg.data.val_split)
+        trained = load_student(out / "student" / "student.keras")
+        rows = [student_row(f"variant {variant} student ({size.student_steps} steps)", trained, cfg, val, cache,
+                            results_dir=out / "results" / "data"),
+                student_row("untrained student", untrained_student(cfg), cfg, val, cache),
+                proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
+                              cfg.student.proposals)]
+        if cfg.student.proposals != "upm":
+            rows.append(proposals_row("raw UPM proposals", cfg, val, cache, "upm"))
+        md = write_tables(rows + paper_rows(), out, extra={"size": dataclasses.asdict(size), "variant": variant})
+        atomic_write_text(out / "table.md", md)
+        atomic_write_text(out / "table.json", (out / "ablation.json").read_text())
+        stream.write(md)
+
+    def pictures():
+        from wspct3d_tf.data.kitti import read_labels
+        from wspct3d_tf.visualization import colors
+        from wspct3d_tf.visualization.overlay import frame_picture, save_picture
+
+        val = KittiDataset(data, split=cfg.data.val_split)
+        for fid in val.frame_ids[: size.pictures]:
+            det = read_labels(out / "results" / "data" / f"{fid}.txt")
+            det = det.select(det.score >= 0.3)  # the confident ones, to keep the picture readable
+            pic = frame_picture(val.points(fid), val.image(fid), val.calib(fid), labels=val.labels(fid),
+                                extra_boxes=[(det.boxes3d(), colors.PREDICTION, f"student ({len(det)})")])
+            save_picture(out / "pictures" / f"{fid}.png", pic)
+
+    order = [("synthetic", synthetic), ("crops", crops), ("teacher", teacher), ("prepare", prepare)]
+    if cfg.student.proposals == "uvpm":
+        order.append(("uvpm", uvpm))
+    order += [("student", student), ("evaluate", evaluate), ("pictures", pictures)]
+    for name, fn in order:
+        st.run(name, fn)
+    total = time.perf_counter() - t0
+    summary = {"stage_seconds": st.times, "total_seconds": total,
+               "table": json.loads((out / "table.json").read_text())}
+    atomic_write_json(out / "demo_summary.json", summary)
+    stream.write(f"[demo] finished in {total:.0f} s; table: {out / 'table.md'}, pictures: {out / 'pictures'}\n")
+    return summary
