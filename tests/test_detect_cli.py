@@ -104,3 +104,34 @@ def test_detect_cli_reports_missing_model(tmp_path, capsys):
                           str(tmp_path / "o")])
     assert rc == 2
     assert "missing" in capsys.readouterr().err
+
+
+@pytest.mark.large
+def test_visualize_gt_proposals_and_results(kitti_sample, cache_dir, tmp_path):
+    from wspct3d_tf.cli import visualize as vis_cli
+
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "000003.txt").write_text(
+        "Car -1 -1 -1.57 500.00 170.00 600.00 220.00 1.45 1.55 4.00 2.00 1.60 15.00 0.00 0.9000\n")
+    out = tmp_path / "pics"
+    rc = vis_cli.main(["--data-root", str(kitti_sample), "--frames", "000003", "--results", str(res),
+                       "--proposals", "--cache-dir", str(cache_dir), "--width", "800", "--out", str(out)])
+    assert rc == 0
+    pic = read_image(out / "000003.png")
+    assert pic.shape[1] == 800
+    top_h = round(375 * 800 / 1242)
+    bev = pic[top_h + 4:]
+    left, right = bev[:, :bev.shape[1] // 2], bev[:, bev.shape[1] // 2:]
+
+    def reddish(img):  # detections (240, 60, 60), blended by the resize
+        r, g, b = (img[..., i].astype(int) for i in range(3))
+        return int(((r > 100) & (g < 0.5 * r) & (b < 0.5 * r)).sum())
+
+    def yellowish(img):  # proposals (250, 210, 40)
+        r, g, b = (img[..., i].astype(int) for i in range(3))
+        return int(((r > 100) & (g > 0.65 * r) & (b < 0.4 * r)).sum())
+
+    # both panels show the same points; boxes differ: proposals left, the detection right
+    assert reddish(right) > reddish(left) + 20
+    assert yellowish(left) > yellowish(right) + 20

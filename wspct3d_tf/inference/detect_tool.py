@@ -267,6 +267,117 @@ def detection_picture(source, frame_id: str, detections: ObjectLabels | None = N
     return frame_picture(points, source.image(frame_id), calib, labels=labels, extra_boxes=extra, width=width)
 
 
+def frame_proposals(source, frame_id: str, cfg: Config, cache_dir: str | Path | None = None,
+                    module: str = "upm"):
+    """Test-mode proposals of a frame: the cache's when present, else UPM's (then cached).
+
+    Args:
+        module: "upm" or "uvpm" (UVPM proposals must be cached: tools/prepare_data.py).
+    """
+    from wspct3d_tf.proposals.cache import FrameCache
+
+    cache = FrameCache(cache_dir) if cache_dir is not None else None
+    if cache is not None:
+        props = cache.load_proposals(module, "test", frame_id)
+        if props is not None:
+            return props
+    if module != "upm":
+        raise MissingDataError(f"no cached {module} test proposals for {frame_id} under {cache_dir} "
+                               "(run tools/prepare_data.py)")
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.upm import UPM
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    points, calib = source.points(frame_id), source.calib(frame_id)
+    xyz = cache.load_xyz_map(frame_id) if cache is not None else None
+    if xyz is None:
+        xyz = build_xyz_map(points, cfg.xyz_map)
+        if cache is not None:
+            cache.save_xyz_map(frame_id, xyz)
+    plane = ground_plane(source, frame_id, cfg.plane, cache=cache, points=points, calib=calib)
+    props = UPM(cfg.upm, cfg.xyz_map).propose(xyz, plane, calib, source.image_shape(frame_id), training=False)
+    if cache is not None:
+        cache.save_proposals(module, "test", frame_id, props)
+    return props
+
+
+def overview_picture(source, frame_id: str, detections: ObjectLabels | None = None, proposals=None,
+                     width: int = 1242, px_per_m: float = 8.0) -> np.ndarray:
+    """Camera overlay of everything above two BEVs side by side: GT + proposals | GT + detections.
+
+    GT (when the frame has labels) is green, proposals yellow, detections red.
+
+    Args:
+        source: `KittiDataset` or `RawFrameSource`.
+        frame_id: frame.
+        detections: the frame's detections (e.g. read from a result folder), or None.
+        proposals: the frame's `Proposals`, or None.
+        width: picture width in pixels.
+        px_per_m: BEV resolution.
+
+    Returns:
+        [H, width, 3] uint8 RGB.
+    """
+    from wspct3d_tf.visualization import colors
+    from wspct3d_tf.visualization.bev import draw_bev
+    from wspct3d_tf.visualization.overlay import (draw_boxes_2d, draw_boxes_on_image, fit_width, side_by_side,
+                                                  stack_vertical)
+
+    points, calib = source.points(frame_id), source.calib(frame_id)
+    gt = []
+    if source.has_labels:
+        labels = source.labels(frame_id)
+        care = labels.select(labels.type != "DontCare")
+        if len(care):
+            gt = [(care.boxes3d(), colors.GT, f"GT ({len(care)})")]
+    props = ([(np.asarray(proposals.boxes, np.float64), colors.PROPOSAL, f"proposals ({len(proposals)})")]
+             if proposals is not None else [])
+    dets = ([(detections.boxes3d(), colors.PREDICTION, f"detections ({len(detections)})")]
+            if detections is not None else [])
+    panels = [draw_bev(points, calib, gt + props, px_per_m=px_per_m)]
+    if detections is not None:
+        panels.append(draw_bev(points, calib, gt + dets, px_per_m=px_per_m))
+    bev = fit_width(side_by_side(panels), width) if len(panels) > 1 else panels[0]
+    if not source_has_image(source):
+        return bev
+    top = source.image(frame_id).copy()
+    if source.has_labels:
+        dc = labels.select(labels.type == "DontCare")
+        top = draw_boxes_2d(top, dc.bbox, colors.DONTCARE)
+    for boxes, color, _ in gt + props + dets:
+        top = draw_boxes_on_image(top, boxes, calib.P2, color, thickness=1 if color == colors.PROPOSAL else 2)
+    return stack_vertical([fit_width(top, width), bev if bev.shape[1] <= width else fit_width(bev, width)])
+
+
+def visualize_frames(source, frame_ids, out_dir: str | Path, cfg: Config, results_dir: str | Path | None = None,
+                     show_proposals: bool = False, cache_dir: str | Path | None = None, module: str = "upm",
+                     color_bits: int = 8, width: int = 1242) -> list[Path]:
+    """Write OUT/NNNNNN.png overview pictures (see `overview_picture`) of the frames.
+
+    Args:
+        results_dir: folder of KITTI result files (NNNNNN.txt) to draw as detections;
+            a frame without a file has no detections.
+        show_proposals: draw the frame's test proposals (cached, else UPM's).
+        color_bits: bits per channel kept in the PNG (fewer = smaller files).
+
+    Returns:
+        written picture paths.
+    """
+    from wspct3d_tf.data.kitti import read_labels
+    from wspct3d_tf.visualization.overlay import save_picture
+
+    written = []
+    for fid in frame_ids:
+        dets = None
+        if results_dir is not None:
+            p = Path(results_dir) / f"{validate_frame_id(fid)}.txt"
+            dets = read_labels(p) if p.is_file() else ObjectLabels.empty()
+        props = frame_proposals(source, fid, cfg, cache_dir, module) if show_proposals else None
+        pic = overview_picture(source, fid, dets, props, width=width)
+        written.append(save_picture(Path(out_dir) / f"{fid}.png", pic, color_bits=color_bits))
+    return written
+
+
 def run_detect(model, out_dir, data_root=None, split=None, frame_ids=None, subset: str = "training",
                bin_path=None, calib_path=None, image_path=None, config=None, overrides=None,
                proposals: str | None = None, cache_dir=None, uvpm_model=None, pictures: bool = False,
