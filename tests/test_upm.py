@@ -187,6 +187,9 @@ def test_propose_test_mode_fields_and_nms(scene):
     assert iou.max() <= 0.3 + 1e-6
     best = np.hypot(p.boxes[:, 0] - car[0], p.boxes[:, 2] - car[2]).min()
     assert best < 0.3
+    # the speed knob: aligning every 2nd anchor along x and z still finds the car
+    fast = UPM(UPMConfig(test_anchor_stride=2), MAP).propose(xyz, PLANE, CALIB, IMAGE)
+    assert np.hypot(fast.boxes[:, 0] - car[0], fast.boxes[:, 2] - car[2]).min() < 0.3
 
 
 def test_propose_training_mode_no_nms_and_max_anchors(scene):

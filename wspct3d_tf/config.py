@@ -73,6 +73,7 @@ class UPMConfig:
     range_sigma: float = 0.5              # m, width of the density score Gaussian (VS3D)
     train_score_threshold: float = 0.9    # keep anchors scoring > 0.9 in training (VS3D)
     test_score_threshold: float = 0.8     # ... and > 0.8 at test (VS3D)
+    test_anchor_stride: int = 1           # test: align every k-th anchor along x and z (VS3D 1; 2 = 4x faster)
     box_size: list = dataclasses.field(default_factory=lambda: [1.45, 1.55, 4.00])  # h, w, l car (VS3D)
     first_crop_size: list = dataclasses.field(default_factory=lambda: [1.5, 2.5, 2.5])  # h, w, l (VS3D)
     patch_size: int = 32                  # front-view patch side for D_c (VS3D crop)

@@ -40,6 +40,7 @@ class FrameMap:
         valid: [H * W] bool, the cell holds a real or interpolated point (see xyz_map.extrapolated_mask).
         normal_angle: [H * W] float32 BEV angle atan2(n_z, n_x) of the surface normal.
         normal_valid: [H * W] bool, the cell has a BEV surface normal.
+        normal_cos4, normal_sin4: [H * W] float32 cos / sin of 4 x normal_angle.
     """
 
     def __init__(self, xyz_map: np.ndarray, calib, map_cfg: XYZMapConfig, normal_col_offset: int = 2,
@@ -56,6 +57,8 @@ class FrameMap:
         self.x, self.y, self.z = (np.ascontiguousarray(self.xyz_cam[:, i]) for i in range(3))  # [HW] each
         self.normal_angle, self.normal_valid = surface_normals(
             self.xyz_cam.reshape(h, w, 3), normal_col_offset, normal_max_jump)
+        self.normal_cos4 = np.cos(4 * self.normal_angle).astype(np.float32)  # for circular means mod pi/2
+        self.normal_sin4 = np.sin(4 * self.normal_angle).astype(np.float32)
 
 
 def surface_normals(xyz_cam: np.ndarray, col_offset: int = 2, max_jump: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -93,12 +96,31 @@ def surface_normals(xyz_cam: np.ndarray, col_offset: int = 2, max_jump: float = 
 
 # --------------------------------------------------------------------------- crops
 
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """[P, 7] -> [P, 8, 3] corners, the set of `geometry.boxes.corners_3d` (order not kept).
+
+    Plain broadcasting instead of corners_3d's batched 3 x 3 products: this runs a few
+    times per frame on ~2000 boxes.
+    """
+    b = np.asarray(boxes, np.float64)
+    c, s = np.cos(b[:, Box3D.RY])[:, None], np.sin(b[:, Box3D.RY])[:, None]
+    du = b[:, Box3D.L, None] / 2 * np.array([1.0, 1.0, -1.0, -1.0])  # [P, 4] along length
+    dv = b[:, Box3D.W, None] / 2 * np.array([1.0, -1.0, -1.0, 1.0])  # along width
+    x = b[:, Box3D.X, None] + c * du + s * dv  # inverse of u = c dx - s dz, v = s dx + c dz
+    z = b[:, Box3D.Z, None] - s * du + c * dv
+    y0 = np.broadcast_to(b[:, Box3D.Y, None], x.shape)
+    y1 = y0 - b[:, Box3D.H, None]
+    bottom = np.stack([x, y0, z], -1)
+    top = np.stack([x, y1, z], -1)
+    return np.concatenate([bottom, top], 1)
+
+
 def map_rects(boxes: np.ndarray, calib, cfg: XYZMapConfig) -> np.ndarray:
     """[P, 7] boxes -> [P, 4] continuous map rectangles (r1, c1, r2, c2), clipped to the map."""
     b = np.asarray(boxes, np.float64).reshape(-1, 7)
     if len(b) == 0:
         return np.zeros((0, 4))
-    rows, cols = map_coords(affine(corners_3d(b).reshape(-1, 3), calib.rect_to_velo), cfg)
+    rows, cols = map_coords(affine(box_corners(b).reshape(-1, 3), calib.rect_to_velo), cfg)
     rows, cols = rows.reshape(-1, 8), cols.reshape(-1, 8)  # [P, 8]
     r = np.stack([rows.min(1), cols.min(1), rows.max(1), cols.max(1)], -1)
     r[:, [0, 2]] = r[:, [0, 2]].clip(0, cfg.height)
@@ -186,7 +208,8 @@ def density(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: 
     if len(boxes) == 0:
         return np.zeros((0,), np.float32)
     _, local = crop(frame, boxes, patch_size)
-    return inside_box(local, boxes, ground_margin).mean(1).astype(np.float32)
+    inside = inside_box(local, boxes, ground_margin)
+    return (np.count_nonzero(inside, axis=1) / inside.shape[1]).astype(np.float32)
 
 
 def wholeness_ratio(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: float,
@@ -205,8 +228,8 @@ def wholeness_ratio(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_
     big = np.array(boxes, np.float64)
     big[:, Box3D.SIZE] *= 1.0 + epsilon
     _, local = crop(frame, boxes, patch_size, rects=map_rects(big, frame.calib, frame.cfg))
-    n_in = inside_box(local, boxes, ground_margin).sum(1)
-    n_big = inside_box(local, boxes, ground_margin, 1.0 + epsilon, 1.0 + epsilon).sum(1)
+    n_in = np.count_nonzero(inside_box(local, boxes, ground_margin), axis=1)
+    n_big = np.count_nonzero(inside_box(local, boxes, ground_margin, 1.0 + epsilon, 1.0 + epsilon), axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(n_in > 0, n_big / np.maximum(n_in, 1), np.inf).astype(np.float32)
 
@@ -249,14 +272,13 @@ def point_alignment(frame: FrameMap, boxes: np.ndarray, plane: np.ndarray, patch
     # the sensor (camera origin) in box-local coordinates decides which face is nearer
     sensor_u = -(c * b[:, Box3D.X] - s * b[:, Box3D.Z])
     sensor_v = -(s * b[:, Box3D.X] + c * b[:, Box3D.Z])
+    any_cand = cand.any(1)
     shift = []
     for axis, sensor, half in ((0, sensor_u, b[:, Box3D.L] / 2), (1, sensor_v, b[:, Box3D.W] / 2)):
-        coord = local[axis]
-        lo = np.where(cand, coord, np.inf).min(1)  # [P] extreme on the -axis side
-        hi = np.where(cand, coord, -np.inf).max(1)
-        near_neg = sensor < 0
-        sh = np.where(near_neg, lo + half, hi - half)
-        shift.append(np.where(cand.any(1), sh, 0.0))
+        # sign +1: the near face is on the -axis side and meets the smallest coordinate; -1: the largest
+        sgn = np.where(sensor < 0, 1.0, -1.0).astype(np.float32)
+        extreme = np.where(cand, local[axis] * sgn[:, None], np.float32(np.inf)).min(1)  # [P]
+        shift.append(np.where(any_cand, sgn * (extreme + half), 0.0))
     du, dv = shift
     out = b.copy()
     out[:, Box3D.X] += c * du + s * dv
@@ -296,10 +318,14 @@ def rotation_alignment(frame: FrameMap, boxes: np.ndarray, patch_size: int, grou
     use = inside_box(local, b, ground_margin) & frame.normal_valid[idx]  # [P, K]
     beta = frame.normal_angle[idx]  # [P, K]; face normals sit at -ry + m pi/2 in atan2(z, x)
     quarter = np.float32(np.pi / 2)
-    d0 = (beta + b[:, Box3D.RY, None].astype(np.float32) + quarter / 2) % quarter - quarter / 2  # [P, K]
+    d = beta + b[:, Box3D.RY, None].astype(np.float32)
+    d0 = d - quarter * np.floor(d / quarter + np.float32(0.5))  # [P, K] wrapped to [-pi/4, pi/4) (np.mod is slow)
     ks = np.arange(-steps, steps + 1, dtype=np.float32) * np.float32(step)  # [2k+1]
     tol = np.float32(np.arccos(normal_cos))
-    counts = np.stack([(use & (np.abs(d0 + dk) < tol)).sum(1) for dk in ks], -1)  # [P, 2k+1]
+    box_of, cell = np.nonzero(use)  # only the used normals: [U] each
+    du = d0[box_of, cell]  # [U]
+    counts = np.stack([np.bincount(box_of, weights=np.abs(du + dk) < tol, minlength=len(b)) for dk in ks],
+                      -1)  # [P, 2k+1]
     total = counts.sum(1)
     delta = np.where(total > 0, (counts * ks).sum(1) / np.maximum(total, 1), 0.0)
     out = b.copy()

@@ -71,24 +71,20 @@ class GeometricRotation:
         idx, local = crop(self.frame, sq, cfg.align_patch_size)
         inside = inside_box(local, sq, cfg.ground_margin)  # [P, K]
         use = inside & self.frame.normal_valid[idx]
-        beta = self.frame.normal_angle[idx].astype(np.float64)  # [P, K]
-        w = use.astype(np.float64)
-        # circular mean of 4 beta: face directions modulo pi / 2
-        c4 = (w * np.cos(4 * beta)).sum(1)
-        s4 = (w * np.sin(4 * beta)).sum(1)
+        # circular mean of 4 beta: face directions modulo pi / 2 (cos / sin 4 beta precomputed per cell)
+        c4 = np.where(use, self.frame.normal_cos4[idx], np.float32(0)).sum(1)
+        s4 = np.where(use, self.frame.normal_sin4[idx], np.float32(0)).sum(1)
         face = np.arctan2(s4, c4) / 4  # [P] a face-normal angle in atan2(z, x), mod pi/2
         r0 = -face  # face normals sit at -ry + m pi/2
         # point spread along the two candidate length axes, r0 and r0 + pi/2
-        n = np.maximum(inside.sum(1), 1)
-        u0 = local[0].astype(np.float64)
-        v0 = local[1].astype(np.float64)
-        c, s = np.cos(r0)[:, None], np.sin(r0)[:, None]
-        a = c * u0 - s * v0  # along the r0 length axis (sq has ry = 0)
-        bb = s * u0 + c * v0
-        wa = np.where(inside, a, 0.0)
-        wb = np.where(inside, bb, 0.0)
-        std_a = np.sqrt(np.maximum((wa ** 2).sum(1) / n - (wa.sum(1) / n) ** 2, 0))
-        std_b = np.sqrt(np.maximum((wb ** 2).sum(1) / n - (wb.sum(1) / n) ** 2, 0))
+        n = np.maximum(inside.sum(1), 1).astype(np.float32)
+        c, s = np.cos(r0)[:, None].astype(np.float32), np.sin(r0)[:, None].astype(np.float32)
+        u0 = np.where(inside, local[0], np.float32(0))
+        v0 = np.where(inside, local[1], np.float32(0))
+        wa = c * u0 - s * v0  # along the r0 length axis (sq has ry = 0); 0 outside
+        wb = s * u0 + c * v0
+        std_a = np.sqrt(np.maximum((wa * wa).sum(1) / n - (wa.sum(1) / n) ** 2, 0))
+        std_b = np.sqrt(np.maximum((wb * wb).sum(1) / n - (wb.sum(1) / n) ** 2, 0))
         long_a = std_a >= std_b
         side_visible = np.maximum(std_a, std_b) > cfg.short_face_std
         along_a = np.where(side_visible, long_a, ~long_a)

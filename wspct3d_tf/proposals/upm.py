@@ -122,33 +122,36 @@ class UPM:
         # cheap field-of-view pre-filter on azimuth (no trig): x > 0, |y| < x tan(max_azimuth)
         fov = (velo[:, 0] > 0) & (np.abs(velo[:, 1]) < velo[:, 0] * np.tan(mc.max_azimuth))
         idx = np.nonzero(fov)[0]
-        v = velo[idx].astype(np.float32)  # [A', 3]
+        vx, vy, vz = (np.ascontiguousarray(velo[idx, i], dtype=np.float32) for i in range(3))  # [A'] each
         range_map = np.ascontiguousarray(xyz_map[..., channel_index(mc, "range")], dtype=np.float32)
         h, w = range_map.shape
         flat = range_map.reshape(-1)
         real = ((range_map > 0) & ~extrapolated_mask(xyz_map)).reshape(-1)  # probe only real surfaces
         best = np.zeros(len(idx), np.float32)
         inv_2s2 = np.float32(1.0 / (2 * cfg.range_sigma ** 2))
+        f32 = np.float32
         for lift in (cfg.anchor_lift - cfg.lift_jitter, cfg.anchor_lift, cfg.anchor_lift + cfg.lift_jitter):
-            p = v + (lift * up).astype(np.float32)  # [A', 3]
-            rxy = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
-            r_anchor = np.sqrt(rxy ** 2 + p[:, 2] ** 2)
-            rows = mc.zero_row - np.arctan2(p[:, 2], rxy) / np.float32(mc.v_res)  # map_coords, float32
-            cols = mc.center_col - np.arctan2(p[:, 1], p[:, 0]) / np.float32(mc.h_res)
+            ux, uy, uz = (f32(lift * u) for u in up)
+            px, py, pz = vx + ux, vy + uy, vz + uz  # [A'] probe point
+            rxy2 = px * px + py * py
+            r_anchor = np.sqrt(rxy2 + pz * pz)
+            rows = f32(mc.zero_row) - np.arctan2(pz, np.sqrt(rxy2)) * f32(1.0 / mc.v_res)  # map_coords
+            cols = f32(mc.center_col) - np.arctan2(py, px) * f32(1.0 / mc.h_res)
             inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
             # bilinear between cell centres (i + 0.5), as crop_and_resize with a 1 x 1 crop
-            y = np.clip(rows - 0.5, 0, h - 1)
-            x = np.clip(cols - 0.5, 0, w - 1)
-            y0 = np.minimum(y.astype(np.int64), h - 2)
-            x0 = np.minimum(x.astype(np.int64), w - 2)
-            fy, fx = y - y0, x - x0
+            y = np.clip(rows - f32(0.5), 0, h - 1)
+            x = np.clip(cols - f32(0.5), 0, w - 1)
+            y0 = np.minimum(y.astype(np.intp), h - 2)
+            x0 = np.minimum(x.astype(np.intp), w - 2)
+            fy, fx = y - y0.astype(np.float32), x - x0.astype(np.float32)
             i0 = y0 * w + x0
             top = flat[i0] * (1 - fx) + flat[i0 + 1] * fx
             bot = flat[i0 + w] * (1 - fx) + flat[i0 + w + 1] * fx
             r_map = top * (1 - fy) + bot * fy
             inside &= real[i0] & real[i0 + 1] & real[i0 + w] & real[i0 + w + 1]
-            s = np.exp(-((r_map + np.float32(cfg.range_offset) - r_anchor) ** 2) * inv_2s2)
-            best = np.maximum(best, np.where(inside, s, np.float32(0)))
+            e = r_map + f32(cfg.range_offset) - r_anchor
+            s = np.exp(-(e * e) * inv_2s2)
+            best = np.maximum(best, np.where(inside, s, f32(0)))
         scores[idx] = best
         return AnchorSet(centers, scores)
 
@@ -245,7 +248,13 @@ class UPM:
 
         anchors = self.score_anchors(xyz_map, plane, calib)
         thr = cfg.train_score_threshold if training else cfg.test_score_threshold
-        keep = np.nonzero(anchors.scores > thr)[0]
+        passed = anchors.scores > thr
+        stride = max(int(cfg.test_anchor_stride), 1)
+        if not training and stride > 1:  # keep every stride-th grid anchor along x and z (speed)
+            n_z = len(np.arange(cfg.z_range[0], cfg.z_range[1] - 1e-9, cfg.grid_step))
+            i_x, i_z = np.divmod(np.arange(len(passed)), n_z)
+            passed &= (i_x % stride == 0) & (i_z % stride == 0)
+        keep = np.nonzero(passed)[0]
         if training and len(keep) > max_anchors:
             if rng is not None:
                 keep = np.sort(rng.choice(keep, max_anchors, replace=False))
