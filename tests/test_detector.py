@@ -109,3 +109,47 @@ def test_detector_on_a_synthetic_frame(synthetic_root, tmp_path):
     results = det.detect(ds, ds.frame_ids[:2], out_dir=tmp_path, show_progress=False)
     assert sorted(p.stem for p in tmp_path.glob("*.txt")) == sorted(ds.frame_ids[:2])
     assert len(results) == 2
+
+
+def test_ablation_rows_and_table():
+    from wspct3d_tf.inference.ablation import PAPER_ROWS, Row, beats, format_table, paper_rows, row_values
+
+    nested = {"Car": {"0.5": {"R11": {"bbox": [50.0, 40.0, 30.0], "bev": [20.0, 10.0, None], "3d": [9.0, 8.0, 7.0]}},
+                      "0.3": {"R11": {"bbox": [60.0, 55.0, 50.0], "3d": [30.0, 25.0, 20.0]}}}}
+    vals = row_values(nested, metrics=("R11",))
+    assert vals["R11"]["AP3D@0.5"] == (9.0, 8.0, 7.0)
+    assert vals["R11"]["APBEV@0.5"] == (20.0, 10.0, None)
+    assert vals["R11"]["AP2D@0.3"] == (60.0, 55.0, 50.0)
+    ours = Row("ours", vals)
+    worse = Row("worse", row_values({"Car": {"0.5": {"R11": {"3d": [9.0, 7.9, 9.0]}}}}, metrics=("R11",)))
+    assert beats(ours, worse) is True and beats(worse, ours) is False
+    md = format_table([ours] + paper_rows(), "R11")
+    assert "| ours | 60.00 55.00 50.00 | 30.00 25.00 20.00 | 50.00 40.00 30.00 | 20.00 10.00 - | 9.00 8.00 7.00 |" in md
+    assert "| variant 5 (paper) | 84.21 79.65 70.35 |" in md
+    assert PAPER_ROWS["VS3D LiDAR (paper)"]["APBEV@0.5"] is None
+    assert "variant 4 (paper)" not in format_table([ours] + paper_rows(), "R40")  # paper numbers are R11
+
+
+def test_demo_stages_resume(tmp_path):
+    import io
+
+    from wspct3d_tf.inference.demo import _Stages
+
+    calls = []
+    st = _Stages(tmp_path, io.StringIO())
+    st.run("a", lambda: calls.append("a"))
+    st2 = _Stages(tmp_path, io.StringIO())
+    st2.run("a", lambda: calls.append("again"))
+    st2.run("b", lambda: calls.append("b"))
+    assert calls == ["a", "b"]
+
+
+def test_failed_stage_is_not_marked_done(tmp_path):
+    import io
+
+    from wspct3d_tf.inference.demo import _Stages
+
+    st = _Stages(tmp_path, io.StringIO())
+    with pytest.raises(RuntimeError):
+        st.run("a", lambda: (_ for _ in ()).throw(RuntimeError("boom")))
+    assert not st.done("a")

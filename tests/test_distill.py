@@ -134,3 +134,51 @@ def test_model_config_round_trip():
     assert clone.num_positives == model.num_positives
     assert clone.xyz_channels == [0, 1, 2]
     assert len(clone.student.weights) == len(model.student.weights)
+
+
+def _fake_cache(tmp_path, synthetic_root, scores):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.cache import FrameCache
+    from wspct3d_tf.proposals.types import Proposals
+
+    ds = KittiDataset(synthetic_root, split="train")
+    fc = FrameCache(tmp_path / "cache")
+    n = len(scores)
+    for fid in ds.frame_ids:
+        fc.save_xyz_map(fid, np.ones((64, 512, 5), np.float32))
+        boxes = np.tile(np.array([[0.0, 1.7, 10.0, 1.45, 1.55, 4.0, 0.0]], np.float32), (n, 1))
+        boxes[:, 0] = np.arange(n)
+        fc.save_proposals("upm", "train", fid, Proposals(
+            boxes=boxes, score=np.asarray(scores, np.float32), density=np.ones(n, np.float32),
+            image_boxes=np.tile(np.array([[10, 10, 50, 50]], np.float32), (n, 1)),
+            map_boxes=np.tile(np.array([[0.1, 0.1, 0.3, 0.2]], np.float32), (n, 1)),
+            bottom_centers_velo=boxes[:, [2, 0, 1]]))
+    return ds, tmp_path / "cache"
+
+
+def test_frame_example_selects_pads_and_never_retraces(tmp_path, synthetic_root):
+    from wspct3d_tf.training.pipeline import frame_example, make_train_dataset, precompute_teacher_targets
+
+    scores = [0.95, 0.5, 0.99, 0.91, 0.92]  # 0.5 is below the 0.9 training threshold
+    ds, cache = _fake_cache(tmp_path, synthetic_root, scores)
+    cfg = Config()
+    cfg.distill.max_anchors = 3
+    precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
+    ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
+    np.testing.assert_array_equal(ex["valid"], [1, 1, 1])
+    np.testing.assert_allclose(ex["boxes"][:, 0], [2, 0, 4])  # top 3 by score: 0.99, 0.95, 0.92
+    cfg.distill.max_anchors = 6
+    cfg.distill.batch_frames = 2
+    with pytest.raises(Exception, match="stale"):  # teacher file was made for the 3-anchor selection
+        frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
+    precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
+    ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
+    np.testing.assert_array_equal(ex["valid"], [1, 1, 1, 1, 0, 0])  # 4 above 0.9, padded to 6
+    assert np.all(ex["map_boxes"][4:] == 0)
+    data = make_train_dataset(cfg, ds, cache, "upm")
+    spec = data.element_spec
+    assert spec["map_boxes"].shape.as_list() == [2, 6, 4]
+    assert spec["xyz_map"].shape.as_list() == [2, 64, 512, 5]
+    batch = next(iter(data))
+    assert set(batch) == {"xyz_map", "map_boxes", "bottom_centers", "boxes", "valid", "velo_to_rect",
+                          "teacher_score", "teacher_viewpoint"}
