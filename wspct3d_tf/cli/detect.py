@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     except WSPCT3DError as e:
         print(f"detect: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, permission: the file being written was not left half-written
+        print(f"detect: error writing results: {e}", file=sys.stderr)
+        return 2
     n = sum(report.detections.values())
     print(f"wrote {len(report.written)} result files ({n} detections) to {args.out}")
     if report.pictures:
