@@ -322,5 +322,21 @@ def test_synthetic_val_recall_lower_bound(synthetic_root):
     ds = KittiDataset(synthetic_root, split="val")
     res = proposal_recall(ds, Config(), "upm", None, "test")
     assert res["near_cars"] >= 5
-    # measured on 20 synthetic val frames: 0.875 (tools/proposals.py, see the report); a lower bound here
+    # measured: 9 of these 10 near cars (0.90); 0.931 on a 50-frame val split (seed 7, tools/proposals.py);
+    # a lower bound here, since 3 frames are few
     assert res["near"]["iou_0.3"] >= 0.7
+
+
+def test_benchmark_upm_reports_every_stage(kitti_sample):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.upm import benchmark_upm
+
+    ds = KittiDataset(kitti_sample, split=None)
+    r = benchmark_upm(ds, ["000003"], Config(), repeats=1, clock="cpu")
+    for k in ("xyz_map_ms", "plane_ms", "score_ms", "rotation_ms", "align_ms", "density_ms", "nms_ms",
+              "score_align_ms", "upm_test_ms", "upm_train_ms"):
+        assert r[k] >= 0.0
+    assert r["score_align_ms"] <= r["upm_test_ms"] + 1e-6
+    assert r["points"] > 100_000 and r["proposals"] >= 1
+    with pytest.raises(ValueError):
+        benchmark_upm(ds, ["000003"], Config(), clock="gpu")

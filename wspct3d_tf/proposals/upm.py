@@ -216,7 +216,7 @@ class UPM:
     def propose(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
                 image: np.ndarray | None = None, rotation_provider=None, training: bool = False,
                 rng: np.random.Generator | None = None, max_anchors: int = 1024,
-                timings: dict | None = None) -> Proposals:
+                timings: dict | None = None, clock=time.perf_counter) -> Proposals:
         """Proposals of one frame (module doc).
 
         Args:
@@ -232,17 +232,18 @@ class UPM:
                 random subset is kept (else the best scoring).
             max_anchors: DistillConfig.max_anchors (VS3D: 1024).
             timings: optional dict that receives per-stage seconds.
+            clock: the timer for `timings` (benchmarks pass `time.process_time` on busy machines).
 
         Returns:
             `Proposals` (possibly empty).
         """
         cfg = self.cfg
-        tick = time.perf_counter()
+        tick = clock()
         stamp = {}
 
         def lap(name):
             nonlocal tick
-            now = time.perf_counter()
+            now = clock()
             stamp[name] = now - tick
             tick = now
 
@@ -298,7 +299,7 @@ class UPM:
             bottom_centers_velo=affine(boxes[:, Box3D.CENTER], calib.rect_to_velo).astype(f))
 
 
-def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3) -> dict:
+def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3, clock: str = "wall") -> dict:
     """Median per-stage times (ms) of map building and UPM on real frames.
 
     Args:
@@ -306,15 +307,21 @@ def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3) -> dict:
         frame_ids: frames to time.
         cfg: the project `Config` (uses `xyz_map`, `plane`, `upm`, `distill.max_anchors`).
         repeats: runs per frame.
+        clock: "wall" (`time.perf_counter`) or "cpu" (`time.process_time`: this process's CPU
+            time, the fairer number on a machine shared with other jobs; the code is single-threaded).
 
     Returns:
         {"xyz_map_ms", "plane_ms", "score_ms", "rotation_ms", "align_ms", "density_ms",
-         "nms_ms", "upm_test_ms" (score to NMS), "upm_train_ms", "points", "proposals"}:
+         "nms_ms", "score_align_ms" (anchor scoring + rotation + alignment), "upm_test_ms"
+         (score to NMS), "upm_train_ms", "points", "proposals"}:
         medians over frames x repeats.
     """
     from wspct3d_tf.proposals.plane import fit_ground_plane
     from wspct3d_tf.proposals.xyz_map import build_xyz_map
 
+    if clock not in ("wall", "cpu"):
+        raise ValueError(f"clock must be 'wall' or 'cpu', got {clock!r}")
+    now = time.perf_counter if clock == "wall" else time.process_time
     upm = UPM(cfg.upm, cfg.xyz_map)
     rec: dict[str, list] = {}
 
@@ -325,23 +332,24 @@ def benchmark_upm(dataset, frame_ids, cfg, repeats: int = 3) -> dict:
         pts, calib = dataset.points(fid), dataset.calib(fid)
         shape = dataset.image_shape(fid) if (dataset.dir / "image_2").is_dir() else (375, 1242)
         for _ in range(repeats):
-            t = time.perf_counter()
+            t = now()
             m = build_xyz_map(pts, cfg.xyz_map)
-            add("xyz_map_ms", 1e3 * (time.perf_counter() - t))
-            t = time.perf_counter()
+            add("xyz_map_ms", 1e3 * (now() - t))
+            t = now()
             plane = dataset.plane(fid)
             if plane is None:
                 plane = fit_ground_plane(pts, calib, cfg.plane).plane
-            add("plane_ms", 1e3 * (time.perf_counter() - t))
+            add("plane_ms", 1e3 * (now() - t))
             tim: dict = {}
-            t = time.perf_counter()
-            props = upm.propose(m, plane, calib, shape, training=False, timings=tim)
-            add("upm_test_ms", 1e3 * (time.perf_counter() - t))
+            t = now()
+            props = upm.propose(m, plane, calib, shape, training=False, timings=tim, clock=now)
+            add("upm_test_ms", 1e3 * (now() - t))
             for k, v in tim.items():
                 add(f"{k}_ms", 1e3 * v)
-            t = time.perf_counter()
+            add("score_align_ms", 1e3 * (tim["score"] + tim["rotation"] + tim["align"]))
+            t = now()
             upm.propose(m, plane, calib, shape, training=True, max_anchors=cfg.distill.max_anchors)
-            add("upm_train_ms", 1e3 * (time.perf_counter() - t))
+            add("upm_train_ms", 1e3 * (now() - t))
             add("points", len(pts))
             add("proposals", len(props))
     return {k: float(np.median(v)) for k, v in rec.items()}
