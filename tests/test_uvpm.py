@@ -185,7 +185,7 @@ def test_trainer_fit_reduces_loss(rng):
 
     trainer = UVPMTrainer(build_uvpm(cfg), dataclasses.asdict(cfg))
     trainer.compile(optimizer=keras.optimizers.Adam(cfg.learning_rate))
-    hist = trainer.fit(x, y, batch_size=2, epochs=4, verbose=0)
+    hist = trainer.fit(x, y, batch_size=2, epochs=3, verbose=0)
     loss = hist.history["loss"]
     assert np.all(np.isfinite(loss)) and loss[-1] < loss[0]
     assert "vote_loss" in hist.history
@@ -257,10 +257,9 @@ def test_pseudo_cloud_selection_and_padding():
 
 # --------------------------------------------------------------------------- training without labels / proposals
 
-def _small_cfg(tmp_root=None):
-    cfg = load_config(overrides={"uvpm.epochs": 1, "uvpm.batch_size": 2})
-    tiny = tiny_uvpm_config(epochs=1, batch_size=2)
-    cfg.uvpm = tiny
+def _small_cfg():
+    cfg = load_config()
+    cfg.uvpm = tiny_uvpm_config(epochs=1, batch_size=2)
     return cfg
 
 
@@ -324,3 +323,38 @@ def test_proposer_returns_proposals_structure(synthetic_root):
     a, b, c, d = plane
     np.testing.assert_allclose(props.boxes[:, 1], -(a * props.boxes[:, 0] + c * props.boxes[:, 2] + d) / b,
                                atol=0.05)
+
+
+class _FakeTeacher:
+    """Stands in for models.teacher.TeacherRotation: first proposal a confident car."""
+
+    def __call__(self, image, image_boxes, boxes=None):
+        return np.zeros(len(image_boxes), np.float32)
+
+    def predict(self, image, image_boxes):
+        p = len(image_boxes)
+        car = np.full(p, 0.5, np.float32)
+        car[:1] = 0.9
+        prob = np.stack([1 - car, car], 1)
+        return {"class_prob": prob, "full_prob": prob, "viewpoint_prob": np.full((p, 16), 1 / 16, np.float32),
+                "viewpoint": np.full(p, 0.25, np.float32)}
+
+
+def test_prepare_frame_teacher_mode(synthetic_root):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.geometry.angles import local_to_rotation_y, soft_bin_target
+    from wspct3d_tf.training.uvpm_trainer import prepare_frame
+
+    cfg = _small_cfg()
+    ds = KittiDataset(synthetic_root, split=None)
+    ex = None
+    for fid in ds.frame_ids:  # the first frame with UPM proposals
+        ex = prepare_frame(ds, fid, cfg, teacher=_FakeTeacher())
+        if int(ex["num_targets"]) > 0:
+            break
+    assert int(ex["num_targets"]) == 1  # only the proposal the teacher scores > 0.7
+    assert ex["t_mask"].tolist() == [1.0] + [0.0] * (cfg.uvpm.max_targets - 1)
+    assert ex["t_score"][0] == pytest.approx(rectify_score(0.9), rel=1e-6)
+    c = ex["t_center"][0]
+    ry = local_to_rotation_y(0.25, c[0], c[2])
+    np.testing.assert_allclose(ex["t_rotation_bins"][0], soft_bin_target(ry), rtol=1e-5, atol=1e-6)
