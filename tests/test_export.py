@@ -54,14 +54,16 @@ def test_cli_export_round_trip(checkpoint, tmp_path, capsys):
     assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]
 
 
-def test_tflite_attempt_is_reported_not_fatal(checkpoint, tmp_path):
+def test_tflite_export_matches_keras(checkpoint, tmp_path):
     _, model = checkpoint
     result = export_student(model, tmp_path / "e", tflite=True)
-    assert result["saved_model"].is_dir()
-    if result["tflite"] is None:  # crop_and_resize has no TFLite builtin
-        assert "CropAndResize" in result["tflite_error"]
-    else:
-        assert result["tflite"].stat().st_size > 0
+    assert result["tflite_error"] is None and result["tflite"].is_file()
+    assert not [p for p in (tmp_path / "e").iterdir() if p.name.startswith(".")]  # staging removed
+    runner = tf.lite.Interpreter(model_path=str(result["tflite"])).get_signature_runner("serve")
+    inp = benchmark_inputs(5, MAP_SHAPE, frames=2, seed=3)
+    got, ref = runner(**inp), model(inp, training=False)
+    for k in OUTPUT_NAMES:
+        np.testing.assert_allclose(got[k], np.asarray(ref[k]), atol=1e-4, rtol=1e-4)
 
 
 def test_bad_checkpoints_raise_and_write_nothing(tmp_path, checkpoint, capsys):

@@ -87,31 +87,48 @@ def test_box_indices_route_proposals_to_their_frame(models, batch, variant):
     assert not np.allclose(np.asarray(out2["class_logits"])[0], np.asarray(out2["class_logits"])[1], atol=1e-5)
 
 
+@pytest.fixture(scope="module")
+def train_batch():
+    # 16 proposals: BatchNorm statistics over only 4 values per channel (ResNet stage 5 is
+    # 1 x 1 at crop 32) make the loss too rough for a two-step descent check.
+    inp = benchmark_inputs(16, MAP_SHAPE, frames=2, seed=2)
+    inp["xyz_map"] = (inp["xyz_map"] / 10.0).astype(np.float32)
+    return {k: tf.constant(v) for k, v in inp.items()}
+
+
 @pytest.mark.parametrize("variant", range(6))
-def test_training_steps_reduce_a_toy_loss(models, batch, variant):
+def test_training_steps_reduce_a_toy_loss(models, train_batch, variant):
     model = models[variant]
-    keras.utils.set_random_seed(variant)
+    n = int(train_batch["boxes"].shape[0])
     rng = np.random.default_rng(variant)
-    cls_t = tf.constant(np.array([0, 1, 1, 0]), tf.int32)
-    rot_t = tf.constant(rng.integers(0, 16, N), tf.int32)
-    mask_t = tf.constant((rng.uniform(size=(N, MASK, MASK)) > 0.5).astype(np.float32))
-    inputs = {k: tf.constant(v) for k, v in batch.items()}
+    cls_t = tf.constant(np.arange(n) % 2, tf.int32)
+    rot_t = tf.constant(rng.integers(0, 16, n), tf.int32)
+    mask_t = tf.constant((rng.uniform(size=(n, MASK, MASK)) > 0.5).astype(np.float32))
+    # Same dropout masks in every call (seed-generator states restored), so the toy loss
+    # is a deterministic function of the weights and descent is what is measured.
+    seeds = [v for v in model.variables if "seed_generator" in v.path]
+    assert len(seeds) == 3 * {0: 0, 1: 2, 2: 2, 3: 0, 4: 4, 5: 4}[variant]  # MHA + 2 Dropout per SA block
+    seed_state = [np.array(v) for v in seeds]
 
     def toy_loss():
-        out = model(inputs, training=True)
+        for v, state in zip(seeds, seed_state):
+            v.assign(state)
+        out = model(train_batch, training=True)
         cls = keras.losses.sparse_categorical_crossentropy(cls_t, out["class_logits"], from_logits=True)
         rot = keras.losses.sparse_categorical_crossentropy(rot_t, out["rotation_logits"], from_logits=True)
         msk = keras.losses.binary_crossentropy(mask_t[..., None], out["mask_prob"][..., None])
         return tf.reduce_mean(cls) + tf.reduce_mean(rot) + tf.reduce_mean(msk)
 
-    opt = keras.optimizers.Adam(1e-3)
+    opt = keras.optimizers.SGD(1e-2, global_clipnorm=1.0)
     weights = model.trainable_weights
     losses = []
-    for _ in range(3):
+    for _ in range(2):
         with tf.GradientTape() as tape:
             loss = toy_loss()
         losses.append(float(loss))
-        opt.apply(tape.gradient(loss, weights), weights)
+        grads = tape.gradient(loss, weights)
+        assert all(g is not None for g in grads)  # every weight gets a gradient
+        opt.apply(grads, weights)
     assert np.isfinite(losses).all()
     assert float(toy_loss()) < losses[0]
 
@@ -168,3 +185,25 @@ def test_builder_errors_and_channel_indices():
     assert xyz_channel_indices(["x", "y", "z", "range", "reflectance"]) == (0, 1, 2)
     assert xyz_channel_indices(["range", "z", "y", "x"]) == (3, 2, 1)
     assert xyz_channel_indices(["height", "range", "reflectance"]) == ()
+
+
+def test_gather_crop_copy_gives_the_same_outputs(models, batch):
+    from wspct3d_tf.models.student_export import tflite_compatible_copy
+
+    model = models[2]
+    clone = tflite_compatible_copy(model)
+    assert clone.get_layer("proposal_crop").impl == "gather" and model.get_layer("proposal_crop").impl != "gather"
+    ref, out = model(batch, training=False), clone(batch, training=False)
+    for k in ("class_logits", "rotation_logits", "mask_logits"):
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-4, atol=1e-4)
+
+
+def test_benchmark_student_reports_time_and_memory():
+    from wspct3d_tf.models.factory import benchmark_student
+
+    r = benchmark_student(0, num_proposals=2, crop_size=32, repeats=2, map_shape=MAP_SHAPE)
+    assert r["variant"] == 0 and r["num_proposals"] == 2 and r["crop_size"] == 32
+    assert r["median_ms"] >= r["min_ms"] > 0
+    assert r["params"] > 0 and r["device"] == "CPU"
+    if r["peak_mem_mb"] is not None:  # Linux /proc
+        assert r["peak_mem_mb"] >= r["baseline_mem_mb"] > 0

@@ -23,6 +23,7 @@ from wspct3d_tf.models.student_layers import (
 def numpy_crop_and_resize(image, boxes, box_indices, size, extrapolation=0.0):
     """Reference bilinear crop: sample y = y1 (H-1) + i (y2 - y1) (H-1) / (s-1)."""
     _, h, w, _ = image.shape
+    boxes = np.asarray(boxes, np.float64)  # float32 rounding would push 8.0 to 8.0000001 (outside)
     i = np.arange(size)
     def coords(a, b, n):  # [N], [N] -> [N, s]
         if size == 1:
@@ -91,6 +92,21 @@ def test_roi_align_matches_numpy_reference(rng, tmp_path):
     np.testing.assert_allclose(out, numpy_crop_and_resize(feats, boxes, idx, 5, -1.0), atol=1e-5)
     assert np.all(out[3, 0] == -1.0)  # row above the map: extrapolated
     check_layer(layer, [feats, boxes, idx], tmp_path, trainable=False)
+
+
+@pytest.mark.parametrize("size", [1, 4, 5])
+def test_gather_impl_equals_crop_and_resize(rng, size):
+    feats = rng.normal(size=(2, 6, 9, 3)).astype(np.float32)
+    boxes = np.array([[0.1, 0.2, 0.7, 0.9], [0.0, 0.0, 1.0, 1.0], [-0.2, 0.8, 0.4, 1.3],
+                      [0.6, 0.5, 0.2, 0.1]], np.float32)  # last: flipped box, as crop_and_resize allows
+    idx = np.array([0, 1, 0, 1], np.int32)
+    ref = numpy_crop_and_resize(feats, boxes, idx, size, 2.0)
+    tf_out = np.asarray(RoIAlign(size, 2.0)([feats, boxes, idx]))
+    gather_out = np.asarray(RoIAlign(size, 2.0, impl="gather")([feats, boxes, idx]))
+    np.testing.assert_allclose(gather_out, tf_out, atol=1e-5)
+    np.testing.assert_allclose(gather_out, ref, atol=1e-5)
+    with pytest.raises(ValueError, match="impl"):
+        RoIAlign(size, impl="nearest")
 
 
 def test_roi_align_full_box_at_map_size_is_identity(rng):

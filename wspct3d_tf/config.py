@@ -186,6 +186,7 @@ class StudentConfig:
     map_groups: int = 4                   # group norm groups in the map backbones (VS3D)
     vs3d_crop_size: int = 32              # variant 0's per-proposal crop (VS3D: 32 x 32)
     vs3d_roi_size: int = 2                # variant 0's RoIAlign side (VS3D: 2 x 2)
+    crop_impl: str = "crop_and_resize"    # RoIAlign kernel (DESIGN 6); "gather": same maths, TFLite-convertible
 
 
 @dataclasses.dataclass

@@ -45,7 +45,8 @@ def _build_wspct3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
         sa_grid=cfg.sa_grid, sa_channels=cfg.sa_channels, attention_heads=cfg.attention_heads,
         attention_dropout=cfg.attention_dropout, ffn_filters=cfg.ffn_filters,
         map_filters=cfg.map_filters, map_groups=cfg.map_groups, fc_units=cfg.fc_units,
-        rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, name=f"student_variant{cfg.variant}")
+        rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
+        name=f"student_variant{cfg.variant}")
 
 
 @register_student("vs3d")
@@ -53,7 +54,8 @@ def _build_vs3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
     return VS3DStudent(
         map_shape=map_shape, crop_size=cfg.vs3d_crop_size, roi_size=cfg.vs3d_roi_size,
         xyz_channels=xyz_channels, groups=cfg.map_groups, fc_units=cfg.fc_units,
-        rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, name=f"student_variant{cfg.variant}")
+        rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
+        name=f"student_variant{cfg.variant}")
 
 
 def xyz_channel_indices(channel_names) -> tuple[int, ...]:
@@ -169,10 +171,12 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         seed: seeds the random inputs and weights.
 
     Returns:
-        dict with median_ms, min_ms, peak_mem_mb (GPU: peak allocator bytes from
-        `tf.config.experimental.get_memory_info`; CPU: process VmHWM during the timed
-        passes, reset first), baseline_mem_mb (CPU: RSS before), device, params,
-        variant, num_proposals, crop_size.
+        dict with median_ms, min_ms, peak_mem_mb (GPU: peak allocator MiB from
+        `tf.config.experimental.get_memory_info`; CPU: process VmHWM, reset once the
+        model is built), baseline_mem_mb (memory in use before the first forward
+        pass: weights, inputs, runtime), forward_mem_mb (peak - baseline: what the
+        forward passes, tracing included, added), device, params, variant,
+        num_proposals, crop_size.
     """
     import tensorflow as tf
 
@@ -184,14 +188,16 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
     forward = tf.function(lambda x: model(x, training=False))
     gpus = tf.config.list_logical_devices("GPU")
     device = gpus[0].name if gpus else "CPU"
-    for _ in range(max(1, warmup)):
-        np.asarray(forward(inputs)["class_prob"])
+    # Peak memory covers tracing, warm-up and the timed passes; the baseline is taken
+    # after the model and inputs exist, so the difference is the forward pass's own.
     if gpus:
         tf.config.experimental.reset_memory_stats(gpus[0].name)
         baseline = tf.config.experimental.get_memory_info(gpus[0].name)["current"] / 2 ** 20
     else:
         baseline = _vm_rss_mb()
         _reset_vm_hwm()
+    for _ in range(max(1, warmup)):
+        np.asarray(forward(inputs)["class_prob"])
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -207,5 +213,6 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         "median_ms": float(np.median(times)), "min_ms": float(np.min(times)),
         "peak_mem_mb": None if peak is None else float(peak),
         "baseline_mem_mb": None if baseline is None else float(baseline),
+        "forward_mem_mb": None if peak is None or baseline is None else float(peak - baseline),
         "device": device, "params": int(model.count_params()), "threads": os.cpu_count(),
     }

@@ -134,13 +134,15 @@ class StudentNet(keras.Model):
         fc_units: hidden width of the FC heads (VS3D: 256).
         rotation_bins: n (16).
         mask_size: m (VS3D: 32).
+        crop_impl: "crop_and_resize" or "gather" (RoIAlign; "gather" converts to TFLite).
     """
 
     def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
                  crop_size: int = 128, xyz_channels=(0, 1, 2), sa_grid: int = 16, sa_channels: int = 64,
                  attention_heads: int = 1, attention_dropout: float = 0.5, ffn_filters: int = 4,
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
-                 rotation_bins: int = 16, mask_size: int = 32, name: str = "student", **kwargs):
+                 rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
+                 name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         map_filters = tuple(int(f) for f in map_filters)
@@ -165,7 +167,7 @@ class StudentNet(keras.Model):
             for k in (1, 2):
                 feat = Conv2DBlock(filters, norm="group", groups=map_groups, name=f"map_stage{stage}_conv{k}")(feat)
 
-        crops = ProposalCrop(crop_size, xyz_channels, name="proposal_crop")(
+        crops = ProposalCrop(crop_size, xyz_channels, impl=crop_impl, name="proposal_crop")(
             [xyz_map, boxes, box_indices, inputs["bottom_centers"]])  # [N, s, s, C]
 
         # Branch 1 (global): [N, s, s, C] -> [N, g, g, D] -> SA || Conv2D -> [N, g, g, 2D].
@@ -174,7 +176,7 @@ class StudentNet(keras.Model):
             x = Conv2DBlock(sa_channels, strides=2, name=f"global_down{k}")(x)
         if n_down == 0:
             x = Conv2DBlock(sa_channels, name="global_down0")(x)
-        roi_global = RoIAlign(sa_grid, name="global_roi_align")([feat, boxes, box_indices])  # [N, g, g, F]
+        roi_global = RoIAlign(sa_grid, impl=crop_impl, name="global_roi_align")([feat, boxes, box_indices])  # [N, g, g, F]
         x = keras.layers.Concatenate(name="global_roi_concat")([x, roi_global])
         x = Conv2DBlock(sa_channels, kernel_size=1, name="global_fuse")(x)  # [N, g, g, D]
         if num_sa_blocks:
@@ -200,7 +202,7 @@ class StudentNet(keras.Model):
         # Branch 2 (local): ResNet on the crop + projected RoIAlign features, added.
         local = ResNetBackbone(depth=backbone_depth, image_shape=(crop_size, crop_size, map_shape[2]),
                                name=f"resnet{backbone_depth}")(crops)  # [N, s/32, s/32, 2048]
-        roi_local = RoIAlign(crop_size // 32, name="local_roi_align")([feat, boxes, box_indices])
+        roi_local = RoIAlign(crop_size // 32, impl=crop_impl, name="local_roi_align")([feat, boxes, box_indices])
         roi_local = keras.layers.Conv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
         local = keras.layers.Add(name="local_roi_add")([local, roi_local])
 
@@ -227,6 +229,7 @@ class StudentNet(keras.Model):
         self.fc_units = int(fc_units)
         self.rotation_bins = int(rotation_bins)
         self.mask_size = int(mask_size)
+        self.crop_impl = crop_impl
 
     def get_config(self):
         return {
@@ -237,7 +240,8 @@ class StudentNet(keras.Model):
             "attention_dropout": self.attention_dropout, "ffn_filters": self.ffn_filters,
             "map_filters": list(self.map_filters), "map_groups": self.map_groups,
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
-            "mask_size": self.mask_size, "name": self.name, "trainable": self.trainable,
+            "mask_size": self.mask_size, "crop_impl": self.crop_impl, "name": self.name,
+            "trainable": self.trainable,
         }
 
     @classmethod

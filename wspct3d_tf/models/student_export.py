@@ -3,8 +3,8 @@
     DIR/student.keras       the Keras model (loads with safe_mode=True)
     DIR/saved_model/        `tf.saved_model.load(...).serve(xyz_map, boxes, box_indices,
                             bottom_centers)` -> the student's output dict
-    DIR/student.tflite      only with `tflite=True` and only if the converter manages
-                            without custom / Select-TF ops
+    DIR/student.tflite      only with `tflite=True`: builtin TFLite ops only, from a copy
+                            of the model whose crops use gathers instead of CropAndResize
 
 Serving signature (the batch dimensions are free; H, W, C are the model's):
     xyz_map [None, H, W, C] float32, boxes [None, 4] float32,
@@ -95,22 +95,46 @@ def write_saved_model(model: keras.Model, path: str | os.PathLike) -> None:
     archive.write_out(str(path), verbose=False)
 
 
-def write_tflite(saved_model_dir: str | os.PathLike, path: str | os.PathLike) -> None:
-    """Convert the SavedModel to TFLite with builtin ops only (no Select-TF / custom ops).
+def tflite_compatible_copy(model: keras.Model) -> keras.Model:
+    """The same student with `crop_impl="gather"` (no CropAndResize op) and the same weights.
+
+    The crop layers hold no weights, so `set_weights` maps one to one.
+    """
+    config = model.get_config()
+    if "crop_impl" not in config:
+        raise CheckpointError(f"{type(model).__name__} has no crop_impl option; cannot make a TFLite copy")
+    clone = type(model).from_config({**config, "crop_impl": "gather"})
+    clone.set_weights(model.get_weights())
+    return clone
+
+
+def write_tflite(model: keras.Model, path: str | os.PathLike) -> None:
+    """TFLite flatbuffer with builtin ops only (no Select-TF / custom ops).
+
+    `tf.image.crop_and_resize` has no TFLite builtin, so the model is first rebuilt
+    with the gather-based crop (`tflite_compatible_copy`), exported as a SavedModel
+    next to `path` and converted from there. Inputs keep a free proposal dimension;
+    call `interpreter.resize_tensor_input` before `allocate_tensors`.
 
     Raises:
-        CheckpointError: the converter needs ops TFLite has no builtin for.
+        CheckpointError: the converter still needs ops TFLite has no builtin for.
     """
     import tensorflow as tf
 
-    converter = tf.lite.TFLiteConverter.from_saved_model(str(saved_model_dir), signature_keys=["serve"])
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    path = Path(path)
+    staging = path.parent / f".{path.name}.saved_model"
     try:
-        flatbuffer = converter.convert()
-    except Exception as e:  # the converter raises ConverterError and friends
-        raise CheckpointError(f"TFLite conversion without custom ops failed: {type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else ''}") from e
-    Path(path).write_bytes(flatbuffer)
+        write_saved_model(tflite_compatible_copy(model), staging)
+        converter = tf.lite.TFLiteConverter.from_saved_model(str(staging), signature_keys=["serve"])
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+        try:
+            flatbuffer = converter.convert()
+        except Exception as e:  # the converter raises ConverterError and friends
+            first = str(e).splitlines()[0] if str(e) else ""
+            raise CheckpointError(f"TFLite conversion with builtin ops only failed: {type(e).__name__}: {first}") from e
+        path.write_bytes(flatbuffer)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _move_into_place(tmp_dir: Path, out_dir: Path) -> None:
@@ -149,7 +173,7 @@ def export_student(model: keras.Model, out_dir: str | os.PathLike, tflite: bool 
         write_saved_model(model, tmp / SAVED_MODEL_NAME)
         if tflite:
             try:
-                write_tflite(tmp / SAVED_MODEL_NAME, tmp / TFLITE_NAME)
+                write_tflite(model, tmp / TFLITE_NAME)
                 result["tflite"] = out_dir / TFLITE_NAME
             except CheckpointError as e:
                 result["tflite_error"] = str(e)

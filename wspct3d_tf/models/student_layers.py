@@ -26,8 +26,54 @@ from wspct3d_tf.geometry.angles import bin_centers
 _PACKAGE = "wspct3d"
 
 
-def _crop_and_resize(features, boxes, box_indices, crop_size: int, extrapolation_value: float):
+CROP_IMPLS = ("crop_and_resize", "gather")
+
+
+def _gather_crop(features, boxes, box_indices, crop_size: int, extrapolation_value: float):
+    """`tf.image.crop_and_resize` (bilinear) re-written with `keras.ops` gathers.
+
+    Same sampling grid and interpolation as TF's kernel (`in_y = y1 (H-1) + i (y2-y1)
+    (H-1) / (s-1)`, the box centre when s = 1); used where CropAndResize is not
+    available, e.g. TFLite builtins. [B, H, W, C], [N, 4], [N] -> [N, s, s, C].
+    """
+    features = ops.cast(features, "float32")
+    boxes = ops.cast(boxes, "float32")
+    h, w, c = (int(d) for d in features.shape[1:])
+    flat = ops.reshape(features, (-1, c))  # [B * H * W, C]
+    steps = ops.arange(crop_size, dtype="float32")  # [s]
+
+    def axis_coords(lo, hi, n):  # [N], [N] -> [N, s] sample positions in cells
+        if crop_size == 1:
+            return ops.expand_dims(0.5 * (lo + hi) * (n - 1), 1)
+        return lo[:, None] * (n - 1) + steps[None, :] * ((hi - lo) * (n - 1) / (crop_size - 1))[:, None]
+
+    ys = axis_coords(boxes[:, 0], boxes[:, 2], h)  # [N, s]
+    xs = axis_coords(boxes[:, 1], boxes[:, 3], w)  # [N, s]
+    y0, x0 = ops.floor(ys), ops.floor(xs)
+    wy = (ys - y0)[:, :, None, None]  # [N, s, 1, 1]
+    wx = (xs - x0)[:, None, :, None]  # [N, 1, s, 1]
+    clip_y = lambda v: ops.cast(ops.clip(v, 0, h - 1), "int32")  # noqa: E731
+    clip_x = lambda v: ops.cast(ops.clip(v, 0, w - 1), "int32")  # noqa: E731
+    ya, yb, xa, xb = clip_y(y0), clip_y(y0 + 1), clip_x(x0), clip_x(x0 + 1)  # [N, s]
+    base = ops.cast(box_indices, "int32")[:, None, None] * (h * w)  # [N, 1, 1]
+
+    def at(yy, xx):  # -> [N, s, s, C]
+        return ops.take(flat, base + yy[:, :, None] * w + xx[:, None, :], axis=0)
+
+    top = at(ya, xa) + (at(ya, xb) - at(ya, xa)) * wx
+    bottom = at(yb, xa) + (at(yb, xb) - at(yb, xa)) * wx
+    out = top + (bottom - top) * wy  # [N, s, s, C]
+    inside = ops.logical_and(
+        ops.logical_and(ys >= 0, ys <= h - 1)[:, :, None],
+        ops.logical_and(xs >= 0, xs <= w - 1)[:, None, :])  # [N, s, s]
+    return ops.where(inside[..., None], out, ops.cast(extrapolation_value, "float32"))
+
+
+def _crop_and_resize(features, boxes, box_indices, crop_size: int, extrapolation_value: float,
+                     impl: str = "crop_and_resize"):
     """[B, H, W, C], [N, 4], [N] -> [N, s, s, C] bilinear crops (float32)."""
+    if impl == "gather":
+        return _gather_crop(features, boxes, box_indices, crop_size, extrapolation_value)
     return tf.image.crop_and_resize(
         ops.cast(features, "float32"),
         ops.cast(boxes, "float32"),
@@ -36,6 +82,12 @@ def _crop_and_resize(features, boxes, box_indices, crop_size: int, extrapolation
         method="bilinear",
         extrapolation_value=extrapolation_value,
     )
+
+
+def _check_impl(impl: str, who: str) -> str:
+    if impl not in CROP_IMPLS:
+        raise ValueError(f"{who}: impl must be one of {CROP_IMPLS}, got {impl!r}")
+    return impl
 
 
 @keras.saving.register_keras_serializable(package=_PACKAGE)
@@ -53,18 +105,23 @@ class RoIAlign(keras.layers.Layer):
     Args:
         crop_size: output side s.
         extrapolation_value: value of samples that fall outside the map.
+        impl: "crop_and_resize" (TF's kernel, default) or "gather" (the same sampling
+            in `keras.ops` gathers; for TFLite, which has no CropAndResize builtin).
     """
 
-    def __init__(self, crop_size: int = 4, extrapolation_value: float = 0.0, **kwargs):
+    def __init__(self, crop_size: int = 4, extrapolation_value: float = 0.0, impl: str = "crop_and_resize",
+                 **kwargs):
         super().__init__(**kwargs)
         if int(crop_size) < 1:
             raise ValueError(f"RoIAlign: crop_size must be >= 1, got {crop_size}")
         self.crop_size = int(crop_size)
         self.extrapolation_value = float(extrapolation_value)
+        self.impl = _check_impl(impl, "RoIAlign")
 
     def call(self, inputs):
         features, boxes, box_indices = inputs
-        return _crop_and_resize(features, boxes, box_indices, self.crop_size, self.extrapolation_value)
+        return _crop_and_resize(features, boxes, box_indices, self.crop_size, self.extrapolation_value,
+                                self.impl)
 
     def compute_output_shape(self, input_shape):
         feat_shape, boxes_shape, _ = input_shape
@@ -72,7 +129,7 @@ class RoIAlign(keras.layers.Layer):
 
     def get_config(self):
         config = super().get_config()
-        config.update(crop_size=self.crop_size, extrapolation_value=self.extrapolation_value)
+        config.update(crop_size=self.crop_size, extrapolation_value=self.extrapolation_value, impl=self.impl)
         return config
 
 
@@ -97,10 +154,12 @@ class ProposalCrop(keras.layers.Layer):
         crop_size: output side s (paper: 128; VS3D: 32).
         xyz_channels: indices of the velodyne x, y, z channels in the map, or an
             empty tuple when the map has none (then nothing is subtracted).
+        impl: "crop_and_resize" or "gather", as in `RoIAlign`.
     """
 
-    def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), **kwargs):
+    def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), impl: str = "crop_and_resize", **kwargs):
         super().__init__(**kwargs)
+        self.impl = _check_impl(impl, "ProposalCrop")
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         if xyz_channels and len(xyz_channels) != 3:
             raise ValueError(f"ProposalCrop: xyz_channels must name 3 channels or none, got {xyz_channels}")
@@ -119,7 +178,7 @@ class ProposalCrop(keras.layers.Layer):
 
     def call(self, inputs):
         xyz_map, boxes, box_indices, bottom_centers = inputs
-        crops = _crop_and_resize(xyz_map, boxes, box_indices, self.crop_size, 0.0)  # [N, s, s, C]
+        crops = _crop_and_resize(xyz_map, boxes, box_indices, self.crop_size, 0.0, self.impl)  # [N, s, s, C]
         if not self.xyz_channels:
             return crops
         offset = ops.matmul(ops.cast(bottom_centers, "float32"), ops.convert_to_tensor(self._select))  # [N, C]
@@ -131,7 +190,7 @@ class ProposalCrop(keras.layers.Layer):
 
     def get_config(self):
         config = super().get_config()
-        config.update(crop_size=self.crop_size, xyz_channels=list(self.xyz_channels))
+        config.update(crop_size=self.crop_size, xyz_channels=list(self.xyz_channels), impl=self.impl)
         return config
 
 

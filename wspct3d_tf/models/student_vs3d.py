@@ -46,11 +46,12 @@ class VS3DStudent(keras.Model):
         fc_units: hidden width of the FC heads (VS3D: 256).
         rotation_bins: n (16).
         mask_size: m (VS3D: 32, the crop size).
+        crop_impl: "crop_and_resize" or "gather" (RoIAlign; "gather" converts to TFLite).
     """
 
     def __init__(self, map_shape=(64, 512, 5), crop_size: int = 32, roi_size: int = 2, xyz_channels=(0, 1, 2),
                  groups: int = 4, fc_units: int = 256, rotation_bins: int = 16, mask_size: int = 32,
-                 name: str = "vs3d_student", **kwargs):
+                 crop_impl: str = "crop_and_resize", name: str = "vs3d_student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         if crop_size % 8:
@@ -65,7 +66,7 @@ class VS3DStudent(keras.Model):
                 feat = Conv2DBlock(filters, name=f"map_conv{stage}_{k}", **gn)(feat)
             feat = keras.layers.MaxPooling2D(pool, name=f"map_pool{stage}")(feat)  # -> [B, H/4, W/32, 128]
 
-        x = ProposalCrop(crop_size, xyz_channels, name="proposal_crop")(
+        x = ProposalCrop(crop_size, xyz_channels, impl=crop_impl, name="proposal_crop")(
             [xyz_map, boxes, box_indices, inputs["bottom_centers"]])  # [N, s, s, C]
         skips = []
         for stage, filters in enumerate(VS3D_CROP_STAGES, start=1):
@@ -76,7 +77,7 @@ class VS3DStudent(keras.Model):
                 x = Conv2DBlock(filters, name=f"crop_conv{stage}_{k}", **gn)(x)
         proposal_feat = x  # [N, s/8, s/8, 128]
 
-        roi = RoIAlign(roi_size, name="roi_align")([feat, boxes, box_indices])  # [N, r, r, 128]
+        roi = RoIAlign(roi_size, impl=crop_impl, name="roi_align")([feat, boxes, box_indices])  # [N, r, r, 128]
         fused = keras.layers.Concatenate(name="fusion_concat")([
             keras.layers.Flatten(name="proposal_flatten")(proposal_feat),
             keras.layers.Flatten(name="roi_flatten")(roi),
@@ -102,12 +103,14 @@ class VS3DStudent(keras.Model):
         self.fc_units = int(fc_units)
         self.rotation_bins = int(rotation_bins)
         self.mask_size = int(mask_size)
+        self.crop_impl = crop_impl
 
     def get_config(self):
         return {
             "map_shape": list(self.map_shape), "crop_size": self.crop_size, "roi_size": self.roi_size,
             "xyz_channels": list(self.xyz_channels), "groups": self.groups, "fc_units": self.fc_units,
-            "rotation_bins": self.rotation_bins, "mask_size": self.mask_size, "name": self.name,
+            "rotation_bins": self.rotation_bins, "mask_size": self.mask_size, "crop_impl": self.crop_impl,
+            "name": self.name,
             "trainable": self.trainable,
         }
 
