@@ -135,8 +135,11 @@ def dense_fill(values: np.ndarray, filled: np.ndarray) -> np.ndarray:
     has_prev, has_next = prev >= 0, nxt < h
     p = np.where(has_prev, prev, nxt).clip(0, h - 1)  # ends: nearest filled value
     n = np.where(has_next, nxt, prev).clip(0, h - 1)
-    cols = np.broadcast_to(np.arange(values.shape[1])[None, :], filled.shape)
-    vp, vn = values[p, cols], values[n, cols]  # [H, W, C]
+    w = values.shape[1]
+    cols = np.arange(w)[None, :]
+    flat = values.reshape(h * w, -1)
+    vp = np.take(flat, p * w + cols, axis=0)  # [H, W, C]; np.take: much faster than values[p, cols]
+    vn = np.take(flat, n * w + cols, axis=0)
     span = (n - p).astype(np.float32)
     t = np.where(span > 0, (rows - p) / np.maximum(span, 1), 0.0).astype(np.float32)  # [H, W]
     out = vp + (vn - vp) * t[..., None]
