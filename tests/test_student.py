@@ -207,3 +207,12 @@ def test_benchmark_student_reports_time_and_memory():
     assert r["params"] > 0 and r["device"] == "CPU"
     if r["peak_mem_mb"] is not None:  # Linux /proc
         assert r["peak_mem_mb"] >= r["baseline_mem_mb"] > 0
+
+
+def test_paper_three_channel_map_without_xyz_builds():
+    """The paper's (height, range, reflectance) map: nothing to subtract, same contract."""
+    model = build_student(variant_student_config(0, mask_size=MASK, fc_units=32), (16, 64, 3), xyz_channels=())
+    assert model.get_layer("proposal_crop").xyz_channels == ()
+    inp = benchmark_inputs(3, (16, 64, 3), frames=1, seed=4)
+    out = model(inp, training=False)
+    assert tuple(out["mask_prob"].shape) == (3, MASK, MASK) and tuple(out["class_prob"].shape) == (3,)

@@ -176,7 +176,8 @@ class StudentNet(keras.Model):
             x = Conv2DBlock(sa_channels, strides=2, name=f"global_down{k}")(x)
         if n_down == 0:
             x = Conv2DBlock(sa_channels, name="global_down0")(x)
-        roi_global = RoIAlign(sa_grid, impl=crop_impl, name="global_roi_align")([feat, boxes, box_indices])  # [N, g, g, F]
+        roi_global = RoIAlign(sa_grid, impl=crop_impl, name="global_roi_align")(
+            [feat, boxes, box_indices])  # [N, g, g, F]
         x = keras.layers.Concatenate(name="global_roi_concat")([x, roi_global])
         x = Conv2DBlock(sa_channels, kernel_size=1, name="global_fuse")(x)  # [N, g, g, D]
         if num_sa_blocks:
