@@ -172,7 +172,6 @@ class StudentConfig:
     backbone: str = "resnet50"            # "resnet50" or "resnet53"
     num_sa_blocks: int = 4                # N in {0, 2, 4}
     crop_size: int = 128                  # per-proposal XYZ-map crop (paper); tests use smaller
-    roi_size: int = 4                     # RoIAlign output side
     attention_heads: int = 1              # paper: one head
     attention_dropout: float = 0.5        # paper
     ffn_filters: int = 4                  # paper: 1x1 Conv1D to 4 filters and back
