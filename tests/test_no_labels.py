@@ -75,3 +75,34 @@ def test_cli_train_student_without_labels(unlabelled_root, tmp_path):
     rc = main(["--config", "variant4", "--data-root", str(unlabelled_root), "--cache-dir", str(tmp_path / "nope"),
                "--steps", "1", "--out", str(tmp_path / "run")])
     assert rc == 2
+
+
+class _CrashAt(keras.callbacks.Callback):
+    def __init__(self, step):
+        super().__init__()
+        self.step = step
+
+    def on_train_batch_end(self, batch, logs=None):
+        if int(self.model.optimizer.iterations.numpy()) == self.step:
+            raise RuntimeError("killed")
+
+
+def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path):
+    from wspct3d_tf.training.student_trainer import train_student
+
+    cfg = _small_cfg(unlabelled_root)
+    cfg.distill.decay_steps = 2  # the LR moves, so a reset schedule would show
+    cache = tmp_path / "cache"
+    prepare_cache(unlabelled_root, cache, cfg, modes=("train",))
+    teacher = _saturated_teacher()
+    run = tmp_path / "run"
+    kw = dict(teacher=teacher, cache_dir=cache, steps=6, verbose=0)
+    with pytest.raises(RuntimeError, match="killed"):
+        train_student(cfg, run, student=tiny_student((64, 512, 5)), extra_callbacks=[_CrashAt(3)], **kw)
+    assert (run / "backup").is_dir()
+    result = train_student(cfg, run, student=tiny_student((64, 512, 5)), **kw)
+    assert result.steps == 6  # resumed at the epoch-1 backup (step 2), not from 0 (would be 6 too, but:)
+    lr = result.history["learning_rate"]
+    assert len(lr) == 2  # only epochs 2 and 3 ran in the resumed call
+    assert lr[-1] == pytest.approx(1e-4 * 0.2 ** 3)  # step 6 // 2 = 3 decays
+    assert not (run / "backup").exists()  # removed after a finished run

@@ -39,7 +39,9 @@ class DemoSize:
     """How big the demo is (frames, training lengths, crop sizes)."""
 
     frames: int = 24             # synthetic frames (half train, half val)
-    teacher_epochs: int = 3
+    teacher_epochs: int = 8
+    teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
+    teacher_lr: float = 1e-3            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     uvpm_epochs: int = 3
     student_steps: int = 60
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
@@ -49,7 +51,7 @@ class DemoSize:
     pictures: int = 3
 
 
-QUICK = DemoSize(frames=8, teacher_epochs=1, uvpm_epochs=1, student_steps=6, pictures=1)
+QUICK = DemoSize(frames=8, teacher_epochs=2, uvpm_epochs=1, student_steps=6, pictures=1)
 
 
 def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
@@ -58,7 +60,8 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "student.crop_size": size.student_crop, "student.mask_size": size.mask_size,
         "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
         "distill.steps_per_epoch": max(1, size.student_steps // 3), "distill.eval_every_epochs": 0,
-        "teacher.epochs": size.teacher_epochs, "uvpm.epochs": size.uvpm_epochs,
+        "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
+        "teacher.learning_rate": size.teacher_lr, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     return cfg
 

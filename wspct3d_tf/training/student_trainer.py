@@ -71,6 +71,17 @@ def resolve_strategy(strategy):
     return strategy
 
 
+def is_chief(strategy) -> bool:
+    """True unless this process is a non-chief worker of a multi-worker cluster."""
+    resolver = getattr(strategy, "cluster_resolver", None)
+    if resolver is None or not resolver.cluster_spec().as_dict():
+        return True
+    if resolver.task_type == "chief":
+        return True
+    has_chief = "chief" in resolver.cluster_spec().as_dict()
+    return resolver.task_type == "worker" and resolver.task_id == 0 and not has_chief
+
+
 def build_student_model(cfg: Config):
     """The student of the config's variant (models.factory.build_student)."""
     from wspct3d_tf.models.factory import build_student, xyz_channel_indices
@@ -154,6 +165,9 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
         model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
 
+    if not is_chief(strat):  # other workers write their own copies, never over the chief's files
+        out = out / f"worker_{strat.cluster_resolver.task_id}"
+        out.mkdir(parents=True, exist_ok=True)
     n_epochs, spe = plan_epochs(cfg, steps, epochs)
     callbacks = [
         keras.callbacks.BackupAndRestore(str(out / "backup")),
