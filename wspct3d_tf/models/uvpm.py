@@ -55,16 +55,16 @@ def check_uvpm_config(cfg: UVPMConfig) -> None:
 
 
 @keras.saving.register_keras_serializable(package="wspct3d")
-class Sigmoid(keras.layers.Layer):
-    """Element-wise sigmoid (a named layer, so the output dict has a named tensor)."""
+class ObjectnessSigmoid(keras.layers.Layer):
+    """Element-wise sigmoid: objectness logits -> probabilities."""
 
     def call(self, x):
         return ops.sigmoid(x)
 
 
 @keras.saving.register_keras_serializable(package="wspct3d")
-class Softmax(keras.layers.Layer):
-    """Softmax over the last axis."""
+class RotationSoftmax(keras.layers.Layer):
+    """Softmax over the last axis: rotation bin logits -> distribution."""
 
     def call(self, x):
         return ops.softmax(x, axis=-1)
@@ -128,9 +128,9 @@ def build_uvpm(cfg: UVPMConfig, num_points: int | None = None, in_features: int 
         "cluster_mask": named(cluster_mask, "cluster_mask"),
         "center": named(center, "center"),
         "objectness_logits": named(obj_logits, "objectness_logits"),
-        "objectness": Sigmoid(name="objectness")(obj_logits),
+        "objectness": ObjectnessSigmoid(name="objectness")(obj_logits),
         "rotation_logits": named(rot_logits, "rotation_logits"),
-        "rotation_prob": Softmax(name="rotation_prob")(rot_logits),
+        "rotation_prob": RotationSoftmax(name="rotation_prob")(rot_logits),
     }
     return keras.Model({"xyz": xyz_in, "features": feat_in, "mask": mask_in}, outputs, name=name)
 
