@@ -117,6 +117,18 @@ def test_density_counts_the_car_not_the_road(scene):
     assert r[1] > r[0]
 
 
+def test_face_fit_prefers_the_box_whose_near_faces_hold_the_points(scene):
+    from wspct3d_tf.proposals.alignment import density_and_fit
+
+    car, _, _, frame = scene
+    inward = car.copy()
+    inward[Box3D.Z] -= 0.7  # box pushed 0.7 m toward the sensor: the rear face points sit inside it
+    d, fit = density_and_fit(frame, np.stack([car, inward]), 32, 0.2, 0.2)
+    np.testing.assert_allclose(d, density(frame, np.stack([car, inward]), 32, 0.2))
+    assert fit[0] > 0.9  # every inside point of the true box lies on its rear or left face
+    assert fit[1] < fit[0] - 0.3
+
+
 @pytest.mark.parametrize("offset", [(0.4, 0.8), (-0.3, -0.6)])
 def test_point_alignment_moves_an_offset_box_onto_the_car(scene, offset):
     car, _, upm, frame = scene

@@ -85,6 +85,7 @@ class UPMConfig:
     dedupe_step: float = 0.1              # m; aligned boxes this close are one box (ours: speed)
     dedupe_angle: float = 0.05            # rad; ... with yaws this close (ours)
     vote_step: float = 0.2                # m; aligned boxes this close vote for each other (ours, NMS order)
+    face_tolerance: float = 0.2           # m; inside points this near a sensor-facing face fit it (ours, NMS order)
     normal_col_offset: int = 2            # columns each side for map normals (ours: 1/400 rad is noisy)
     normal_max_jump: float = 1.0          # m; longer map-row tangents are silhouettes, not faces (ours)
     default_rotation_y: float = 1.5708    # yaw when no face is seen: along the ego road (ours, KITTI prior)

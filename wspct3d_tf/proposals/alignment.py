@@ -212,6 +212,35 @@ def density(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: 
     return (np.count_nonzero(inside, axis=1) / inside.shape[1]).astype(np.float32)
 
 
+def density_and_fit(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: float,
+                    face_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """D_c (see `density`) and the face fit of each box, from one front-view crop.
+
+    Face fit (ours, used to rank proposals): the fraction of the points inside the box
+    that lie within `face_tolerance` of one of its two sensor-facing faces. LiDAR sees
+    only an object's near surfaces, so a well-placed box has its points on its near
+    faces; a box shifted into the object has them inside.
+
+    Returns:
+        density: [P] float32 D_c.
+        fit: [P] float32 in [0, 1] (0 where the box holds no point).
+    """
+    b = np.asarray(boxes, np.float64).reshape(-1, 7)
+    if len(b) == 0:
+        return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
+    _, local = crop(frame, b, patch_size)
+    inside = inside_box(local, b, ground_margin)  # [P, K]
+    n_in = np.count_nonzero(inside, axis=1)
+    c, s = np.cos(b[:, Box3D.RY]), np.sin(b[:, Box3D.RY])
+    near_u = np.where(-(c * b[:, Box3D.X] - s * b[:, Box3D.Z]) < 0, -0.5, 0.5) * b[:, Box3D.L]  # near face u
+    near_v = np.where(-(s * b[:, Box3D.X] + c * b[:, Box3D.Z]) < 0, -0.5, 0.5) * b[:, Box3D.W]
+    tol = np.float32(face_tolerance)
+    on_face = ((np.abs(local[0] - near_u[:, None].astype(np.float32)) < tol)
+               | (np.abs(local[1] - near_v[:, None].astype(np.float32)) < tol))
+    fit = np.count_nonzero(inside & on_face, axis=1) / np.maximum(n_in, 1)
+    return (n_in / inside.shape[1]).astype(np.float32), fit.astype(np.float32)
+
+
 def wholeness_ratio(frame: FrameMap, boxes: np.ndarray, patch_size: int, ground_margin: float,
                     epsilon: float) -> np.ndarray:
     """Points in the (1 + epsilon)-enlarged box over points in the box (paper "wholly identified").

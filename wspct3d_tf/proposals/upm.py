@@ -16,10 +16,13 @@ Pipeline of `UPM.propose` for one frame:
 6. Density D_c; drop D_c < delta and boxes whose (1 + epsilon) enlargement holds
    more than `wholeness_ratio` times the points (partial objects).
 7. Test only: NMS on the projected image boxes (IoU 0.3), at most 128.
-   The NMS order is votes * D_c (ours): votes = how many anchors point alignment
-   moved onto (nearly) the same box (`UPM.dedupe`), D_c = how much of the box the
-   object fills. The density score itself is ~1 for hundreds of anchors per frame
-   and cannot tell a well-aligned box from its neighbours.
+   The NMS order is votes * D_c * face fit (ours): votes = how many anchors point
+   alignment moved onto (nearly) the same box (`UPM.dedupe`), D_c = how much of the
+   box the object fills, face fit = the share of its inside points that lie on its
+   sensor-facing faces (`alignment.density_and_fit`). The density score itself is ~1
+   for hundreds of anchors per frame and cannot tell a well-aligned box from its
+   neighbours. (Synthetic val, near cars: recall at BEV IoU 0.3 0.914 with D_c alone,
+   0.931 with votes * D_c, 0.949 with the face fit.)
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ import numpy as np
 from wspct3d_tf.config import UPMConfig, XYZMapConfig
 from wspct3d_tf.geometry.angles import local_to_rotation_y
 from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image
-from wspct3d_tf.proposals.alignment import (FrameMap, density, point_alignment, rotation_alignment,
-                                            wholeness_ratio)
+from wspct3d_tf.proposals.alignment import (FrameMap, density, density_and_fit, point_alignment,
+                                            rotation_alignment, wholeness_ratio)
 from wspct3d_tf.proposals.plane import plane_height_at
 from wspct3d_tf.proposals.rotation import GeometricRotation
 from wspct3d_tf.proposals.types import Proposals
@@ -276,16 +279,17 @@ class UPM:
         boxes, scores = boxes[sel], scores[sel]
         boxes = self.rotation_align(frame, boxes)
         lap("align")
-        dens = density(frame, boxes, cfg.patch_size, cfg.ground_margin)
+        dens, fit = density_and_fit(frame, boxes, cfg.patch_size, cfg.ground_margin, cfg.face_tolerance)
         ok = dens >= cfg.density_threshold
         ratio = wholeness_ratio(frame, boxes[ok], cfg.align_patch_size, cfg.ground_margin, cfg.wholeness_epsilon)
         ok[np.nonzero(ok)[0][ratio > cfg.wholeness_ratio]] = False
         img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
         ok &= valid
-        boxes, scores, dens, img_boxes, votes = boxes[ok], scores[ok], dens[ok], img_boxes[ok], votes[ok]
+        rank = (votes * dens * fit)[ok]
+        boxes, scores, dens, img_boxes = boxes[ok], scores[ok], dens[ok], img_boxes[ok]
         lap("density")
         if not training and len(boxes):
-            sel = nms_2d(img_boxes, votes * dens, cfg.nms_iou, cfg.max_proposals)
+            sel = nms_2d(img_boxes, rank, cfg.nms_iou, cfg.max_proposals)
             boxes, scores, dens, img_boxes = boxes[sel], scores[sel], dens[sel], img_boxes[sel]
         lap("nms")
         if timings is not None:
