@@ -270,7 +270,7 @@ def test_prepare_data_resumes_and_never_reads_labels(kitti_sample, tmp_path, mon
     cache = tmp_path / "cache"
     args = ["--data-root", str(kitti_sample), "--split", str(split), "--cache-dir", str(cache), "--quiet",
             "--modes", "train", "test"]
-    assert main(args) == 0
+    assert main(args + ["--workers", "2"]) == 0  # a process pool over the two frames
     files = sorted(p for p in cache.rglob("*") if p.is_file())
     names = {p.relative_to(cache).as_posix() for p in files}
     assert {"xyz_map/000003.npy", "planes/000004.txt", "proposals_upm_train/000003.npz",

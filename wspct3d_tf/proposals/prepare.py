@@ -120,7 +120,7 @@ def prepare_dataset(dataset: KittiDataset, cfg: Config, cache_dir: str | Path, m
         cache_dir: cache folder.
         modes: proposal modes to compute ("train" and/or "test").
         workers: processes; 1 runs in this process. With a teacher, frames run here
-            (one TF model, no forking after TF started).
+            (one TF model on one device).
         teacher: optional `.keras` teacher file: its `TeacherRotation` gives the yaw.
         show_progress: progress bar on stderr.
 
@@ -140,8 +140,10 @@ def prepare_dataset(dataset: KittiDataset, cfg: Config, cache_dir: str | Path, m
     if teacher is not None:
         provider = _teacher_provider(teacher)
         workers = 1
-    if workers > 1 and len(todo) > 1 and "tensorflow" not in sys.modules:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    if workers > 1 and len(todo) > 1:
+        # fork is cheapest, but not after TensorFlow started its threads: then spawn
+        fork_ok = "fork" in mp.get_all_start_methods() and "tensorflow" not in sys.modules
+        ctx = mp.get_context("fork" if fork_ok else "spawn")
         args = (str(dataset.root), None, dataset.subset, ids, cfg, str(cache.root), modes)
         with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=args) as pool:
             for _, did in progress(pool.imap_unordered(_work, todo), total=len(todo), desc="prepare",
