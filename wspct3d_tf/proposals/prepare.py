@@ -149,7 +149,7 @@ def prepare_dataset(dataset: KittiDataset, cfg: Config, cache_dir: str | Path, m
             for _, did in progress(pool.imap_unordered(_work, todo), total=len(todo), desc="prepare",
                                    stream=stream):
                 computed += int(did)
-    else:
+    elif todo:  # nothing to do (and no progress bar) when every frame is cached
         upm = UPM(cfg.upm, cfg.xyz_map)
         for fid in progress(todo, desc="prepare", stream=stream):
             computed += int(prepare_frame(dataset, fid, cfg, cache, modes, upm, provider))
