@@ -150,6 +150,10 @@ def test_layer_matches_numpy_on_real_frames(kitti_sample, kitti_sample_ids):
     assert out.shape == (2, 64, 512, 5)
     assert np.abs(out[0] - build_xyz_map(a, CFG)).max() < 1e-4
     assert np.abs(out[1] - build_xyz_map(b, CFG)).max() < 1e-4
+    mask = np.zeros((2, n), bool)
+    mask[0, :len(a)], mask[1, :len(b)] = True, True
+    out_m = np.asarray(layer(batch, point_mask=mask))
+    np.testing.assert_array_equal(out_m, out)
 
 
 def test_layer_serialises_and_agrees_with_crop_and_resize(tmp_path):

@@ -40,7 +40,8 @@ class XYZMapEncoder(keras.layers.Layer):
     Call args:
         points: [N, 4] or [B, N, 4] float (x, y, z, reflectance), velodyne frame.
         num_points: optional [B] int, valid points per cloud (the rest is padding).
-        mask: optional [B, N] (or [N]) bool, True for real points.
+        point_mask: optional [B, N] (or [N]) bool, True for real points (not Keras' `mask`,
+            which Keras would propagate on its own).
 
     Returns:
         [H, W, C] (unbatched input) or [B, H, W, C] float32.
@@ -83,13 +84,13 @@ class XYZMapEncoder(keras.layers.Layer):
         lead = tuple(input_shape[:-2])
         return lead + (self.height, self.width, len(self.channels))
 
-    def call(self, points, num_points=None, mask=None):
+    def call(self, points, num_points=None, point_mask=None):
         points = ops.cast(points, "float32")
         unbatched = len(points.shape) == 2
         if unbatched:
             points = points[None]
-            if mask is not None:
-                mask = ops.reshape(mask, (1, -1))
+            if point_mask is not None:
+                point_mask = ops.reshape(point_mask, (1, -1))
         b = ops.shape(points)[0]
         n = ops.shape(points)[1]
         h, w = self.height, self.width
@@ -103,8 +104,8 @@ class XYZMapEncoder(keras.layers.Layer):
         point_idx = ops.arange(n, dtype="int32")[None, :] * ops.ones((b, 1), "int32")  # [B, N]
         if num_points is not None:
             keep &= point_idx < ops.reshape(ops.cast(num_points, "int32"), (-1, 1))
-        if mask is not None:
-            keep &= ops.cast(mask, "bool")
+        if point_mask is not None:
+            keep &= ops.cast(point_mask, "bool")
         row = self.zero_row + ops.cast(ops.floor(-phi / self.v_res), "int32")
         col = self.center_col + ops.cast(ops.floor(-theta / self.h_res), "int32")
         keep &= (row >= 0) & (row < h) & (col >= 0) & (col < w)
