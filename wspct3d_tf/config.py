@@ -42,7 +42,7 @@ class XYZMapConfig:
     zero_row: int = 8                     # row of elevation 0; rows grow downwards
     max_azimuth: float = 0.64             # |azimuth| < 0.64 rad (VS3D)
     min_elevation: float = -0.42          # elevation in (-0.42, 0.06) rad (VS3D)
-    max_elevation: float = 0.06
+    max_elevation: float = 0.06           # (VS3D)
     max_x: float = 74.0                   # keep points with 0 < x < 74 m (VS3D)
     channels: list = dataclasses.field(default_factory=lambda: ["x", "y", "z", "range", "reflectance"])
     # ^ VS3D's five; the paper's three are ["height", "range", "reflectance"]
@@ -51,11 +51,11 @@ class XYZMapConfig:
 
 @dataclasses.dataclass
 class PlaneConfig:
-    ransac_iterations: int = 200          # RANSAC trials on low points
-    inlier_threshold: float = 0.15        # m, point-to-plane distance counted as inlier
-    low_point_height: float = -1.2        # velodyne z below which points are ground candidates
-    min_inlier_ratio: float = 0.3         # below: fit is poor -> fallback plane with a warning
-    max_tilt_deg: float = 10.0            # plane normals tilted further than this are rejected
+    ransac_iterations: int = 200          # RANSAC trials on low points (ours; all drawn at once)
+    inlier_threshold: float = 0.15        # m, point-to-plane distance counted as inlier (ours)
+    low_point_height: float = -1.2        # velodyne z below which points are ground candidates (ours: road -1.73)
+    min_inlier_ratio: float = 0.3         # below: fit is poor -> fallback plane with a warning (ours)
+    max_tilt_deg: float = 10.0            # plane normals tilted further than this are rejected (ours)
     fallback_height: float = 1.73         # m, sensor height: fallback plane velodyne z = -1.73 (KITTI mount)
     max_fit_distance: float = 40.0        # m, only ground candidates nearer than this (ours: far road bends)
     max_fit_points: int = 4000            # random subset of candidates scored per RANSAC trial (ours: speed)
@@ -94,7 +94,7 @@ class UPMConfig:
     wholeness_epsilon: float = 0.2        # enlarge survivors by (1 + epsilon) (paper; value ours)
     wholeness_ratio: float = 1.5          # enlarged box with > ratio x points = partial object (ours)
     rotation_step: float = 0.03           # rad; try r + k * 0.03, k in -4..4 (VS3D rotation_align)
-    rotation_steps: int = 4
+    rotation_steps: int = 4               # k in -4..4 (VS3D rotation_align)
     normal_cos: float = 0.8               # normals within cos > 0.8 of a face normal count (VS3D)
     nms_iou: float = 0.3                  # image-box NMS IoU (VS3D)
     max_proposals: int = 128              # per frame after NMS (VS3D)
