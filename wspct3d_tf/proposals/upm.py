@@ -7,12 +7,15 @@ Pipeline of `UPM.propose` for one frame:
 2. `score_anchors`: lift each anchor 0.2 / 0.4 / 0.6 m above the road, bilinear
    sample the map's range where it projects, score
    exp(-(r_map + 1.5 - r_anchor)^2 / (2 * 0.5^2)) (max over lifts). Only anchors
-   inside the map's field of view are probed; the others score 0.
+   inside the map's field of view are probed, and only where all four bilinear
+   neighbours are real surfaces (not cells dense fill copied past a column's first
+   or last return, `xyz_map.extrapolated_mask`); the others score 0.
 3. Keep score > 0.9 (training) or > 0.8 (test); in training at most `max_anchors`.
 4. Initial yaw from the rotation provider (teacher, or `GeometricRotation`), on
    the first crop cube (1.5 x 2.5 x 2.5 m at rotation 0).
-5. Car box (1.45, 1.55, 4.00), point alignment, rotation alignment
-   (alignment.py, VS3D points_alignment / rotation_align).
+5. Car box (1.45, 1.55, 4.00), point alignment (`align_iterations` passes of VS3D
+   points_alignment with a `align_search_margin` reach), merge of boxes aligned onto
+   the same spot (`UPM.dedupe`), rotation alignment (VS3D rotation_align).
 6. Density D_c; drop D_c < delta and boxes whose (1 + epsilon) enlargement holds
    more than `wholeness_ratio` times the points (partial objects).
 7. Test only: NMS on the projected image boxes (IoU 0.3), at most 128.
