@@ -3,8 +3,12 @@
 Thin wrapper over `wspct3d_tf.models.student_export`. Writes DIR/student.keras and
 DIR/saved_model/ (serving endpoint `serve(xyz_map, boxes, box_indices,
 bottom_centers)`), and DIR/student.tflite with `--tflite` when the conversion works
-without custom ops. `build_parser` is separate so further modes (an end-to-end
-detector export) can add their own options.
+without custom ops. `build_parser` is separate so further modes can add their own options.
+
+With `--end-to-end` it writes instead DIR/end_to_end/: one SavedModel from raw points
+and calibration to boxes (`wspct3d_tf.inference.end_to_end`; endpoints
+`detect(points, P2, R0_rect, Tr_velo_to_cam, image_shape, plane)` and
+`detect_default_plane(...)`), servable with TensorFlow alone.
 """
 
 from __future__ import annotations
@@ -21,6 +25,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (student.keras, saved_model/)")
     p.add_argument("--tflite", action="store_true",
                    help="also try a TFLite file with builtin ops only (reported if impossible)")
+    p.add_argument("--end-to-end", action="store_true",
+                   help="write DIR/end_to_end/: raw points + calibration -> boxes in one SavedModel (UPM proposals)")
+    p.add_argument("--config", default=None,
+                   help="with --end-to-end: the run's config (default: config.yaml next to the checkpoint, "
+                        "else defaults with UPM proposals)")
     return p
 
 
@@ -39,9 +48,31 @@ def run_student_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_end_to_end_export(args: argparse.Namespace) -> int:
+    """`--end-to-end`: the whole detector as one SavedModel (wspct3d_tf.inference.end_to_end)."""
+    from pathlib import Path
+
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.inference.end_to_end import export_end_to_end
+    from wspct3d_tf.models.student_export import load_student_checkpoint
+
+    model = load_student_checkpoint(args.checkpoint)
+    run_cfg = Path(args.checkpoint).parent / "config.yaml"
+    if args.config is not None or run_cfg.is_file():
+        cfg = load_config(args.config if args.config is not None else run_cfg)
+    else:
+        cfg = load_config(None)
+        cfg.student.proposals = "upm"  # the graph runs UPM; the package default is variant 5 (UVPM)
+    path = export_end_to_end(model, cfg, args.out)
+    print(f"wrote {path}/ (endpoints 'detect', 'detect_default_plane')")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.end_to_end:
+            return run_end_to_end_export(args)
         return run_student_export(args)
     except WSPCT3DError as e:
         print(f"wspct3d export: error: {e}", file=sys.stderr)

@@ -272,12 +272,15 @@ class EndToEndDetector(tf.Module):
         self.detect_default_plane = tf.function(self._detect_default_plane, input_signature=input_signature(False),
                                                 autograph=False)
         # (detections, proposals): for diagnostics and the parity test; not exported
-        self.detect_with_proposals = tf.function(lambda *a: self.run(*a, return_proposals=True),
-                                                 input_signature=input_signature(True), autograph=False)
+        self.detect_with_proposals = tf.function(self._detect_with_proposals, input_signature=input_signature(True),
+                                                 autograph=False)
 
     # ------------------------------------------------------------------ endpoints
     def _detect(self, points, P2, R0_rect, Tr_velo_to_cam, image_shape, plane):
         return self.run(points, P2, R0_rect, Tr_velo_to_cam, image_shape, plane)
+
+    def _detect_with_proposals(self, points, P2, R0_rect, Tr_velo_to_cam, image_shape, plane):
+        return self.run(points, P2, R0_rect, Tr_velo_to_cam, image_shape, plane, return_proposals=True)
 
     def _detect_default_plane(self, points, P2, R0_rect, Tr_velo_to_cam, image_shape):
         return self.run(points, P2, R0_rect, Tr_velo_to_cam, image_shape, tf.zeros([4], F64))
@@ -402,12 +405,12 @@ class EndToEndDetector(tf.Module):
                                               -1)), tf.int64) + off
             return cells[:, 0] * (1 << (2 * KEY_BITS)) + cells[:, 1] * (1 << KEY_BITS) + cells[:, 2]
 
-        _, vidx = tf.unique(keys(u.vote_step))
-        counts = tf.math.unsorted_segment_sum(tf.ones_like(vidx), vidx, tf.reduce_max(vidx) + 1)
+        vcells, vidx = tf.unique(keys(u.vote_step))
+        counts = tf.math.unsorted_segment_sum(tf.ones_like(vidx), vidx, tf.size(vcells))
         votes = tf.gather(counts, vidx)
         order = tf.argsort(-scores, stable=True)
-        _, didx = tf.unique(tf.gather(keys(u.dedupe_step), order))
-        first = tf.math.unsorted_segment_min(tf.range(tf.shape(order)[0]), didx, tf.reduce_max(didx) + 1)
+        dcells, didx = tf.unique(tf.gather(keys(u.dedupe_step), order))
+        first = tf.math.unsorted_segment_min(tf.range(tf.shape(order)[0]), didx, tf.size(dcells))
         keep = tf.sort(tf.gather(order, first))
         return keep, tf.gather(votes, keep)
 
