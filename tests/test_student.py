@@ -203,7 +203,7 @@ def test_benchmark_student_reports_time_and_memory():
 
     r = benchmark_student(0, num_proposals=2, crop_size=32, repeats=2, map_shape=MAP_SHAPE)
     assert r["variant"] == 0 and r["num_proposals"] == 2 and r["crop_size"] == 32
-    assert r["median_ms"] >= r["min_ms"] > 0
+    assert r["median_ms"] >= r["min_ms"] > 0 and r["median_cpu_ms"] > 0
     assert r["params"] > 0 and r["device"] == "CPU"
     if r["peak_mem_mb"] is not None:  # Linux /proc
         assert r["peak_mem_mb"] >= r["baseline_mem_mb"] > 0

@@ -171,7 +171,9 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         seed: seeds the random inputs and weights.
 
     Returns:
-        dict with median_ms, min_ms, peak_mem_mb (GPU: peak allocator MiB from
+        dict with median_ms, min_ms (wall clock), median_cpu_ms (process CPU time
+        per pass, all threads: on a shared machine less load-dependent than wall
+        time), peak_mem_mb (GPU: peak allocator MiB from
         `tf.config.experimental.get_memory_info`; CPU: process VmHWM, reset once the
         model is built), baseline_mem_mb (memory in use before the first forward
         pass: weights, inputs, runtime), forward_mem_mb (peak - baseline: what the
@@ -198,11 +200,12 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         _reset_vm_hwm()
     for _ in range(max(1, warmup)):
         np.asarray(forward(inputs)["class_prob"])
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         np.asarray(forward(inputs)["class_prob"])  # forces the result
         times.append((time.perf_counter() - t0) * 1000.0)
+        cpu_times.append((time.process_time() - c0) * 1000.0)
     if gpus:
         peak = tf.config.experimental.get_memory_info(gpus[0].name)["peak"] / 2 ** 20
     else:
@@ -211,6 +214,7 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         "variant": int(variant), "num_proposals": int(num_proposals),
         "crop_size": cfg.vs3d_crop_size if cfg.backbone == "vs3d" else int(crop_size),
         "median_ms": float(np.median(times)), "min_ms": float(np.min(times)),
+        "median_cpu_ms": float(np.median(cpu_times)),
         "peak_mem_mb": None if peak is None else float(peak),
         "baseline_mem_mb": None if baseline is None else float(baseline),
         "forward_mem_mb": None if peak is None or baseline is None else float(peak - baseline),
