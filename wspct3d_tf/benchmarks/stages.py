@@ -18,6 +18,8 @@ inputs, `evaluation.benchmark.synthetic_annotations`):
     student        the config's student on the frame's proposals (padded to max_proposals)
     nms            geometry.nms.nms_2d on the image boxes of the anchors scoring > 0.8
     evaluation     evaluation.kitti_eval.evaluate on `frames` synthetic annotated frames
+    end_to_end     inference.end_to_end.EndToEndDetector.detect (points -> boxes in one graph,
+                   UPM proposals, the config's student with random weights)
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 
 from wspct3d_tf.config import Config
 
-STAGES = ("xyz_map", "plane", "upm", "uvpm", "teacher_crops", "student", "nms", "evaluation")
+STAGES = ("xyz_map", "plane", "upm", "uvpm", "teacher_crops", "student", "nms", "evaluation", "end_to_end")
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # KITTI (H, W) when a frame has no image
 
 
@@ -307,6 +309,22 @@ class _Bench:
         n = np.median([len(b) for b, _ in sets])
         return f"~{n:.0f} anchor boxes/frame, IoU {u.nms_iou}", times, {}
 
+    def end_to_end(self):
+        import tensorflow as tf
+
+        from wspct3d_tf.inference.end_to_end import EndToEndDetector, calib_inputs
+        from wspct3d_tf.models.factory import build_student
+
+        sc, mc = self.cfg.student, self.cfg.xyz_map
+        module = EndToEndDetector(build_student(sc, (mc.height, mc.width, len(mc.channels))), self.cfg)
+        feeds = [dict(points=tf.constant(f.points), **calib_inputs(f.calib),
+                      image_shape=tf.constant(f.image_shape, tf.int32),
+                      plane=tf.constant(self._plane(f), tf.float64)) for f in self.frames]
+        times = []
+        for x in feeds:
+            times += _time(lambda: module.detect(**x)["scores"].numpy(), self.repeats)
+        return f"{len(self.frames)} scans, student variant {sc.variant} crop {sc.crop_size}", times, {}
+
     def evaluation(self):
         from wspct3d_tf.evaluation.benchmark import synthetic_annotations
         from wspct3d_tf.evaluation.kitti_eval import evaluate
@@ -337,7 +355,7 @@ def run_benchmark(dataset, frame_ids, cfg: Config, stages=STAGES, repeats: int =
     bench = _Bench(load_frames(dataset, frame_ids), cfg, repeats, eval_frames)
     runners = {"xyz_map": bench.xyz_map, "plane": bench.plane, "upm": bench.upm_stage, "uvpm": bench.uvpm,
                "teacher_crops": bench.teacher_crops, "student": bench.student, "nms": bench.nms,
-               "evaluation": bench.evaluation}
+               "evaluation": bench.evaluation, "end_to_end": bench.end_to_end}
     results = []
     for name in stages:
         reset_peak_memory()
