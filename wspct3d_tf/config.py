@@ -127,7 +127,8 @@ class UVPMConfig:
     learning_rate: float = 1e-3           # Adam (VoteNet)
     batch_size: int = 4                   # frames per step (ours; VoteNet 8)
     epochs: int = 20                      # ours (short CPU self-training)
-    objectness_threshold: float = 0.5     # keep clusters with objectness > 0.5 at test (VoteNet)
+    objectness_threshold: float = 0.02    # keep clusters above (ours: self-trained objectness runs low;
+    # ^ 0.02 kept 9.6 proposals/frame at near-car recall 0.82 on synthetic val; VoteNet's supervised 0.5 kept none)
     positive_distance: float = 1.0        # m; seeds within this of a pseudo target centre vote for it
     near_distance: float = 1.0            # m; cluster within -> objectness positive (VoteNet 0.3 indoors)
     far_distance: float = 2.0             # m; cluster beyond -> negative, between: ignored (VoteNet 0.6)
@@ -143,6 +144,7 @@ class UVPMConfig:
     seed_score_weight: float = 0.5        # the 4th voting channel's BCE (ours, like objectness)
     rotation_variance: float = 0.1        # soft rotation target variance (VS3D)
     shuffle_buffer: int = 64              # tf.data frames shuffle buffer (ours)
+    model_path: str = ""                  # trained uvpm.keras (tools/train_uvpm.py) for --module uvpm
 
 
 @dataclasses.dataclass
