@@ -135,3 +135,12 @@ def test_visualize_gt_proposals_and_results(kitti_sample, cache_dir, tmp_path):
     # both panels show the same points; boxes differ: proposals left, the detection right
     assert reddish(right) > reddish(left) + 20
     assert yellowish(left) > yellowish(right) + 20
+
+
+def test_uvpm_without_model_or_cache_fails_early(tmp_path, student_file, capsys):
+    (tmp_path / "kitti" / "training" / "velodyne").mkdir(parents=True)
+    (tmp_path / "kitti" / "training" / "calib").mkdir()
+    rc = detect_cli.main(["--model", str(student_file), "--proposals", "uvpm", "--data-root",
+                          str(tmp_path / "kitti"), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "--uvpm-model" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

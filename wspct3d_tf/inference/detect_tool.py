@@ -20,7 +20,7 @@ import numpy as np
 from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.data.calibration import Calibration, read_calibration
 from wspct3d_tf.data.kitti import ObjectLabels, read_image, read_velodyne, validate_frame_id
-from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError, WSPCT3DError
+from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,10 @@ def make_detector(model: str | Path, cfg: Config, cache_dir: str | Path | None =
             if not Path(path).is_file():
                 raise CheckpointError(f"UVPM model file not found: {path}")
             proposer = UVPMProposer(load_uvpm(path), cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+        elif cache_dir is None:
+            raise MissingDataError("UVPM proposals (student.proposals = uvpm) need --uvpm-model (a trained "
+                                   "uvpm.keras) or --cache-dir holding cached UVPM test proposals "
+                                   "(tools/prepare_data.py); or pass --proposals upm")
     return Detector(student, cfg, proposer=proposer, cache_dir=cache_dir)
 
 
@@ -407,5 +411,5 @@ def run_detect(model, out_dir, data_root=None, split=None, frame_ids=None, subse
     return detect_frames(detector, source, ids, out_dir, pictures=pictures, show_progress=show_progress)
 
 
-__all__ = ["DetectReport", "RawFrameSource", "WSPCT3DError", "detect_frames", "detection_picture",
-           "make_detector", "resolve_config", "resolve_model", "run_detect"]
+__all__ = ["DetectReport", "RawFrameSource", "detect_frames", "detection_picture", "frame_proposals",
+           "make_detector", "overview_picture", "resolve_config", "resolve_model", "run_detect", "visualize_frames"]
