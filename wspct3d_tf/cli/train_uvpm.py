@@ -29,7 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-proposals", metavar="SPLITS",
                    help="after training, cache UVPM proposals (train and test mode) of these "
                         "comma-separated splits into --proposal-cache")
-    p.add_argument("--proposal-cache", help="proposal cache folder (default DATA_ROOT/cache or data.cache_dir)")
+    p.add_argument("--proposal-cache", help="tools/prepare_data.py cache (XYZ maps, planes, UPM proposals are "
+                                            "read from it; UVPM proposals written to it); default DATA_ROOT/cache")
     p.add_argument("--config", help="YAML config (path or name under configs/)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
     return p
@@ -47,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_frames:
             ids = KittiDataset(args.data_root, split=args.split).frame_ids[: args.max_frames]
         res = train_uvpm(cfg, args.data_root, args.out, split=args.split, teacher_path=args.teacher,
-                         epochs=args.epochs, cache_dir=args.cache_dir, frame_ids=ids)
+                         epochs=args.epochs, cache_dir=args.cache_dir, frame_ids=ids,
+                         proposal_cache=args.proposal_cache)
         loss = res["history"].get("loss", [float("nan")])
         print(f"trained UVPM on {res['frames']} frames "
               f"({sum(res['targets_per_frame']) / max(res['frames'], 1):.1f} pseudo targets/frame), "

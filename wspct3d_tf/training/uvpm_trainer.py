@@ -256,7 +256,7 @@ def _frame_cache_path(cache_dir: str | Path | None, frame_id: str, tag: str) -> 
 
 
 def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
-                  cache_dir: str | Path | None = None) -> dict:
+                  cache_dir: str | Path | None = None, frame_cache=None) -> dict:
     """One frame's training example: padded pseudo cloud + padded pseudo targets.
 
     Reads velodyne, calib, planes (optional) and, with a teacher, image_2; never label_2.
@@ -269,6 +269,8 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
         teacher: a `models.teacher.TeacherRotation` (teacher mode) or None (stand-alone).
         cache_dir: when given, the example is cached as `cache_dir/uvpm_{mode}/ID.npz`
             (delete it after changing the UPM / UVPM config).
+        frame_cache: optional `proposals.cache.FrameCache` of tools/prepare_data.py: its
+            XYZ map, plane and UPM test proposals (`proposals_upm_test`) are used when there.
 
     Returns:
         {"xyz" [N, 3], "features" [N, 58], "mask" [N], "t_center" [T, 3],
@@ -291,16 +293,24 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
             raise DataFormatError(path, f"corrupt UVPM frame cache ({e}); delete it to rebuild") from None
     upm = upm or UPM(cfg.upm, cfg.xyz_map)
     u = cfg.uvpm
-    points, calib = dataset.points(frame_id), dataset.calib(frame_id)
-    plane = ground_plane(dataset, frame_id, cfg.plane, points=points, calib=calib)
-    xyz_map = build_xyz_map(points, cfg.xyz_map)
+    calib = dataset.calib(frame_id)
+    mc = cfg.xyz_map
+    xyz_map = points = None
+    if frame_cache is not None:
+        xyz_map = frame_cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels)))
+    if xyz_map is None:
+        points = dataset.points(frame_id)
+        xyz_map = build_xyz_map(points, mc)
+    plane = ground_plane(dataset, frame_id, cfg.plane, cache=frame_cache, points=points, calib=calib)
     anchors = upm.score_anchors(xyz_map, plane, calib)
     cloud = build_pseudo_cloud(xyz_map, anchors.centers, anchors.scores, plane, calib, cfg.xyz_map,
                                cfg.upm, u, training=True)
     image = dataset.image(frame_id) if teacher is not None else None
     shape = image.shape[:2] if image is not None else _image_shape(dataset, frame_id)
-    props = upm.propose(xyz_map, plane, calib, shape, image=image,
-                        rotation_provider=teacher, training=False)
+    props = frame_cache.load_proposals("upm", "test", frame_id) if frame_cache is not None else None
+    if props is None:
+        props = upm.propose(xyz_map, plane, calib, shape, image=image, rotation_provider=teacher,
+                            training=False)
     if teacher is not None and len(props):
         out = teacher.predict(image, props.image_boxes)
         from wspct3d_tf.models.teacher import teacher_score
@@ -342,7 +352,7 @@ def make_uvpm_dataset(examples: list[dict], batch_size: int, shuffle: bool = Tru
 def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: str = "train",
                teacher_path: str | Path | None = None, epochs: int | None = None,
                cache_dir: str | Path | None = None, frame_ids: list[str] | None = None,
-               verbose: int = 1) -> dict:
+               verbose: int = 1, proposal_cache: str | Path | None = None) -> dict:
     """Prepare pseudo clouds + targets, train UVPM with model.fit, save `uvpm.keras`.
 
     Output folder: `config.yaml` (resolved config), `checkpoints/uvpm.weights.h5`
@@ -359,6 +369,8 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
         cache_dir: per-frame example cache (default out_dir/cache).
         frame_ids: explicit frames (overrides split).
         verbose: keras fit verbosity.
+        proposal_cache: tools/prepare_data.py's cache folder (XYZ maps, planes, UPM test
+            proposals); default DATA_ROOT/cache (or data.cache_dir) when it exists.
 
     Returns:
         {"model_path", "history" (dict of lists), "frames", "targets_per_frame"}.
@@ -382,7 +394,11 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
         teacher = TeacherRotation(teacher_path)
     upm = UPM(cfg.upm, cfg.xyz_map)
     cache = cache_dir if cache_dir is not None else out / "cache"
-    examples = [prepare_frame(ds, fid, cfg, upm, teacher, cache)
+    from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
+
+    pdir = default_cache_dir(data_root, proposal_cache or cfg.data.cache_dir)
+    frame_cache = FrameCache(pdir) if (proposal_cache or pdir.is_dir()) else None
+    examples = [prepare_frame(ds, fid, cfg, upm, teacher, cache, frame_cache)
                 for fid in progress(ds.frame_ids, desc="uvpm frames")]
     n_targets = [int(e["num_targets"]) for e in examples]
     keras.utils.set_random_seed(cfg.seed)
