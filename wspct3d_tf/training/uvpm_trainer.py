@@ -327,11 +327,14 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
     return ex
 
 
+KITTI_IMAGE_SHAPE = (375, 1242)  # (H, W) of KITTI's colour images, used when image_2 is absent
+
+
 def _image_shape(dataset, frame_id: str) -> tuple[int, int]:
-    try:
+    """The frame's image (H, W); KITTI's size without image_2 (boxes are only clipped to it)."""
+    if dataset.path("image_2", frame_id, ".png").is_file():
         return dataset.image_shape(frame_id)
-    except Exception:  # no image_2: KITTI's image size (boxes are only clipped to it)
-        return (375, 1242)
+    return KITTI_IMAGE_SHAPE
 
 
 def make_uvpm_dataset(examples: list[dict], batch_size: int, shuffle: bool = True, seed: int = 0,
