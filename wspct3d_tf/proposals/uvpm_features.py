@@ -193,6 +193,9 @@ def anchor_features(xyz_map: np.ndarray, anchors: np.ndarray, anchor_scores: np.
     Returns:
         [A, 58] float32, finite.
     """
+    if len(cfg.feature_lifts) != 3 or cfg.feature_channels != NUM_FEATURES:
+        raise ConfigError(f"uvpm: the feature table has 3 lifts and {NUM_FEATURES} channels, got "
+                          f"feature_lifts={cfg.feature_lifts}, feature_channels={cfg.feature_channels}")
     a = np.asarray(anchors, dtype=np.float64).reshape(-1, 3)  # [A, 3]
     n_a = len(a)
     if n_a == 0:
