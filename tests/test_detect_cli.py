@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import keras
 import numpy as np
 import pytest
 
@@ -18,6 +19,7 @@ FRAMES = ["000002", "000003"]  # one car each (34 m, 13 m)
 @pytest.fixture(scope="module")
 def student_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("student") / "tiny.keras"
+    keras.utils.set_random_seed(0)  # fixed weights: the detection counts asserted below are reproducible
     tiny_student((64, 512, 5)).save(path)
     return path
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import os
 
+import keras
 import numpy as np
 import pytest
 
@@ -36,6 +37,7 @@ def _cfg() -> Config:
 @pytest.fixture(scope="module")
 def student_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("student") / "tiny.keras"
+    keras.utils.set_random_seed(0)  # fixed weights: the detection counts asserted below are reproducible
     tiny_student((64, 512, 5)).save(path)
     return path
 
