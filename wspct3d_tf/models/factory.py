@@ -196,8 +196,8 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         tf.config.experimental.reset_memory_stats(gpus[0].name)
         baseline = tf.config.experimental.get_memory_info(gpus[0].name)["current"] / 2 ** 20
     else:
+        _reset_vm_hwm()  # reset first: the high-water mark then never falls below the baseline read
         baseline = _vm_rss_mb()
-        _reset_vm_hwm()
     for _ in range(max(1, warmup)):
         np.asarray(forward(inputs)["class_prob"])
     times, cpu_times = [], []
