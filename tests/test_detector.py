@@ -153,3 +153,19 @@ def test_failed_stage_is_not_marked_done(tmp_path):
     with pytest.raises(RuntimeError):
         st.run("a", lambda: (_ for _ in ()).throw(RuntimeError("boom")))
     assert not st.done("a")
+
+
+def test_detector_proposal_rotation_keeps_proposal_boxes(synthetic_root):
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    ds = KittiDataset(synthetic_root, split="val")
+    det = Detector(tiny_student((64, 512, 5)), cfg, rotation="proposal")
+    labels, props = det.detect_frame(ds, ds.frame_ids[0], return_proposals=True)
+    assert len(labels) > 0
+    # every detection is one of the proposal boxes, unmoved and with its own yaw
+    d = np.abs(labels.location[:, None, :] - props.boxes[None, :, :3]).sum(-1)  # [D, P]
+    j = d.argmin(1)
+    np.testing.assert_allclose(d.min(1), 0, atol=1e-4)
+    np.testing.assert_allclose(labels.rotation_y, props.boxes[j, 6], atol=1e-5)
+    with pytest.raises(ValueError):
+        Detector(tiny_student((64, 512, 5)), cfg, rotation="teacher")

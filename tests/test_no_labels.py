@@ -106,3 +106,28 @@ def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path):
     assert len(lr) == 2  # only epochs 2 and 3 ran in the resumed call
     assert lr[-1] == pytest.approx(1e-4 * 0.2 ** 3)  # step 6 // 2 = 3 decays
     assert not (run / "backup").exists()  # removed after a finished run
+
+
+@pytest.mark.large
+def test_uvpm_and_student_without_labels(unlabelled_root, tmp_path):
+    """Variant 5's path: UVPM trained (stand-alone pseudo targets), its proposals cached, student distilled."""
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+    from wspct3d_tf.training.pipeline import cache_proposals
+    from wspct3d_tf.training.student_trainer import train_student
+    from wspct3d_tf.training.uvpm_trainer import train_uvpm
+
+    cfg = _small_cfg(unlabelled_root)
+    cfg.student.proposals = "uvpm"
+    u = cfg.uvpm
+    u.num_input_points, u.sa_npoints, u.num_seeds = 256, [128, 128, 64, 32], 128
+    u.num_clusters, u.epochs, u.batch_size = 16, 1, 1
+    cache = tmp_path / "cache"
+    prepare_cache(unlabelled_root, cache, cfg, modes=("train",))
+    res = train_uvpm(cfg, unlabelled_root, tmp_path / "uvpm", split="train", verbose=0)
+    proposer = make_uvpm_proposer(res["model_path"], cfg)
+    ds = KittiDataset(unlabelled_root, split="train")
+    assert cache_proposals(ds, cfg, cache, proposer, "uvpm", modes=("train",), show_progress=False) == len(ds)
+    result = train_student(cfg, tmp_path / "run", teacher=_saturated_teacher(), cache_dir=cache, steps=2,
+                           student=tiny_student((64, 512, 5)), verbose=0)
+    assert result.steps == 2 and np.isfinite(result.history["loss"]).all()

@@ -107,11 +107,11 @@ def evaluate_labels(dataset: KittiDataset, detections: dict, cfg: Config) -> dic
 
 
 def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
-                results_dir: Path | None = None) -> Row:
-    """Detect with a student on the val frames, evaluate, make a row."""
+                results_dir: Path | None = None, rotation: str = "student") -> Row:
+    """Detect with a student on the val frames, evaluate, make a row (rotation: see Detector)."""
     from wspct3d_tf.inference.detector import Detector
 
-    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir)
+    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir, rotation=rotation)
     dets = det.detect(val, out_dir=results_dir, show_progress=True)
     return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
@@ -180,6 +180,8 @@ def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, s
         val = KittiDataset(data_root, split=cfg.data.val_split)
         proposer = _uvpm_proposer(uvpm_model, cfg) if cfg.student.proposals == "uvpm" else None
         rows.append(student_row(f"variant {v} (ours)", student, cfg, val, cache, proposer, run / "results"))
+        rows.append(student_row(f"variant {v}: student score, proposal yaw", student, cfg, val, cache, proposer,
+                                rotation="proposal"))
         if baselines:
             if len([r for r in rows if r.name.startswith("untrained")]) == 0:
                 rows.append(student_row(f"untrained student (variant {v})", untrained_student(cfg), cfg, val,

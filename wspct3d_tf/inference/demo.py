@@ -163,6 +163,8 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
         trained = load_student(out / "student" / "student.keras")
         rows = [student_row(f"variant {variant} student ({size.student_steps} steps)", trained, cfg, val, cache,
                             results_dir=out / "results" / "data"),
+                student_row("same student: its score, proposal yaw (diagnostic)", trained, cfg, val, cache,
+                            rotation="proposal"),
                 student_row("untrained student", untrained_student(cfg), cfg, val, cache),
                 proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
                               cfg.student.proposals)]

@@ -28,7 +28,7 @@ import tensorflow as tf
 from wspct3d_tf.config import Config
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import ObjectLabels, validate_frame_id
-from wspct3d_tf.geometry.angles import local_to_rotation_y
+from wspct3d_tf.geometry.angles import local_to_rotation_y, rotation_y_to_local
 from wspct3d_tf.geometry.boxes import Box3D, alpha_from_rotation, project_boxes_to_image
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_write_text
@@ -107,10 +107,16 @@ class Detector:
         cache_dir: derived-data folder (maps, planes, proposals); None = no cache.
         realign: re-run UPM's point / rotation alignment with the student's rotation.
         chunk: proposals per student call (padded, so the graph is traced once).
+        rotation: "student" (VS3D: the student's rotation, then re-alignment) or
+            "proposal" (keep the proposal's own yaw and alignment; a diagnostic that
+            separates the student's scoring from its rotation head).
     """
 
     def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
-                 realign: bool = True, chunk: int | None = None):
+                 realign: bool = True, chunk: int | None = None, rotation: str = "student"):
+        if rotation not in ("student", "proposal"):
+            raise ValueError(f"rotation must be 'student' or 'proposal', got {rotation!r}")
+        self.rotation = rotation
         if isinstance(student, (str, Path)):
             student = load_student(student)
         self.student = student
@@ -222,6 +228,10 @@ class Detector:
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
         prob, rot = self.predict(xyz, props)
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
+        if self.rotation == "proposal":  # the proposal boxes as they are, scored by the student
+            b = np.asarray(props.boxes, np.float64)
+            rot = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else rot
+            realign = None
         labels = decode_detections(props, prob, rot, calib, image_shape, self.cfg, realign=realign)
         return (labels, props) if return_proposals else labels
 
@@ -245,7 +255,6 @@ def proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache
     Boxes keep the proposal's own rotation and alignment; the same score / density
     thresholds and NMS as the detector apply.
     """
-    from wspct3d_tf.geometry.angles import rotation_y_to_local
     from wspct3d_tf.training.pipeline import load_proposals
 
     props = load_proposals(Path(cache_dir), module, "test", frame_id)
