@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from wspct3d_tf.config import Config, load_config, save_config
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 
@@ -48,7 +50,8 @@ class DemoSize:
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
-    pictures: int = 3
+    pictures: int = 3            # val frames drawn
+    picture_boxes: int = 8       # best-scoring detections drawn per picture
 
 
 QUICK = DemoSize(frames=8, teacher_epochs=2, uvpm_epochs=1, student_steps=6, pictures=1)
@@ -183,9 +186,11 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
         val = KittiDataset(data, split=cfg.data.val_split)
         for fid in val.frame_ids[: size.pictures]:
             det = read_labels(out / "results" / "data" / f"{fid}.txt")
-            det = det.select(det.score >= 0.3)  # the confident ones, to keep the picture readable
+            det = det.select(np.argsort(-det.score, kind="stable")[: size.picture_boxes])  # readable
             pic = frame_picture(val.points(fid), val.image(fid), val.calib(fid), labels=val.labels(fid),
-                                extra_boxes=[(det.boxes3d(), colors.PREDICTION, f"student ({len(det)})")])
+                                extra_boxes=[(det.boxes3d(), colors.PREDICTION,
+                                              f"student, top {len(det)} (score >= {det.score.min():.2f})"
+                                              if len(det) else "student (none)")])
             save_picture(out / "pictures" / f"{fid}.png", pic)
 
     order = [("synthetic", synthetic), ("crops", crops), ("teacher", teacher), ("prepare", prepare)]
