@@ -258,3 +258,14 @@ def test_cli_make_crops_reports_missing_root(tmp_path, capsys):
 
     assert main(["--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 1
     assert "none" in capsys.readouterr().err
+
+
+def test_make_strategy():
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.training.strategy import make_strategy
+
+    assert make_strategy("default") is tf.distribute.get_strategy()
+    mirrored = make_strategy("mirrored")
+    assert isinstance(mirrored, tf.distribute.MirroredStrategy) and mirrored.num_replicas_in_sync >= 1
+    with pytest.raises(ConfigError, match="unknown strategy"):
+        make_strategy("tpu")
