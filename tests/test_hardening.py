@@ -89,6 +89,23 @@ def test_truncated_and_empty_bin_are_skipped_and_named(kitti_sample, student_fil
 
 
 @pytest.mark.large
+def test_truncated_bin_in_prepare_data_stops_with_the_file_named_and_resumes(kitti_sample, tmp_path, capsys):
+    from wspct3d_tf.cli import prepare_data as prep_cli
+
+    good = (kitti_sample / "training" / "velodyne" / f"{FRAME}.bin").read_bytes()
+    root = make_root(tmp_path, kitti_sample, {"000090": {}, "000091": {"bin": good[:-7]}})
+    cache = tmp_path / "cache"
+    args = ["--data-root", str(root), "--split", "all", "--modes", "test", "--cache-dir", str(cache), "--quiet"]
+    assert prep_cli.main(args) == 1  # documented: prepare stops at the bad frame, exit status 1
+    err = capsys.readouterr().err
+    assert "000091.bin" in err and "truncated" in err
+    assert (cache / "proposals_upm_test" / "000090.npz").is_file()  # the frame before it is cached
+    (root / "training" / "velodyne" / "000091.bin").write_bytes(good)  # fixed: the rerun resumes
+    assert prep_cli.main(args) == 0
+    assert "prepared 1 frame(s), skipped 1" in capsys.readouterr().out
+
+
+@pytest.mark.large
 def test_nan_and_inf_points_give_the_clean_frame_result(kitti_sample, student, tmp_path):
     pts = _points(kitti_sample)
     dirty = pts.copy()
