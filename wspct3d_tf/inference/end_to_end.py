@@ -336,9 +336,10 @@ class EndToEndDetector(tf.Module):
             x0 = tf.minimum(tf.cast(x, tf.int32), w - 2)
             fy, fx = y - tf.cast(y0, F32), x - tf.cast(x0, F32)
             i0 = y0 * w + x0
-            g = lambda d: tf.gather(flat, i0 + d)  # noqa: E731
-            top = g(0) * (1 - fx) + g(1) * fx
-            bot = g(w) * (1 - fx) + g(w + 1) * fx
+            v00, v01 = tf.gather(flat, i0), tf.gather(flat, i0 + 1)  # the 4 cells around the sample
+            v10, v11 = tf.gather(flat, i0 + w), tf.gather(flat, i0 + w + 1)
+            top = v00 * (1 - fx) + v01 * fx
+            bot = v10 * (1 - fx) + v11 * fx
             r_map = top * (1 - fy) + bot * fy
             ok = tf.gather(real, i0) & tf.gather(real, i0 + 1) & tf.gather(real, i0 + w) & tf.gather(real, i0 + w + 1)
             s = tf.exp(-tf.square(r_map + np.float32(u.range_offset) - r_anchor) * inv_2s2)
