@@ -182,3 +182,22 @@ def test_frame_example_selects_pads_and_never_retraces(tmp_path, synthetic_root)
     batch = next(iter(data))
     assert set(batch) == {"xyz_map", "map_boxes", "bottom_centers", "boxes", "valid", "velo_to_rect",
                           "teacher_score", "teacher_viewpoint"}
+
+
+def test_online_teacher_mode_crops_and_trains(tmp_path, synthetic_root):
+    from wspct3d_tf.training.pipeline import make_train_dataset
+
+    ds, cache = _fake_cache(tmp_path, synthetic_root, [0.95, 0.99, 0.91])
+    cfg = Config()
+    cfg.distill.max_anchors = 4
+    cfg.distill.batch_frames = 2
+    cfg.teacher.crop_size = 8
+    data = make_train_dataset(cfg, ds, cache, "upm", teacher_mode="online")
+    assert data.element_spec["teacher_crops"].shape.as_list() == [2, 4, 8, 8, 3]
+    batch = next(iter(data))
+    crops = batch["teacher_crops"].numpy()
+    assert crops[:, :3].max() > 0  # real image pixels (boxes 10..50 px of a rendered frame)
+    model = DistillationModel.from_cfg(tiny_student((64, 512, 5)), cfg, teacher=tiny_teacher(8))
+    model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+    hist = model.fit(data, steps_per_epoch=1, epochs=1, verbose=0, shuffle=False)
+    assert np.isfinite(hist.history["loss"][0])
