@@ -404,6 +404,11 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
     examples = [prepare_frame(ds, fid, cfg, upm, teacher, cache, frame_cache)
                 for fid in progress(ds.frame_ids, desc="uvpm frames")]
     n_targets = [int(e["num_targets"]) for e in examples]
+    if sum(n_targets) == 0:
+        log.warning("no pseudo targets in %d frames: UVPM only learns 'no object' (check the UPM "
+                    "proposals, uvpm.standalone_density or the teacher)", len(examples))
+    else:
+        log.info("%d frames, %.1f pseudo targets per frame", len(examples), sum(n_targets) / len(examples))
     keras.utils.set_random_seed(cfg.seed)
     network = build_uvpm(u)
     trainer = UVPMTrainer(network, dataclasses.asdict(u))
