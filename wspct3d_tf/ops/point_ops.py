@@ -89,9 +89,11 @@ def _chunked(queries: tf.Tensor, chunk_size: int, fn, out_dtypes):
     """
     static_s = queries.shape[1]
     if static_s is not None:
-        parts = [fn(queries[:, i:i + chunk_size]) for i in range(0, static_s, chunk_size)]
-        if not parts:
-            parts = [fn(queries)]
+        parts: list = []
+        for i in range(0, max(static_s, 1), chunk_size):
+            # chain the chunks so graph mode runs them one after another (bounded memory)
+            with tf.control_dependencies(parts[-1] if parts else []):
+                parts.append(fn(queries[:, i:i + chunk_size]))
         return [tf.concat([p[j] for p in parts], axis=1) for j in range(len(out_dtypes))]
     s = tf.shape(queries)[1]
     nc = (s + chunk_size - 1) // chunk_size
