@@ -220,3 +220,20 @@ def test_generate_crops_from_synthetic_scenes(synthetic_root, tmp_path):
     assert len(idx) > 0 and (idx.cls == 1).any() and (idx.cls == 0).any()
     assert np.isfinite(idx.azimuth[idx.cls == 1]).all()
     assert (np.abs(idx.azimuth[idx.cls == 1]) <= math.pi + 1e-6).all()
+
+
+@pytest.mark.large
+def test_crop_frame_proposals_on_real_kitti(kitti_sample, kitti_sample_ids):
+    from wspct3d_tf.data.crops import crop_frame_proposals
+    from wspct3d_tf.data.dataset import KittiDataset
+
+    ds = KittiDataset(kitti_sample, split=None, require_images=True)
+    fid = kitti_sample_ids[0]
+    image = ds.image(fid)
+    h, w = image.shape[:2]
+    boxes = np.array([[100.0, 150.0, 180.5, 210.0], [0, 0, w - 1, h - 1]], np.float32)
+    crops = crop_frame_proposals(ds, fid, boxes, 8).numpy()
+    assert crops.shape == (2, 8, 8, 3)
+    np.testing.assert_allclose(crops[0], numpy_crop(image.astype(np.float64), boxes[0], 8), atol=1e-2)
+    np.testing.assert_allclose(crops[1][0, 0], image[0, 0], atol=1e-3)  # corners land on the image corners
+    np.testing.assert_allclose(crops[1][-1, -1], image[-1, -1], atol=1e-3)

@@ -316,6 +316,24 @@ def crop_proposals(image, image_boxes, crop_size: int = 64):
     return crop_proposals_batched(tf.convert_to_tensor(image)[None], image_boxes, tf.zeros([n], tf.int32), crop_size)
 
 
+def crop_frame_proposals(dataset, frame_id: str, image_boxes, crop_size: int = 64):
+    """Crops of a KITTI frame's proposals from its `image_2` picture.
+
+    Args:
+        dataset: a `KittiDataset` (with image_2).
+        frame_id: the frame.
+        image_boxes: [P, 4] x1, y1, x2, y2 pixels (e.g. `Proposals.image_boxes`).
+        crop_size: S.
+
+    Returns:
+        [P, S, S, 3] float32 RGB 0..255, the teacher's input.
+
+    Raises:
+        MissingDataError / ImageFormatError: the image is absent / undecodable (named).
+    """
+    return crop_proposals(dataset.image(frame_id), image_boxes, crop_size)
+
+
 # --------------------------------------------------------------------------- generation
 
 @dataclasses.dataclass
