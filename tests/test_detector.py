@@ -169,3 +169,45 @@ def test_detector_proposal_rotation_keeps_proposal_boxes(synthetic_root):
     np.testing.assert_allclose(labels.rotation_y, props.boxes[j, 6], atol=1e-5)
     with pytest.raises(ValueError):
         Detector(tiny_student((64, 512, 5)), cfg, rotation="teacher")
+
+
+def test_snap_rotation_picks_the_face_nearest_the_student():
+    from wspct3d_tf.inference.detector import snap_rotation
+
+    geo = np.deg2rad([10.0, 10.0, -10.0, 30.0])
+    # student 80 deg off the geometric yaw -> the face at geo + 90 deg; -100 -> geo - 90;
+    # 170 next to geo + 180; 31 deg -> geo itself
+    student = np.deg2rad([90.0, -100.0, 170.0, 31.0])
+    got = np.rad2deg(snap_rotation(student, geo, 4))
+    np.testing.assert_allclose(got, [100.0, -80.0, 170.0, 30.0], atol=1e-9)
+    # two directions: the geometric axis, heading (front / back) from the student
+    got2 = np.rad2deg(snap_rotation(student, geo, 2))
+    np.testing.assert_allclose(got2, [10.0, -170.0, 170.0, 30.0], atol=1e-9)
+
+
+def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
+    from wspct3d_tf.geometry.angles import local_to_rotation_y
+    from wspct3d_tf.inference.detector import snap_rotation
+    from wspct3d_tf.proposals.rotation import GeometricRotation
+
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = ds.frame_ids[0]
+    det = Detector(tiny_student((64, 512, 5)), cfg, rotation="snapped", realign=False)
+    labels, props = det.detect_frame(ds, fid, return_proposals=True)
+    assert len(labels) > 0
+    xyz = det.xyz_map(ds, fid)
+    geo = GeometricRotation(det.upm.frame_map(xyz, ds.calib(fid)), cfg.upm).rotation_y(props.boxes)
+    _, rot = det.predict(xyz, props)
+    b = props.boxes.astype(np.float64)
+    want = snap_rotation(local_to_rotation_y(rot, b[:, 0], b[:, 2]), geo, 4)
+    j = np.abs(labels.location[:, None, :] - b[None, :, :3]).sum(-1).argmin(1)  # detection -> proposal
+    d = np.angle(np.exp(1j * (labels.rotation_y - want[j])))
+    np.testing.assert_allclose(d, 0, atol=1e-5)
+    # and every detection yaw is geo + k pi / 2
+    k = np.angle(np.exp(4j * (labels.rotation_y - geo[j]))) / 4
+    np.testing.assert_allclose(k, 0, atol=1e-5)
+    cfg.distill.detect_rotation = "bogus"
+    with pytest.raises(ValueError):
+        Detector(tiny_student((64, 512, 5)), cfg)

@@ -8,7 +8,11 @@ Per frame:
 3. the student on every proposal: car probability, rotation (local angle);
 4. rotation_y = local + pi/2 - atan2(z, x); the box (fixed car size) is re-aligned with
    UPM's point and rotation alignment at the student's rotation (VS3D), and its
-   density D_c recomputed;
+   density D_c recomputed. Other yaw sources (`DistillConfig.detect_rotation`):
+   "snapped" takes the face direction of the proposal's points (UPM's geometric yaw
+   + k * 2 pi / n, `snap_directions` n) nearest to the student's rotation, i.e.
+   VS3D's rotation alignment with a search over every face instead of +-0.12 rad;
+   "geometric" takes the geometric yaw alone; "proposal" keeps the proposal box;
 5. score = the student's car probability; keep score >= 0.05 and density >= 0.1 (VS3D);
    NMS on the projected image boxes (IoU 0.3, at most 128);
 6. `ObjectLabels` ("Car", truncated / occluded -1, alpha from rotation_y and the
@@ -89,6 +93,31 @@ def decode_detections(proposals: Proposals, class_prob: np.ndarray, rotation: np
         rotation_y=b[:, Box3D.RY], score=score[sel])
 
 
+ROTATION_MODES = ("student", "snapped", "geometric", "proposal")
+
+
+def snap_rotation(student_ry: np.ndarray, geometric_ry: np.ndarray, directions: int = 4) -> np.ndarray:
+    """The face direction nearest to the student's yaw (rotation alignment over every face).
+
+    Candidates are `geometric_ry + k * 2 pi / directions`, k = 0 .. directions - 1 (4: the
+    four faces of the box the points show; 2: the geometric axis, heading from the student).
+
+    Args:
+        student_ry: [P] the student's rotation_y.
+        geometric_ry: [P] the points' face direction (`GeometricRotation.rotation_y`).
+        directions: number of candidate directions (>= 1).
+
+    Returns:
+        [P] float64 rotation_y in [-pi, pi).
+    """
+    s = np.asarray(student_ry, np.float64).reshape(-1, 1)  # [P, 1]
+    cand = np.asarray(geometric_ry, np.float64).reshape(-1, 1) + np.arange(int(directions)) * (
+        2 * np.pi / int(directions))  # [P, n]
+    gap = np.abs(np.angle(np.exp(1j * (cand - s))))  # circular distance
+    best = cand[np.arange(len(cand)), gap.argmin(1)]
+    return (best + np.pi) % (2 * np.pi) - np.pi
+
+
 def write_results(out_dir: str | Path, frame_id: str, labels: ObjectLabels) -> Path:
     """Write one frame's detections as KITTI result lines (16 fields), atomically."""
     path = Path(out_dir) / f"{validate_frame_id(frame_id)}.txt"
@@ -107,15 +136,21 @@ class Detector:
         cache_dir: derived-data folder (maps, planes, proposals); None = no cache.
         realign: re-run UPM's point / rotation alignment with the student's rotation.
         chunk: proposals per student call (padded, so the graph is traced once).
-        rotation: "student" (VS3D: the student's rotation, then re-alignment) or
-            "proposal" (keep the proposal's own yaw and alignment; a diagnostic that
-            separates the student's scoring from its rotation head).
+        rotation: None = `cfg.distill.detect_rotation`; "student" (VS3D: the student's
+            rotation, then re-alignment), "snapped" (the student's rotation snapped to the
+            nearest geometric face direction, then re-alignment), "geometric" (the
+            geometric yaw, then re-alignment; the student only scores) or "proposal" (keep
+            the proposal's own yaw and alignment; a diagnostic that separates the
+            student's scoring from its rotation head).
     """
 
     def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
-                 realign: bool = True, chunk: int | None = None, rotation: str = "student"):
-        if rotation not in ("student", "proposal"):
-            raise ValueError(f"rotation must be 'student' or 'proposal', got {rotation!r}")
+                 realign: bool = True, chunk: int | None = None, rotation: str | None = None):
+        rotation = cfg.distill.detect_rotation if rotation is None else rotation
+        if rotation not in ROTATION_MODES:
+            raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
+        if int(cfg.distill.snap_directions) < 1:
+            raise ValueError(f"distill.snap_directions must be >= 1, got {cfg.distill.snap_directions}")
         self.rotation = rotation
         if isinstance(student, (str, Path)):
             student = load_student(student)
@@ -228,10 +263,18 @@ class Detector:
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
         prob, rot = self.predict(xyz, props)
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
-        if self.rotation == "proposal":  # the proposal boxes as they are, scored by the student
-            b = np.asarray(props.boxes, np.float64)
-            rot = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else rot
+        b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
+        if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student
+            rot = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z])
             realign = None
+        elif self.rotation in ("snapped", "geometric") and len(props):
+            from wspct3d_tf.proposals.rotation import GeometricRotation
+
+            geo = GeometricRotation(self.upm.frame_map(xyz, calib), self.cfg.upm).rotation_y(b)  # [P]
+            ry = geo if self.rotation == "geometric" else snap_rotation(
+                local_to_rotation_y(np.asarray(rot, np.float64), b[:, Box3D.X], b[:, Box3D.Z]), geo,
+                self.cfg.distill.snap_directions)
+            rot = rotation_y_to_local(ry, b[:, Box3D.X], b[:, Box3D.Z])
         labels = decode_detections(props, prob, rot, calib, image_shape, self.cfg, realign=realign)
         return (labels, props) if return_proposals else labels
 
