@@ -194,6 +194,7 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
     cfg.student.proposals = "upm"
     ds = KittiDataset(synthetic_root, split="val")
     fid = ds.frame_ids[0]
+    cfg.distill.snap_directions = 4  # every face (the default 2 keeps the geometric axis)
     det = Detector(tiny_student((64, 512, 5)), cfg, rotation="snapped", realign=False)
     labels, props = det.detect_frame(ds, fid, return_proposals=True)
     assert len(labels) > 0
@@ -201,7 +202,7 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
     geo = GeometricRotation(det.upm.frame_map(xyz, ds.calib(fid)), cfg.upm).rotation_y(props.boxes)
     _, rot = det.predict(xyz, props)
     b = props.boxes.astype(np.float64)
-    want = snap_rotation(local_to_rotation_y(rot, b[:, 0], b[:, 2]), geo, 4)
+    want = snap_rotation(local_to_rotation_y(rot, b[:, 0], b[:, 2]), geo, cfg.distill.snap_directions)
     j = np.abs(labels.location[:, None, :] - b[None, :, :3]).sum(-1).argmin(1)  # detection -> proposal
     d = np.angle(np.exp(1j * (labels.rotation_y - want[j])))
     np.testing.assert_allclose(d, 0, atol=1e-5)

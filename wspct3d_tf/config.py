@@ -217,7 +217,7 @@ class DistillConfig:
     teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
     detect_rotation: str = "student"      # detection yaw: "student" (VS3D), "snapped", "geometric", "proposal"
-    snap_directions: int = 4              # "snapped": geometric yaw + k * 2pi/n, k < n (4 = every face, 2 = heading only; ours)
+    snap_directions: int = 2              # "snapped": geometric yaw + k * 2pi/n, k < n (2 = heading only, 4 = every face; ours, measured)
 
 
 @dataclasses.dataclass
