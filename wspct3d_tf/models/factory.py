@@ -209,7 +209,9 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
     if gpus:
         peak = tf.config.experimental.get_memory_info(gpus[0].name)["peak"] / 2 ** 20
     else:
-        peak = _vm_hwm_mb()
+        # VmHWM is synced lazily from per-thread RSS counters: it can lag an RSS already read.
+        readings = [m for m in (_vm_hwm_mb(), _vm_rss_mb(), baseline) if m is not None]
+        peak = max(readings) if readings else None
     return {
         "variant": int(variant), "num_proposals": int(num_proposals),
         "crop_size": cfg.vs3d_crop_size if cfg.backbone == "vs3d" else int(crop_size),
