@@ -154,7 +154,7 @@ class TeacherConfig:
     viewpoint_bins: int = 16              # bins over [-pi, pi) in steps of pi/8 (VS3D)
     viewpoint_variance: float = 0.1       # soft target Gaussian variance (VS3D)
     imagenet_weights: str = ""            # local notop .h5; "" = random init (never downloads)
-    learning_rate: float = 1e-5           # Adam (VS3D teacher trainer; 1e-4 diverges the viewpoint head)
+    learning_rate: float = 2e-5           # Adam; VS3D 1e-5 over 160k steps, 2e-5 for few epochs (1e-4 diverges)
     batch_size: int = 64
     epochs: int = 10
     dropout: float = 0.5                  # after each hidden FC (vgg16; VS3D's own teacher used none)
