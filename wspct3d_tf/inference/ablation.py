@@ -107,7 +107,7 @@ def evaluate_labels(dataset: KittiDataset, detections: dict, cfg: Config) -> dic
 
 
 def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
-                results_dir: Path | None = None, rotation: str = "student") -> Row:
+                results_dir: Path | None = None, rotation: str | None = None) -> Row:
     """Detect with a student on the val frames, evaluate, make a row (rotation: see Detector)."""
     from wspct3d_tf.inference.detector import Detector
 
@@ -179,9 +179,12 @@ def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, s
             student = load_student(student)
         val = KittiDataset(data_root, split=cfg.data.val_split)
         proposer = _uvpm_proposer(uvpm_model, cfg) if cfg.student.proposals == "uvpm" else None
-        rows.append(student_row(f"variant {v} (ours)", student, cfg, val, cache, proposer, run / "results"))
-        rows.append(student_row(f"variant {v}: student score, proposal yaw", student, cfg, val, cache, proposer,
-                                rotation="proposal"))
+        rows.append(student_row(f"variant {v} (ours, rotation {cfg.distill.detect_rotation})", student, cfg, val,
+                                cache, proposer, run / "results"))
+        for mode in ("student", "snapped", "geometric", "proposal"):
+            if mode != cfg.distill.detect_rotation:
+                rows.append(student_row(f"variant {v}: rotation {mode}", student, cfg, val, cache, proposer,
+                                        rotation=mode))
         if baselines:
             if len([r for r in rows if r.name.startswith("untrained")]) == 0:
                 rows.append(student_row(f"untrained student (variant {v})", untrained_student(cfg), cfg, val,

@@ -33,6 +33,9 @@ from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 
 log = logging.getLogger(__name__)
 
+# Detection yaw rows of the table (Detector rotation modes; the first row uses the config's).
+ROTATION_ROWS = ("student", "snapped", "geometric", "proposal")
+
 STAGES = ("synthetic", "crops", "teacher", "prepare", "uvpm", "student", "evaluate", "pictures")
 
 
@@ -50,6 +53,8 @@ class DemoSize:
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
+    detect_rotation: str = "snapped"  # measured (40 synthetic val frames, variant 4, 60 steps): AP3D@0.5
+    snap_directions: int = 2          # R11 moderate 16.3 snapped-2 vs 4.6 student (VS3D) vs 9.1 snapped-4
     pictures: int = 3            # val frames drawn
     picture_boxes: int = 8       # best-scoring detections drawn per picture
 
@@ -64,7 +69,8 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
         "distill.steps_per_epoch": max(1, size.student_steps // 3), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
-        "teacher.learning_rate": size.teacher_lr, "uvpm.epochs": size.uvpm_epochs,
+        "teacher.learning_rate": size.teacher_lr,
+        "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     return cfg
 
@@ -133,23 +139,27 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
         # Proposal yaw from UPM's geometric rotation: running the teacher on every anchor's
         # crop here would cost more than the whole student training on 2 CPU cores. The
         # teacher scores the kept anchors once, at distillation (pipeline.precompute_...).
-        prepare_dataset(KittiDataset(data, split=cfg.data.train_split), cfg, cache, modes=("train",))
+        # Variant 5 also caches the train frames' test-mode UPM proposals: train_uvpm reads them
+        # (proposal_cache) instead of re-proposing with the teacher rotating every anchor (~18 s
+        # a frame on 2 cores); its pseudo targets still take the teacher's score and viewpoint.
+        train_modes = ("train", "test") if cfg.student.proposals == "uvpm" else ("train",)
+        prepare_dataset(KittiDataset(data, split=cfg.data.train_split), cfg, cache, modes=train_modes)
         prepare_dataset(KittiDataset(data, split=cfg.data.val_split), cfg, cache, modes=("test",))
 
     def uvpm():
-        from wspct3d_tf.models.teacher import TeacherRotation
         from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
         from wspct3d_tf.training.pipeline import cache_proposals
         from wspct3d_tf.training.uvpm_trainer import train_uvpm
 
         train_uvpm(cfg, data, out / "uvpm", split=cfg.data.train_split, teacher_path=teacher_path,
-                   cache_dir=out / "uvpm" / "cache")
+                   cache_dir=out / "uvpm" / "cache", proposal_cache=cache, verbose=2)
         proposer = make_uvpm_proposer(uvpm_path, cfg)
-        rot = TeacherRotation(teacher_path)
+        # Proposal yaw: UPM's geometric rotation, as in the prepare stage (the teacher's
+        # viewpoint, 28.6 deg median error in the 24-frame demo, made UVPM's boxes miss at IoU 0.5).
         cache_proposals(KittiDataset(data, split=cfg.data.train_split), cfg, cache, proposer, "uvpm",
-                        modes=("train",), rotation_provider=rot)
+                        modes=("train",))
         cache_proposals(KittiDataset(data, split=cfg.data.val_split), cfg, cache, proposer, "uvpm",
-                        modes=("test",), rotation_provider=rot)
+                        modes=("test",))
 
     def student():
         from wspct3d_tf.training.student_trainer import train_student
@@ -164,13 +174,17 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
 
         val = KittiDataset(data, split=cfg.data.val_split)
         trained = load_student(out / "student" / "student.keras")
-        rows = [student_row(f"variant {variant} student ({size.student_steps} steps)", trained, cfg, val, cache,
-                            results_dir=out / "results" / "data"),
-                student_row("same student: its score, proposal yaw (diagnostic)", trained, cfg, val, cache,
-                            rotation="proposal"),
-                student_row("untrained student", untrained_student(cfg), cfg, val, cache),
-                proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
-                              cfg.student.proposals)]
+        name = f"variant {variant} student ({size.student_steps} steps)"
+        mode = cfg.distill.detect_rotation
+        rows = [student_row(f"{name}, rotation {mode}", trained, cfg, val, cache,
+                            results_dir=out / "results" / "data")]
+        rows += [student_row(f"{name}, rotation {m}" + (" (VS3D)" if m == "student" else ""), trained, cfg,
+                             val, cache, rotation=m) for m in ROTATION_ROWS if m != mode]
+        untrained = untrained_student(cfg)
+        rows += [student_row(f"untrained student, rotation {m}", untrained, cfg, val, cache, rotation=m)
+                 for m in ("student", "snapped")]
+        rows.append(proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
+                                  cfg.student.proposals))
         if cfg.student.proposals != "upm":
             rows.append(proposals_row("raw UPM proposals", cfg, val, cache, "upm"))
         md = write_tables(rows + paper_rows(), out, extra={"size": dataclasses.asdict(size), "variant": variant})
