@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import keras
 import numpy as np
 import pytest
 
@@ -159,6 +160,8 @@ def test_detector_proposal_rotation_keeps_proposal_boxes(synthetic_root):
     cfg = Config()
     cfg.student.proposals = "upm"
     ds = KittiDataset(synthetic_root, split="val")
+    cfg.upm.min_score = 0.0  # a random tiny student's scores may all sit below 0.05
+    keras.utils.set_random_seed(0)
     det = Detector(tiny_student((64, 512, 5)), cfg, rotation="proposal")
     labels, props = det.detect_frame(ds, ds.frame_ids[0], return_proposals=True)
     assert len(labels) > 0
@@ -195,6 +198,8 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
     ds = KittiDataset(synthetic_root, split="val")
     fid = ds.frame_ids[0]
     cfg.distill.snap_directions = 4  # every face (the default 2 keeps the geometric axis)
+    cfg.upm.min_score = 0.0  # a random tiny student's scores may all sit below 0.05
+    keras.utils.set_random_seed(0)
     det = Detector(tiny_student((64, 512, 5)), cfg, rotation="snapped", realign=False)
     labels, props = det.detect_frame(ds, fid, return_proposals=True)
     assert len(labels) > 0
