@@ -198,6 +198,7 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
     ds = KittiDataset(synthetic_root, split="val")
     fid = ds.frame_ids[0]
     cfg.distill.snap_directions = 4  # every face (the default 2 keeps the geometric axis)
+    cfg.distill.snap_reference = "points"  # around the yaw recomputed from the points
     cfg.upm.min_score = 0.0  # a random tiny student's scores may all sit below 0.05
     keras.utils.set_random_seed(0)
     det = Detector(tiny_student((64, 512, 5)), cfg, rotation="snapped", realign=False)
@@ -217,3 +218,27 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
     cfg.distill.detect_rotation = "bogus"
     with pytest.raises(ValueError):
         Detector(tiny_student((64, 512, 5)), cfg)
+
+
+def test_detector_snapped_around_the_proposal_keeps_its_box(synthetic_root):
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    cfg.upm.min_score = 0.0
+    ds = KittiDataset(synthetic_root, split="val")
+    keras.utils.set_random_seed(0)
+    student = tiny_student((64, 512, 5))
+    cfg.distill.snap_directions = 2  # the proposal's axis, heading from the student
+    cfg.distill.snap_reference = "proposal"
+    labels, props = Detector(student, cfg, rotation="snapped").detect_frame(ds, ds.frame_ids[0],
+                                                                           return_proposals=True)
+    assert len(labels) > 0
+    d = np.abs(labels.location[:, None, :] - props.boxes[None, :, :3]).sum(-1)  # [D, P]
+    j = d.argmin(1)
+    np.testing.assert_allclose(d.min(1), 0, atol=1e-4)  # the proposal's (aligned) centre, not re-aligned
+    turn = np.angle(np.exp(1j * (labels.rotation_y - props.boxes[j, 6])))
+    assert np.all((np.abs(turn) < 1e-5) | (np.abs(np.abs(turn) - np.pi) < 1e-5))  # same axis, either heading
+    # four directions: a box turned by pi / 2 is re-aligned at its new yaw, the others stay
+    cfg.distill.snap_directions = 4
+    labels4 = Detector(student, cfg, rotation="snapped").detect_frame(ds, ds.frame_ids[0])
+    k = np.angle(np.exp(4j * (labels4.rotation_y[:, None] - props.boxes[None, :, 6])))
+    assert np.all(np.abs(k).min(1) < 4 * 0.125)  # a face direction of some proposal (+- 0.12 rad rotation alignment)

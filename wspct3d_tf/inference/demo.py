@@ -53,8 +53,8 @@ class DemoSize:
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
-    detect_rotation: str = "snapped"  # measured (40 synthetic val frames, variant 4, 60 steps): AP3D@0.5
-    snap_directions: int = 2          # R11 moderate 16.3 snapped-2 vs 4.6 student (VS3D) vs 9.1 snapped-4
+    detect_rotation: str = "snapped"  # measured on 40 synthetic val frames, 60 steps, AP3D@0.5 R11 moderate:
+    snap_directions: int = 2          # v5 44.1 snapped-2 vs 1.4 student (VS3D) vs 10.7 snapped-4; v4 21.6 / 9.1 / 10.3
     pictures: int = 3            # val frames drawn
     picture_boxes: int = 8       # best-scoring detections drawn per picture
 

@@ -9,9 +9,10 @@ Per frame:
 4. rotation_y = local + pi/2 - atan2(z, x); the box (fixed car size) is re-aligned with
    UPM's point and rotation alignment at the student's rotation (VS3D), and its
    density D_c recomputed. Other yaw sources (`DistillConfig.detect_rotation`):
-   "snapped" takes the face direction of the proposal's points (UPM's geometric yaw
-   + k * 2 pi / n, `snap_directions` n) nearest to the student's rotation, i.e.
-   VS3D's rotation alignment with a search over every face instead of +-0.12 rad;
+   "snapped" takes the face direction (geometric yaw + k * 2 pi / n, `snap_directions`
+   n; the yaw recomputed from the points at the box, or the proposal's own with
+   `snap_reference: proposal`) nearest to the student's rotation, i.e. VS3D's
+   rotation alignment with a search over every face instead of +-0.12 rad;
    "geometric" takes the geometric yaw alone; "proposal" keeps the proposal box;
 5. score = the student's car probability; keep score >= 0.05 and density >= 0.1 (VS3D);
    NMS on the projected image boxes (IoU 0.3, at most 128);
@@ -116,6 +117,25 @@ def snap_rotation(student_ry: np.ndarray, geometric_ry: np.ndarray, directions: 
     gap = np.abs(np.angle(np.exp(1j * (cand - s))))  # circular distance
     best = cand[np.arange(len(cand)), gap.argmin(1)]
     return (best + np.pi) % (2 * np.pi) - np.pi
+
+
+def _realign_turned(realign, proposal_boxes: np.ndarray, proposal_density: np.ndarray):
+    """Re-align only boxes turned off the proposal's axis; the others keep the proposal box.
+
+    A box whose yaw is the proposal's (or its reverse: the car cube is symmetric) is the
+    proposal box, already point- and rotation-aligned; one turned by pi / 2 needs the
+    alignment at its new yaw.
+    """
+    def wrapped(boxes):
+        aligned, density = realign(boxes)
+        aligned, density = np.array(aligned, np.float64), np.array(density, np.float64)
+        same = np.abs(np.angle(np.exp(2j * (boxes[:, Box3D.RY] - proposal_boxes[:, Box3D.RY])))) < 1e-6  # [P]
+        aligned[same, Box3D.CENTER] = proposal_boxes[same, Box3D.CENTER]
+        aligned[same, Box3D.RY] = boxes[same, Box3D.RY]  # the snapped heading
+        density[same] = proposal_density[same]
+        return aligned, density
+
+    return wrapped
 
 
 def write_results(out_dir: str | Path, frame_id: str, labels: ObjectLabels) -> Path:
@@ -267,14 +287,24 @@ class Detector:
         if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student
             rot = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z])
             realign = None
-        elif self.rotation in ("snapped", "geometric") and len(props):
+        elif self.rotation == "geometric" and len(props):
             from wspct3d_tf.proposals.rotation import GeometricRotation
 
             geo = GeometricRotation(self.upm.frame_map(xyz, calib), self.cfg.upm).rotation_y(b)  # [P]
-            ry = geo if self.rotation == "geometric" else snap_rotation(
-                local_to_rotation_y(np.asarray(rot, np.float64), b[:, Box3D.X], b[:, Box3D.Z]), geo,
-                self.cfg.distill.snap_directions)
+            rot = rotation_y_to_local(geo, b[:, Box3D.X], b[:, Box3D.Z])
+        elif self.rotation == "snapped" and len(props):
+            d = self.cfg.distill
+            if d.snap_reference == "points":
+                from wspct3d_tf.proposals.rotation import GeometricRotation
+
+                ref = GeometricRotation(self.upm.frame_map(xyz, calib), self.cfg.upm).rotation_y(b)  # [P]
+            else:  # the proposal's own yaw: UPM's geometric, point- and rotation-aligned one
+                ref = b[:, Box3D.RY]
+            ry = snap_rotation(local_to_rotation_y(np.asarray(rot, np.float64), b[:, Box3D.X], b[:, Box3D.Z]),
+                               ref, d.snap_directions)
             rot = rotation_y_to_local(ry, b[:, Box3D.X], b[:, Box3D.Z])
+            if realign is not None and d.snap_reference != "points":
+                realign = _realign_turned(realign, b, np.asarray(props.density, np.float64))
         labels = decode_detections(props, prob, rot, calib, image_shape, self.cfg, realign=realign)
         return (labels, props) if return_proposals else labels
 
