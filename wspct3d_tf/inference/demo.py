@@ -53,8 +53,11 @@ class DemoSize:
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
-    detect_rotation: str = "snapped"  # measured on 40 synthetic val frames, 60 steps, AP3D@0.5 R11 moderate:
-    snap_directions: int = 2          # v5 44.1 snapped-2 vs 1.4 student (VS3D) vs 10.7 snapped-4; v4 21.6 / 9.1 / 10.3
+    # Detection yaw, measured on 40 synthetic val frames (AP3D@0.5 R11 moderate, snapped around the
+    # proposal's yaw, 2 / 4 directions vs VS3D's student yaw): v4 200 steps on 40 train frames
+    # 64.7 / 39.2 vs 5.6; v5 60 steps 37.5 / 15.2 vs 1.4 (raw UPM 28.1, raw UVPM 16.1).
+    detect_rotation: str = "snapped"
+    snap_directions: int = 2
     pictures: int = 3            # val frames drawn
     picture_boxes: int = 8       # best-scoring detections drawn per picture
 
