@@ -242,3 +242,11 @@ def test_detector_snapped_around_the_proposal_keeps_its_box(synthetic_root):
     labels4 = Detector(student, cfg, rotation="snapped").detect_frame(ds, ds.frame_ids[0])
     k = np.angle(np.exp(4j * (labels4.rotation_y[:, None] - props.boxes[None, :, 6])))
     assert np.all(np.abs(k).min(1) < 4 * 0.125)  # a face direction of some proposal (+- 0.12 rad rotation alignment)
+    # "auto" snaps UPM proposals around their own yaw
+    cfg.distill.snap_reference = "auto"
+    auto = Detector(student, cfg, rotation="snapped").detect_frame(ds, ds.frame_ids[0])
+    np.testing.assert_allclose(auto.rotation_y, labels4.rotation_y)
+    np.testing.assert_allclose(auto.location, labels4.location)
+    cfg.distill.snap_reference = "nearest"
+    with pytest.raises(ValueError):
+        Detector(student, cfg, rotation="snapped")

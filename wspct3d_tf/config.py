@@ -218,7 +218,7 @@ class DistillConfig:
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
     detect_rotation: str = "student"      # detection yaw: "student" (VS3D), "snapped", "geometric", "proposal"
     snap_directions: int = 2              # "snapped": geometric yaw + k * 2pi/n, k < n (2 = heading only, 4 = every face; ours, measured)
-    snap_reference: str = "proposal"      # "snapped" around: "proposal" (its own aligned yaw) or "points" (geometric yaw recomputed; ours, measured)
+    snap_reference: str = "auto"          # "snapped" around: "proposal" (its yaw), "points" (geometric, recomputed); auto: UPM proposal, UVPM points (ours)
 
 
 @dataclasses.dataclass

@@ -53,9 +53,10 @@ class DemoSize:
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
-    # Detection yaw, measured on 40 synthetic val frames (AP3D@0.5 R11 moderate, snapped around the
-    # proposal's yaw, 2 / 4 directions vs VS3D's student yaw): v4 200 steps on 40 train frames
-    # 64.7 / 39.2 vs 5.6; v5 60 steps 37.5 / 15.2 vs 1.4 (raw UPM 28.1, raw UVPM 16.1).
+    # Detection yaw, measured on 40 synthetic val frames (AP3D@0.5 R11 moderate, snapped with 2 / 4
+    # directions vs VS3D's student yaw): v4 200 steps on 40 train frames (around the proposal yaw)
+    # 64.7 / 39.2 vs 5.6; v5 60 steps (around the points' yaw) 44.1 / 10.7 vs 1.4 (raw UPM 28.1,
+    # raw UVPM 16.1).
     detect_rotation: str = "snapped"
     snap_directions: int = 2
     pictures: int = 3            # val frames drawn
@@ -157,8 +158,8 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
         train_uvpm(cfg, data, out / "uvpm", split=cfg.data.train_split, teacher_path=teacher_path,
                    cache_dir=out / "uvpm" / "cache", proposal_cache=cache, verbose=2)
         proposer = make_uvpm_proposer(uvpm_path, cfg)
-        # Proposal yaw: UPM's geometric rotation, as in the prepare stage (the teacher's
-        # viewpoint, 28.6 deg median error in the 24-frame demo, made UVPM's boxes miss at IoU 0.5).
+        # Proposal yaw: UVPM's own rotation head (no teacher on the proposals: the teacher's
+        # viewpoint, 28.6 deg median error in an earlier 24-frame demo, made the boxes miss at IoU 0.5).
         cache_proposals(KittiDataset(data, split=cfg.data.train_split), cfg, cache, proposer, "uvpm",
                         modes=("train",))
         cache_proposals(KittiDataset(data, split=cfg.data.val_split), cfg, cache, proposer, "uvpm",

@@ -10,8 +10,9 @@ Per frame:
    UPM's point and rotation alignment at the student's rotation (VS3D), and its
    density D_c recomputed. Other yaw sources (`DistillConfig.detect_rotation`):
    "snapped" takes the face direction (geometric yaw + k * 2 pi / n, `snap_directions`
-   n; the yaw recomputed from the points at the box, or the proposal's own with
-   `snap_reference: proposal`) nearest to the student's rotation, i.e. VS3D's
+   n; around the proposal's own yaw, or the yaw recomputed from the points at the box,
+   `snap_reference`; "auto": UPM's own (geometric, aligned), for UVPM the points'
+   since its yaw comes from its rotation head) nearest to the student's rotation, i.e. VS3D's
    rotation alignment with a search over every face instead of +-0.12 rad;
    "geometric" takes the geometric yaw alone; "proposal" keeps the proposal box;
 5. score = the student's car probability; keep score >= 0.05 and density >= 0.1 (VS3D);
@@ -169,6 +170,9 @@ class Detector:
         rotation = cfg.distill.detect_rotation if rotation is None else rotation
         if rotation not in ROTATION_MODES:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
+        if cfg.distill.snap_reference not in ("auto", "proposal", "points"):
+            raise ValueError(f"distill.snap_reference must be auto, proposal or points, "
+                             f"got {cfg.distill.snap_reference!r}")
         if int(cfg.distill.snap_directions) < 1:
             raise ValueError(f"distill.snap_directions must be >= 1, got {cfg.distill.snap_directions}")
         self.rotation = rotation
@@ -294,7 +298,10 @@ class Detector:
             rot = rotation_y_to_local(geo, b[:, Box3D.X], b[:, Box3D.Z])
         elif self.rotation == "snapped" and len(props):
             d = self.cfg.distill
-            if d.snap_reference == "points":
+            reference = d.snap_reference
+            if reference == "auto":  # UPM's proposal yaw is geometric and aligned; UVPM's is its rotation head's
+                reference = "proposal" if self.module == "upm" else "points"
+            if reference == "points":
                 from wspct3d_tf.proposals.rotation import GeometricRotation
 
                 ref = GeometricRotation(self.upm.frame_map(xyz, calib), self.cfg.upm).rotation_y(b)  # [P]
@@ -303,7 +310,7 @@ class Detector:
             ry = snap_rotation(local_to_rotation_y(np.asarray(rot, np.float64), b[:, Box3D.X], b[:, Box3D.Z]),
                                ref, d.snap_directions)
             rot = rotation_y_to_local(ry, b[:, Box3D.X], b[:, Box3D.Z])
-            if realign is not None and d.snap_reference != "points":
+            if realign is not None and reference == "proposal":
                 realign = _realign_turned(realign, b, np.asarray(props.density, np.float64))
         labels = decode_detections(props, prob, rot, calib, image_shape, self.cfg, realign=realign)
         return (labels, props) if return_proposals else labels
