@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="demo folder (resumable)")
     p.add_argument("--variant", type=int, default=5, choices=range(0, 6))
-    p.add_argument("--frames", type=int, help="synthetic frames (default 24; 8 with --quick)")
+    p.add_argument("--frames", type=int, help="synthetic frames (default 48; 8 with --quick)")
     p.add_argument("--steps", type=int, help="student training steps")
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every stage")
     p.add_argument("--seed", type=int, default=0)

@@ -43,7 +43,7 @@ STAGES = ("synthetic", "crops", "teacher", "prepare", "uvpm", "student", "evalua
 class DemoSize:
     """How big the demo is (frames, training lengths, crop sizes)."""
 
-    frames: int = 24             # synthetic frames (half train, half val)
+    frames: int = 48             # synthetic frames (half train, half val; 24 val frames: R11 steps finer than 1/11)
     teacher_epochs: int = 8
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-3            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
