@@ -8,7 +8,7 @@ import pytest
 from wspct3d_tf.config import Config, UPMConfig, XYZMapConfig
 from wspct3d_tf.data.calibration import Calibration
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.proposals.alignment import density, point_alignment, rotation_alignment, wholeness_ratio
+from wspct3d_tf.proposals.alignment import density, rotation_alignment, wholeness_ratio
 from wspct3d_tf.proposals.rotation import GeometricRotation
 from wspct3d_tf.proposals.upm import UPM
 from wspct3d_tf.proposals.xyz_map import build_xyz_map

@@ -282,7 +282,6 @@ def second_pass(pair_gt, pair_det, overlap_rank, gt_flag, det_flag, det_score, g
         `Statistics` over all frames.
     """
     thresholds = np.asarray(thresholds, np.float64)
-    t = len(thresholds)
     p = len(pair_gt)
     big = float(p + 1)
     # valid candidates by overlap, before any ignored one (then the first ignored in file order)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from pathlib import Path
 from typing import Callable
 
 import keras
@@ -21,6 +20,7 @@ import numpy as np
 
 from wspct3d_tf.config import StudentConfig
 from wspct3d_tf.errors import ConfigError
+from wspct3d_tf.utils.memory import reset_peak_memory, vm_hwm_mb, vm_rss_mb
 from wspct3d_tf.models.student import StudentNet
 from wspct3d_tf.models.student_vs3d import VS3DStudent
 from wspct3d_tf.variants import variant_spec
@@ -102,35 +102,6 @@ def variant_student_config(variant: int, **overrides) -> StudentConfig:
 
 # --------------------------------------------------------------------------- benchmark
 
-def _vm_hwm_mb() -> float | None:
-    """Peak resident set size of this process (VmHWM), MiB; None off Linux."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
-
-
-def _vm_rss_mb() -> float | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
-
-
-def _reset_vm_hwm() -> bool:
-    """Reset VmHWM to the current RSS (Linux >= 4.0: write 5 to clear_refs)."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
 
 
 def benchmark_inputs(num_proposals: int, map_shape=(64, 512, 5), frames: int = 1, seed: int = 0) -> dict:
@@ -196,8 +167,8 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         tf.config.experimental.reset_memory_stats(gpus[0].name)
         baseline = tf.config.experimental.get_memory_info(gpus[0].name)["current"] / 2 ** 20
     else:
-        _reset_vm_hwm()  # reset first: the high-water mark then never falls below the baseline read
-        baseline = _vm_rss_mb()
+        reset_peak_memory()  # reset first: the high-water mark then never falls below the baseline read
+        baseline = vm_rss_mb()
     for _ in range(max(1, warmup)):
         np.asarray(forward(inputs)["class_prob"])
     times, cpu_times = [], []
@@ -210,7 +181,7 @@ def benchmark_student(variant: int, num_proposals: int = 128, crop_size: int = 1
         peak = tf.config.experimental.get_memory_info(gpus[0].name)["peak"] / 2 ** 20
     else:
         # VmHWM is synced lazily from per-thread RSS counters: it can lag an RSS already read.
-        readings = [m for m in (_vm_hwm_mb(), _vm_rss_mb(), baseline) if m is not None]
+        readings = [m for m in (vm_hwm_mb(), vm_rss_mb(), baseline) if m is not None]
         peak = max(readings) if readings else None
     return {
         "variant": int(variant), "num_proposals": int(num_proposals),

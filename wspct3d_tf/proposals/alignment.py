@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from wspct3d_tf.config import XYZMapConfig
-from wspct3d_tf.geometry.boxes import Box3D, corners_3d
+from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.proposals.xyz_map import affine, extrapolated_mask, map_coords, xyz_channel_indices
 
 
