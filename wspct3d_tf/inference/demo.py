@@ -48,7 +48,7 @@ class DemoSize:
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-3            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     uvpm_epochs: int = 3
-    student_steps: int = 60
+    student_steps: int = 200          # measured: 60 steps on 24 frames gave an unstable margin over raw UPM
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -71,7 +71,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "data.root": str(out / "data"), "data.cache_dir": str(out / "cache"),
         "student.crop_size": size.student_crop, "student.mask_size": size.mask_size,
         "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
-        "distill.steps_per_epoch": max(1, size.student_steps // 3), "distill.eval_every_epochs": 0,
+        "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
