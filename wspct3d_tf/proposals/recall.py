@@ -36,17 +36,15 @@ def register_proposal_module(name: str, fn: ProposalFn) -> None:
     PROPOSAL_MODULES[name] = fn
 
 
-def upm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = "test", upm=None) -> Proposals:
-    """UPM proposals of a frame: from the cache when there, else computed (map and plane cached too)."""
+def frame_inputs(dataset, frame_id: str, cfg: Config, cache=None):
+    """What a proposal module needs of a frame: (XYZ map, ground plane, calib).
+
+    The map comes from the cache when there, else is built from the points (which the
+    plane fit then reuses, so the cloud is read once).
+    """
     from wspct3d_tf.proposals.plane import ground_plane
-    from wspct3d_tf.proposals.prepare import _image_shape, frame_rng
-    from wspct3d_tf.proposals.upm import UPM
     from wspct3d_tf.proposals.xyz_map import build_xyz_map
 
-    if cache is not None:
-        cached = cache.load_proposals("upm", mode, frame_id)
-        if cached is not None:
-            return cached
     mc = cfg.xyz_map
     xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels))) if cache is not None else None
     points = None
@@ -55,7 +53,20 @@ def upm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = "
         xyz = build_xyz_map(points, mc)
     calib = dataset.calib(frame_id)
     plane = ground_plane(dataset, frame_id, cfg.plane, cache=cache, points=points, calib=calib)
-    upm = upm or UPM(cfg.upm, mc)
+    return xyz, plane, calib
+
+
+def upm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = "test", upm=None) -> Proposals:
+    """UPM proposals of a frame: from the cache when there, else computed (map and plane cached too)."""
+    from wspct3d_tf.proposals.prepare import _image_shape, frame_rng
+    from wspct3d_tf.proposals.upm import UPM
+
+    if cache is not None:
+        cached = cache.load_proposals("upm", mode, frame_id)
+        if cached is not None:
+            return cached
+    xyz, plane, calib = frame_inputs(dataset, frame_id, cfg, cache)
+    upm = upm or UPM(cfg.upm, cfg.xyz_map)
     return upm.propose(xyz, plane, calib, _image_shape(dataset, frame_id), training=mode == "train",
                        rng=frame_rng(cfg.seed, frame_id), max_anchors=cfg.distill.max_anchors)
 

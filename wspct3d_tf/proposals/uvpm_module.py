@@ -171,9 +171,8 @@ def uvpm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = 
         MissingDataError: no cached proposals and no `uvpm.model_path`.
     """
     from wspct3d_tf.errors import MissingDataError
-    from wspct3d_tf.proposals.plane import ground_plane
     from wspct3d_tf.proposals.prepare import _image_shape
-    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+    from wspct3d_tf.proposals.recall import frame_inputs
 
     if cache is not None and use_cached:
         cached = cache.load_proposals("uvpm", mode, frame_id)
@@ -188,14 +187,7 @@ def uvpm_proposals(dataset, frame_id: str, cfg: Config, cache=None, mode: str = 
         if key not in _PROPOSERS:
             _PROPOSERS[key] = make_uvpm_proposer(p, cfg)
         proposer = _PROPOSERS[key]
-    mc = cfg.xyz_map
-    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels))) if cache is not None else None
-    points = None
-    if xyz is None:
-        points = dataset.points(frame_id)
-        xyz = build_xyz_map(points, mc)
-    calib = dataset.calib(frame_id)
-    plane = ground_plane(dataset, frame_id, cfg.plane, cache=cache, points=points, calib=calib)
+    xyz, plane, calib = frame_inputs(dataset, frame_id, cfg, cache)
     return proposer.propose(xyz, plane, calib, _image_shape(dataset, frame_id), training=mode == "train")
 
 
