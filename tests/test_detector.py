@@ -195,6 +195,8 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
 
     cfg = Config()
     cfg.student.proposals = "upm"
+    cfg.distill.detect_anchors = "proposals"  # the cached-proposals option (ours)
+    cfg.distill.train_anchors = "proposals"  # crops as the proposals' own boxes
     ds = KittiDataset(synthetic_root, split="val")
     fid = ds.frame_ids[0]
     cfg.distill.snap_directions = 4  # every face (the default 2 keeps the geometric axis)
@@ -223,6 +225,8 @@ def test_detector_snapped_rotation_is_a_face_direction(synthetic_root):
 def test_detector_snapped_around_the_proposal_keeps_its_box(synthetic_root):
     cfg = Config()
     cfg.student.proposals = "upm"
+    cfg.distill.detect_anchors = "proposals"  # the cached-proposals option (ours)
+    cfg.distill.train_anchors = "proposals"  # crops as the proposals' own boxes
     cfg.upm.min_score = 0.0
     ds = KittiDataset(synthetic_root, split="val")
     keras.utils.set_random_seed(0)

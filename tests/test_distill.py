@@ -162,6 +162,7 @@ def test_frame_example_selects_pads_and_never_retraces(tmp_path, synthetic_root)
     scores = [0.95, 0.5, 0.99, 0.91, 0.92]  # 0.5 is below the 0.9 training threshold
     ds, cache = _fake_cache(tmp_path, synthetic_root, scores)
     cfg = Config()
+    cfg.distill.train_anchors = "proposals"  # the cached-proposals option (ours)
     cfg.distill.max_anchors = 3
     precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
     ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
@@ -189,6 +190,7 @@ def test_online_teacher_mode_crops_and_trains(tmp_path, synthetic_root):
 
     ds, cache = _fake_cache(tmp_path, synthetic_root, [0.95, 0.99, 0.91])
     cfg = Config()
+    cfg.distill.train_anchors = "proposals"  # the fake cache holds proposals, not maps with anchors
     cfg.distill.max_anchors = 4
     cfg.distill.batch_frames = 2
     cfg.teacher.crop_size = 8

@@ -58,26 +58,64 @@ def test_soft_bin_target_matches_numpy_reference():
     assert got[1].argmax() == 0  # 3.1 rad wraps to the bin at -pi
 
 
-def test_rotation_loss_weighted_mean():
+def _vs3d_target(ang, n=16, var=0.1):
+    """VS3D rot_to_prob, written out: bins arange(-pi, pi, pi/8), d the circular distance."""
+    bins = np.arange(-np.pi, np.pi, 2 * np.pi / n)[None, :]
+    r = np.asarray(ang, np.float64)[:, None]
+    d = np.minimum(np.minimum(np.abs(r - bins), np.abs(r - bins - 2 * np.pi)), np.abs(r - bins + 2 * np.pi))
+    p = np.exp(-d ** 2 / var)
+    return p / p.sum(1, keepdims=True)
+
+
+def test_vs3d_soft_target_is_rot_to_prob():
+    ang = np.array([0.0, 3.1, -3.1, 1.234, -math.pi], np.float32)
+    got = _np(losses.soft_bin_target(ang, 16, 0.1, form="vs3d"))
+    np.testing.assert_allclose(got, _vs3d_target(ang), atol=1e-5)
+    # hand value: at a bin centre the neighbours get exp(-(pi/8)^2 / 0.1) of its weight
+    row = _np(losses.soft_bin_target(np.array([0.0], np.float32), 16, 0.1, form="vs3d"))[0]
+    assert row[9] / row[8] == pytest.approx(math.exp(-(math.pi / 8) ** 2 / 0.1), rel=1e-5)
+    # the ours-before-issue-13 target is twice as wide in variance
+    old = _np(losses.soft_bin_target(np.array([0.0], np.float32), 16, 0.1, form="gaussian"))[0]
+    assert old[9] / old[8] == pytest.approx(math.exp(-(math.pi / 8) ** 2 / 0.2), rel=1e-5)
+
+
+def test_rotation_loss_vs3d_mean_over_bins_times_weight():
     rng = np.random.default_rng(0)
     logits = rng.normal(size=(3, 16))
     prob = (np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)).astype(np.float32)
     ang = np.array([0.3, -2.0, 1.0], np.float32)
     w = np.array([1.0, 0.5, 0.2], np.float32)
     valid = np.array([1, 1, 0], np.float32)
-    got = float(_np(losses.rotation_loss(prob, ang, w, valid, 0.1)))
+    got = float(_np(losses.rotation_loss(prob, ang, w, valid, 0.1)))  # default: VS3D
+    t = _vs3d_target(ang)
+    bce = -(t * np.log(prob) + (1 - t) * np.log(1 - prob)).mean(1)  # utils.cross_entropy, mean over bins
+    want = (bce[0] * 1.0 + bce[1] * 0.5) / 2  # x s', reduce_mean over the sampled proposals
+    assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_rotation_loss_categorical_is_the_old_summed_cross_entropy():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(3, 16))
+    prob = (np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)).astype(np.float32)
+    ang = np.array([0.3, -2.0, 1.0], np.float32)
+    w = np.array([1.0, 0.5, 0.2], np.float32)
+    valid = np.array([1, 1, 0], np.float32)
+    got = float(_np(losses.rotation_loss(prob, ang, w, valid, 0.1, mode="categorical")))
     t = np_soft_bin_target(ang, 16, 0.1)
     ce = -(t * np.log(prob)).sum(-1)
     want = (ce[0] * 1.0 + ce[1] * 0.5) / 2
     assert got == pytest.approx(want, rel=1e-5)
+    with pytest.raises(ValueError, match="rotation loss"):
+        losses.rotation_loss(prob, ang, w, valid, 0.1, mode="nope")
 
 
 def test_rotation_loss_is_minimal_at_target():
     ang = np.array([0.7], np.float32)
-    t = np_soft_bin_target(ang, 16, 0.1).astype(np.float32)
-    at_target = float(_np(losses.rotation_loss(t, ang, [1.0], [1.0])))
-    shifted = float(_np(losses.rotation_loss(np.roll(t, 3, -1), ang, [1.0], [1.0])))
-    assert at_target < shifted
+    for mode, t in (("vs3d", _vs3d_target(ang)), ("categorical", np_soft_bin_target(ang, 16, 0.1))):
+        t = t.astype(np.float32)
+        at_target = float(_np(losses.rotation_loss(t, ang, [1.0], [1.0], mode=mode)))
+        shifted = float(_np(losses.rotation_loss(np.roll(t, 3, -1), ang, [1.0], [1.0], mode=mode)))
+        assert at_target < shifted, mode
 
 
 def test_mask_loss_hand_value():
@@ -107,11 +145,18 @@ def test_local_to_rotation_y_matches_numpy():
     np.testing.assert_allclose(got, np_local_to_ry(local, x, z), atol=1e-5)
 
 
-def test_l2_penalty_counts_kernels_only():
+def test_l2_penalty_counts_every_variable():
+    # VS3D: tf.nn.l2_loss over tf.trainable_variables(), biases included
     layer = keras.layers.Dense(2, kernel_initializer="ones", bias_initializer="ones")
     layer.build((None, 3))
     got = float(_np(losses.l2_penalty(layer.weights, 1e-5)))
-    assert got == pytest.approx(1e-5 * 0.5 * 6.0)
+    assert got == pytest.approx(1e-5 * 0.5 * 8.0)
+
+
+def test_lr_schedule_default_is_continuous():
+    cfg = DistillConfig(decay_steps=10)  # VS3D: exponential_decay(..., staircase=False)
+    assert cfg.lr_staircase is False
+    assert float(make_lr_schedule(cfg)(5)) == pytest.approx(1e-4 * 0.2 ** 0.5)
 
 
 def test_lr_schedule_staircase():

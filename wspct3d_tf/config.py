@@ -67,8 +67,9 @@ class UPMConfig:
     x_range: list = dataclasses.field(default_factory=lambda: [-35.0, 35.0])  # camera x, m (VS3D)
     z_range: list = dataclasses.field(default_factory=lambda: [0.0, 70.0])    # camera z, m (VS3D)
     grid_step: float = 0.2                # m; 350 x 350 = 122,500 anchors (VS3D)
-    anchor_lift: float = 0.4              # m above the road where the anchor is probed (VS3D)
-    lift_jitter: float = 0.2              # also probe +-0.2 m, take the max (VS3D)
+    anchor_lift: float = 0.4              # m above the road where the anchor is probed (VS3D filt y_offset -0.4)
+    lift_jitter: float = 0.2              # also probe +-0.2 m, take the max (ours: VS3D's filt_shift, which its
+    # ^ main.py never calls; main.py probes 0.4 m only. Kept: hills and curbs move the road by 0.1-0.2 m)
     range_offset: float = 1.5             # m, visible surface ~1.5 m closer than anchor (VS3D)
     range_sigma: float = 0.5              # m, width of the density score Gaussian (VS3D)
     train_score_threshold: float = 0.9    # keep anchors scoring > 0.9 in training (VS3D)
@@ -142,7 +143,7 @@ class UVPMConfig:
     center_weight: float = 1.0
     rotation_weight: float = 1.0          # ours (VoteNet's heading-class weight inside box loss is 1)
     seed_score_weight: float = 0.5        # the 4th voting channel's BCE (ours, like objectness)
-    rotation_variance: float = 0.1        # soft rotation target variance (VS3D)
+    rotation_variance: float = 0.1        # soft target exp(-d^2 / (2 * 0.1)) (ours; VS3D's rot_to_prob: exp(-d^2 / 0.1))
     shuffle_buffer: int = 64              # tf.data frames shuffle buffer (ours)
     model_path: str = ""                  # trained uvpm.keras (tools/train_uvpm.py) for --module uvpm
 
@@ -152,7 +153,7 @@ class TeacherConfig:
     architecture: str = "vgg16"           # "vgg16" (WSPCT3D) or "vs3d" (VS3D's own teacher)
     crop_size: int = 64                   # 64 x 64 crops (VS3D)
     viewpoint_bins: int = 16              # bins over [-pi, pi) in steps of pi/8 (VS3D)
-    viewpoint_variance: float = 0.1       # soft target Gaussian variance (VS3D)
+    viewpoint_variance: float = 0.1       # soft target exp(-d^2 / (2 * 0.1)) (ours: VS3D released no teacher training)
     imagenet_weights: str = ""            # local notop .h5; "" = random init (never downloads)
     learning_rate: float = 2e-5           # Adam; VS3D 1e-5 over 160k steps, 2e-5 for few epochs (1e-4 diverges)
     batch_size: int = 64
@@ -195,16 +196,22 @@ class StudentConfig:
 class DistillConfig:
     score_mu: float = 0.70                # rectification centre (VS3D)
     score_sigma: float = 0.15             # rectification width (VS3D)
-    ambiguous_low: float = 0.4            # teacher scores in (0.4, 0.7) give no class loss (paper)
-    ambiguous_high: float = 0.7
+    ambiguous_low: float = 0.4            # sampled negatives: teacher < 0.4 (VS3D neg_thres; VS3D thresholds
+    ambiguous_high: float = 0.7           # the class probability, we min(class, full)); positives > 0.7 (VS3D)
     class_weight: float = 1.0             # VS3D loss weights 1 / 5 / 2
     rotation_weight: float = 5.0
     mask_weight: float = 2.0
-    l2: float = 1e-5                      # VS3D weight decay
-    rotation_variance: float = 0.1        # soft rotation target (VS3D)
-    max_anchors: int = 1024               # keep up to 1024 anchors with score > 0.9 (VS3D)
-    num_positives: int = 64               # teacher > 0.7 (VS3D)
-    num_negatives: int = 64               # teacher < 0.4 (VS3D)
+    l2: float = 1e-5                      # x sum(w^2) / 2 over all student variables (VS3D tf.nn.l2_loss)
+    rotation_loss: str = "vs3d"           # "vs3d": mean over bins of element-wise BCE vs exp(-d^2 / var), x s'
+    # ^ (VS3D build_loss); "categorical": summed CE vs exp(-d^2 / (2 var)) (ours before issue 13, ~12x heavier)
+    rotation_variance: float = 0.1        # var of the soft rotation target (VS3D rot_to_prob)
+    train_anchors: str = "all"            # "all": every UPM anchor > 0.9, unaligned, sampled per step (VS3D);
+    # ^ "proposals": the cached aligned, de-duplicated training proposals (ours before issue 13)
+    teacher_stages: int = 2               # "all" anchors: teacher on the 1.5x2.5x2.5 cube at yaw 0, then on the
+    # ^ car box at its yaw, whose class/full/viewpoint are the targets (VS3D filt_image); 1 = first crop only (ours, half the cost)
+    max_anchors: int = 1024               # at most 1024 anchors > 0.9 per frame (VS3D random_keep 1024)
+    num_positives: int = 64               # teacher > 0.7 (VS3D: 128 // 2)
+    num_negatives: int = 64               # teacher < 0.4 (VS3D: 128 // 2)
     learning_rate: float = 1e-4           # Adam (VS3D)
     decay_rate: float = 0.2               # x0.2 ... (VS3D)
     decay_steps: int = 120000             # ... per 120k steps (VS3D)
@@ -212,10 +219,13 @@ class DistillConfig:
     batch_frames: int = 1                 # frames per step
     eval_every_epochs: int = 1            # KITTI val AP every N epochs (0 = never; needs label_2)
     steps_per_epoch: int = 1000
-    lr_staircase: bool = True             # decay in steps of x0.2 every 120k (ours: VS3D is silent)
+    lr_staircase: bool = False            # continuous decay (VS3D exponential_decay staircase=False)
     teacher_mode: str = "cached"          # "cached": teacher outputs precomputed once (frozen); "online"
     teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
+    detect_anchors: str = "all"           # "all": student on every anchor > 0.8, image NMS (0.3, 128) by its
+    # ^ score, then point alignment of the survivors (VS3D main.py); "proposals": the cached test proposals,
+    # ^ pre-pruned by votes x D_c x fit (ours, faster)
     detect_rotation: str = "student"      # detection yaw: "student" (VS3D), "snapped", "geometric", "proposal"
     snap_directions: int = 2              # "snapped": geometric yaw + k * 2pi/n, k < n (2 = heading only, 4 = every face; ours, measured)
     snap_reference: str = "auto"          # "snapped" around: "proposal" (its yaw), "points" (geometric, recomputed); auto: UPM proposal, UVPM points (ours)
@@ -342,6 +352,14 @@ class Config:
         unknown_ch = set(self.xyz_map.channels) - {"x", "y", "z", "range", "reflectance", "height"}
         if unknown_ch:
             raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
+        d = self.distill
+        for key, value, allowed in (("rotation_loss", d.rotation_loss, ("vs3d", "categorical")),
+                                    ("train_anchors", d.train_anchors, ("all", "proposals")),
+                                    ("detect_anchors", d.detect_anchors, ("all", "proposals"))):
+            if value not in allowed:
+                raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
+        if d.teacher_stages not in (1, 2):
+            raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
         return self
 
 

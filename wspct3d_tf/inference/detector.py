@@ -3,8 +3,15 @@
 Per frame:
 
 1. the XYZ map (cached `xyz_map/ID.npy`, else built from the scan) and the ground plane;
-2. test-mode proposals (cached `proposals_{module}_test/ID.npz`, else the proposer's
-   `propose(..., training=False)`: score > 0.8, NMS 0.3, at most 128);
+2. what the student looks at (`DistillConfig.detect_anchors`, UPM only): "all" (VS3D
+   main.py) every anchor with density score > 0.8, unaligned, cropped as the
+   1.5 x 2.5 x 2.5 m cube at yaw 0 (as in training with `train_anchors: all`), then the
+   image-box NMS (IoU 0.3, at most 128) of the car boxes at the student's yaw ranked by
+   the student's score, then point alignment of the survivors at that yaw, score >= 0.05
+   and density >= 0.1 (`detect_anchors_frame`); or "proposals" (ours, and UVPM's):
+   test-mode proposals (cached `proposals_{module}_test/ID.npz`, else the proposer's
+   `propose(..., training=False)`: score > 0.8, pre-pruned by votes x D_c x fit, NMS 0.3,
+   at most 128), and steps 3-5;
 3. the student on every proposal: car probability, rotation (local angle);
 4. rotation_y = local + pi/2 - atan2(z, x); the box (fixed car size) is re-aligned with
    UPM's point and rotation alignment at the student's rotation (VS3D), and its
@@ -85,17 +92,22 @@ def decode_detections(proposals: Proposals, class_prob: np.ndarray, rotation: np
     if len(keep) == 0:
         return ObjectLabels.empty()
     sel = keep[nms_2d(bbox[keep], score[keep], u.nms_iou, u.max_proposals)]
-    b = boxes[sel]
-    m = len(sel)
+    return _to_labels(boxes[sel], bbox[sel], score[sel])
+
+
+def _to_labels(b: np.ndarray, bbox: np.ndarray, score: np.ndarray) -> ObjectLabels:
+    """[M, 7] boxes, [M, 4] image boxes, [M] scores -> Car `ObjectLabels`."""
+    m = len(b)
     return ObjectLabels(
         type=np.full(m, CLASS_NAME, dtype="<U16"), truncated=np.full(m, float(UNKNOWN)),
         occluded=np.full(m, UNKNOWN, np.int64),
         alpha=alpha_from_rotation(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]),
-        bbox=bbox[sel], dimensions=b[:, Box3D.SIZE], location=b[:, Box3D.CENTER],
-        rotation_y=b[:, Box3D.RY], score=score[sel])
+        bbox=bbox, dimensions=b[:, Box3D.SIZE], location=b[:, Box3D.CENTER],
+        rotation_y=b[:, Box3D.RY], score=score)
 
 
 ROTATION_MODES = ("student", "snapped", "geometric", "proposal")
+ANCHOR_MODES = ("all", "proposals")
 
 
 def snap_rotation(student_ry: np.ndarray, geometric_ry: np.ndarray, directions: int = 4) -> np.ndarray:
@@ -176,6 +188,12 @@ class Detector:
         if int(cfg.distill.snap_directions) < 1:
             raise ValueError(f"distill.snap_directions must be >= 1, got {cfg.distill.snap_directions}")
         self.rotation = rotation
+        if cfg.distill.detect_anchors not in ANCHOR_MODES:
+            raise ValueError(f"distill.detect_anchors must be one of {ANCHOR_MODES}, got {cfg.distill.detect_anchors!r}")
+        # "all" anchors is UPM's (VS3D's) test path: UVPM's proposals are its own, and the
+        # "proposal" diagnostic keeps the proposal boxes by definition
+        self.anchors = cfg.distill.detect_anchors if cfg.student.proposals == "upm" and rotation != "proposal" \
+            else "proposals"
         if isinstance(student, (str, Path)):
             student = load_student(student)
         self.student = student
@@ -242,6 +260,70 @@ class Detector:
         image = dataset.image(frame_id) if (dataset.dir / "image_2").is_dir() else None
         return self.proposer.propose(xyz_map, plane, calib, image_shape, image=image, training=False)
 
+    def student_view(self, props: Proposals, calib) -> Proposals:
+        """The crops the student was trained on: with `train_anchors: all` (UPM) the first cube
+        at yaw 0 around each box's bottom centre, else the proposal's own map box."""
+        if self.module != "upm" or self.cfg.distill.train_anchors != "all" or not len(props):
+            return props
+        from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
+        from wspct3d_tf.training.pipeline import anchor_boxes
+
+        first = anchor_boxes(props.boxes[:, :3], self.cfg.upm.first_crop_size)
+        out = props.select(np.arange(len(props)))
+        out.map_boxes = boxes_to_map_boxes(first, calib, self.cfg.xyz_map)
+        return out
+
+    def test_anchors(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape) -> Proposals:
+        """Every UPM anchor scoring > 0.8 (every `test_anchor_stride`-th), unaligned (VS3D)."""
+        from wspct3d_tf.training.pipeline import anchors_as_proposals
+
+        u = self.cfg.upm
+        anchors = self.upm.score_anchors(xyz_map, plane, calib)
+        passed = anchors.scores > u.test_score_threshold
+        stride = max(int(u.test_anchor_stride), 1)
+        if stride > 1:
+            n_z = len(np.arange(u.z_range[0], u.z_range[1] - 1e-9, u.grid_step))
+            i_x, i_z = np.divmod(np.arange(len(passed)), n_z)
+            passed &= (i_x % stride == 0) & (i_z % stride == 0)
+        keep = np.nonzero(passed)[0]
+        return anchors_as_proposals(anchors.centers[keep], anchors.scores[keep], calib, image_shape, self.cfg)
+
+    def detect_anchors_frame(self, dataset: KittiDataset, frame_id: str, return_proposals: bool = False):
+        """VS3D's test path (module doc, step 2 "all"): detections from every anchor > 0.8."""
+        from wspct3d_tf.geometry.nms import nms_2d
+
+        u = self.cfg.upm
+        calib = dataset.calib(frame_id)
+        image_shape = dataset.image_shape(frame_id)
+        xyz = self.xyz_map(dataset, frame_id)
+        plane = self.plane(dataset, frame_id)
+        props = self.test_anchors(xyz, plane, calib, image_shape)
+        if not len(props):
+            return (ObjectLabels.empty(), props) if return_proposals else ObjectLabels.empty()
+        prob, rot = self.predict(xyz, props)
+        boxes = np.asarray(props.boxes, np.float64).copy()  # car cube at the anchor
+        ry = local_to_rotation_y(np.asarray(rot, np.float64), boxes[:, Box3D.X], boxes[:, Box3D.Z])
+        if self.rotation in ("geometric", "snapped"):
+            from wspct3d_tf.proposals.rotation import GeometricRotation
+
+            geo = GeometricRotation(self.upm.frame_map(xyz, calib), u).rotation_y(boxes)  # [P]
+            ry = geo if self.rotation == "geometric" else snap_rotation(ry, geo, self.cfg.distill.snap_directions)
+        boxes[:, Box3D.RY] = ry
+        score = np.asarray(prob, np.float64).reshape(-1)
+        bbox, visible = project_boxes_to_image(boxes, calib.P2, image_shape)
+        cand = np.nonzero(visible)[0]
+        sel = cand[nms_2d(bbox[cand], score[cand], u.nms_iou, u.max_proposals)]  # VS3D: NMS before alignment
+        boxes, score = boxes[sel], score[sel]
+        frame = self.upm.frame_map(xyz, calib)
+        if self.realign and len(boxes):  # VS3D points_alignment at the student's yaw (no rotation_align)
+            boxes = np.asarray(self.upm.point_align(frame, boxes, plane), np.float64)
+        density = self.upm.density(xyz, boxes, calib, frame) if len(boxes) else np.zeros(0)
+        bbox, visible = project_boxes_to_image(boxes, calib.P2, image_shape)
+        ok = (score >= u.min_score) & (density >= u.min_density) & visible
+        order = np.argsort(-score[ok], kind="stable")
+        labels = _to_labels(boxes[ok][order], bbox[ok][order], score[ok][order])
+        return (labels, props) if return_proposals else labels
+
     def _student_call(self, xyz_map, boxes, box_indices, bottom_centers):
         out = self.student({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
                             "bottom_centers": bottom_centers}, training=False)
@@ -259,7 +341,7 @@ class Detector:
         boxes[p:] = [0.0, 0.0, 0.1, 0.1]  # any valid box; outputs dropped
         centers = np.zeros((total, 3), np.float32)
         centers[:p] = proposals.bottom_centers_velo
-        m = tf.constant(np.asarray(xyz_map, np.float32)[None])
+        m = tf.constant(np.asarray(xyz_map, np.float32)[None, ..., : len(self.cfg.xyz_map.channels)])  # student channels
         probs, rots = [], []
         for s in range(0, total, c):
             cp, rot = self._forward(m, tf.constant(boxes[s:s + c]), tf.zeros([c], tf.int32),
@@ -281,11 +363,13 @@ class Detector:
     # ------------------------------------------------------------------ frames
     def detect_frame(self, dataset: KittiDataset, frame_id: str, return_proposals: bool = False):
         """Detections of one frame (`ObjectLabels`); with the proposals when asked."""
+        if self.anchors == "all":
+            return self.detect_anchors_frame(dataset, frame_id, return_proposals)
         calib = dataset.calib(frame_id)
         image_shape = dataset.image_shape(frame_id)
         xyz = self.xyz_map(dataset, frame_id)
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
-        prob, rot = self.predict(xyz, props)
+        prob, rot = self.predict(xyz, self.student_view(props, calib))
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
         b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
         if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student

@@ -19,7 +19,7 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.proposals.cache import MODES, FrameCache
 from wspct3d_tf.proposals.plane import ground_plane
 from wspct3d_tf.proposals.upm import UPM
-from wspct3d_tf.proposals.xyz_map import build_xyz_map
+from wspct3d_tf.proposals.xyz_map import build_xyz_map, stored_channels
 from wspct3d_tf.utils.progress import progress
 
 log = logging.getLogger(__name__)
@@ -67,7 +67,7 @@ def prepare_frame(dataset: KittiDataset, frame_id: str, cfg: Config, cache: Fram
     upm = upm or UPM(cfg.upm, cfg.xyz_map)
     mc = cfg.xyz_map
     points = None
-    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels)))
+    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(stored_channels(mc))))
     if xyz is None:
         points = dataset.points(frame_id)
         xyz = build_xyz_map(points, mc)

@@ -43,10 +43,10 @@ def frame_inputs(dataset, frame_id: str, cfg: Config, cache=None):
     plane fit then reuses, so the cloud is read once).
     """
     from wspct3d_tf.proposals.plane import ground_plane
-    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map, stored_channels
 
     mc = cfg.xyz_map
-    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels))) if cache is not None else None
+    xyz = cache.load_xyz_map(frame_id, (mc.height, mc.width, len(stored_channels(mc)))) if cache is not None else None
     points = None
     if xyz is None:
         points = dataset.points(frame_id)

@@ -128,7 +128,9 @@ class PseudoCloud:
 
 
 def _channel(cfg: XYZMapConfig, name: str) -> int:
-    chans = list(cfg.channels)
+    from wspct3d_tf.proposals.xyz_map import stored_channels
+
+    chans = stored_channels(cfg)
     if name not in chans:
         raise ConfigError(f"UVPM features need XYZ-map channel {name!r}; xyz_map.channels = {chans}")
     return chans.index(name)

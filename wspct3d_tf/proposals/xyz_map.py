@@ -48,9 +48,24 @@ def affine(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return p[:, 0:1] * t[:3, 0] + p[:, 1:2] * t[:3, 1] + p[:, 2:3] * t[:3, 2] + t[:3, 3]
 
 
+GEOMETRY_CHANNELS = ("x", "y", "z", "range")  # what UPM's scoring and alignment read
+
+
+def stored_channels(cfg: XYZMapConfig) -> list[str]:
+    """Channels of the maps that are built and cached: the configured ones first (what the
+    student sees: `map[..., :len(cfg.channels)]`), then any geometry channel they lack.
+
+    The paper's [height, range, reflectance] is stored as [height, range, reflectance, x, y]
+    ("height" is velodyne z), so UPM keeps its own xyz.
+    """
+    chans = list(cfg.channels)
+    have = set(chans) | ({"z"} if "height" in chans else set())
+    return chans + [c for c in GEOMETRY_CHANNELS if c not in have]
+
+
 def channel_index(cfg: XYZMapConfig, name: str) -> int:
     """Index of channel `name` in maps built with `cfg` (raises KeyError naming the channels)."""
-    chans = list(cfg.channels)
+    chans = stored_channels(cfg)
     if name == "height" and "height" not in chans and "z" in chans:
         name = "z"
     if name == "z" and "z" not in chans and "height" in chans:
@@ -111,7 +126,7 @@ def _channels(pts: np.ndarray, rng: np.ndarray, cfg: XYZMapConfig) -> np.ndarray
     """[M, 4] points + [M] range -> [M, C] channel values in config order."""
     src = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "height": pts[:, 2],
            "range": rng, "reflectance": pts[:, 3]}
-    return np.stack([src[c] for c in cfg.channels], axis=-1).astype(np.float32)
+    return np.stack([src[c] for c in stored_channels(cfg)], axis=-1).astype(np.float32)
 
 
 def dense_fill(values: np.ndarray, filled: np.ndarray) -> np.ndarray:
@@ -190,7 +205,7 @@ def build_xyz_map_with_mask(points: np.ndarray, cfg: XYZMapConfig) -> tuple[np.n
     first = np.ones(len(order), dtype=bool)
     first[1:] = flat_sorted[1:] != flat_sorted[:-1]
     winner = order[first]  # [K] nearest point of each occupied cell
-    values = np.zeros((h * w, len(cfg.channels)), dtype=np.float32)
+    values = np.zeros((h * w, len(stored_channels(cfg))), dtype=np.float32)
     values[flat[winner]] = _channels(pts[winner], rng[winner], cfg)
     occupied = np.zeros(h * w, dtype=bool)
     occupied[flat[winner]] = True
@@ -209,7 +224,8 @@ def build_xyz_map(points: np.ndarray, cfg: XYZMapConfig) -> np.ndarray:
         cfg: map geometry and channels.
 
     Returns:
-        [H, W, C] float32 map (64 x 512 x 5 by default), dense when `cfg.dense_fill`.
+        [H, W, C] float32 map (64 x 512 x 5 by default), dense when `cfg.dense_fill`; its
+        channels are `stored_channels(cfg)` (the configured ones first).
     """
     return build_xyz_map_with_mask(points, cfg)[0]
 

@@ -8,17 +8,25 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
 2. Sampling per frame (VS3D): up to 64 positives (teacher > 0.7) and 64 negatives
    (teacher < 0.4), drawn uniformly with `tf.random.stateless_uniform`, seeded by
    (config seed, `optimizer.iterations`, replica id): reproducible and resumable.
-3. Student forward on the sampled boxes; mask targets from the XYZ map: the
-   x, y, z channels are cropped at the mask resolution (nearest cell), moved to the
-   camera frame and tested against the proposal box turned to the teacher's rotation.
-4. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step.
+3. The student's batch has a fixed size (B x 128, no retracing) but holds drawn
+   anchors only: the n drawn anchors of the whole batch, repeated in order to fill
+   the slots (`fill_slots`). Padding and undrawn slots never reach BatchNorm statistics;
+   the losses count each drawn anchor once (its first copy). With no anchor drawn in
+   the batch the slots hold each frame's anchor 0 (a real anchor: empty frames are
+   dropped by the pipeline) and every loss but L2 is 0.
+4. Student forward; mask targets from the XYZ map: the velodyne x, y, z channels are
+   cropped at the mask resolution (nearest cell) over the student's own crop box, moved
+   to the camera frame and tested against `boxes` (the aligned box) turned to the
+   teacher's rotation. The student sees the map's first `student_channels` channels
+   (the configured ones, proposals.xyz_map.stored_channels).
+5. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step.
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
-    xyz_map          [B, H, W, C] float32   front-view map (velodyne xyz channels inside)
+    xyz_map          [B, H, W, C] float32   stored map (student channels first, velodyne xyz inside)
     map_boxes        [B, A, 4]    float32   normalised y1, x1, y2, x2 in the map
     bottom_centers   [B, A, 3]    float32   velodyne frame
-    boxes            [B, A, 7]    float32   proposal boxes, camera frame (Box3D layout)
+    boxes            [B, A, 7]    float32   mask-target boxes, camera frame (Box3D layout; aligned)
     valid            [B, A]       float32   1 for real anchors, 0 for padding
     velo_to_rect     [B, 4, 4]    float32   homogeneous velodyne -> rectified camera
     teacher_score    [B, A]       float32   (cached mode) min(class, full) probability
@@ -72,6 +80,52 @@ def sample_proposals(score, valid, seed, num_positives: int = 64, num_negatives:
     return ops.cast(ops.concatenate(picks, 1), "int32"), ops.concatenate(flags, 1)
 
 
+def fill_slots(selected):
+    """Slot sources of a fixed-size student batch that holds drawn anchors only.
+
+    Args:
+        selected: [N] float32, 1 where slot j holds a drawn anchor.
+
+    Returns:
+        source: [N] int32, slot j takes the anchor of slot `source[j]`: the n drawn slots
+            in order, repeated (`drawn[j mod n]`); all slots as they are when n = 0.
+        first: [N] float32, 1 for j < n: each drawn anchor's one copy that the losses count.
+    """
+    sel = ops.cast(selected, "float32")
+    count = ops.shape(sel)[0]
+    n = ops.cast(ops.sum(sel), "int32")
+    drawn = ops.cast(tf.argsort(1.0 - sel, stable=True), "int32")  # drawn slots first, in order
+    j = ops.arange(count, dtype="int32")
+    source = ops.where(n > 0, ops.take(drawn, ops.mod(j, ops.maximum(n, 1))), j)
+    return source, ops.cast(j < n, "float32")
+
+
+def mask_target(xyz_map, xyz_channels, map_boxes, box_indices, velo_to_rect, boxes, viewpoint, mask_size: int):
+    """Mask target: which cells of each box's crop hold a point inside the box (VS3D instance_mask).
+
+    The velodyne x, y, z channels are cropped over `map_boxes` at the mask resolution
+    (nearest cell), moved to the camera frame with the frame's `velo_to_rect` and tested
+    against `boxes` turned to the teacher's yaw `local + pi/2 - atan2(z, x)`.
+
+    Args:
+        xyz_map: [B, H, W, C] stored map; xyz_channels: indices of x, y, z in it.
+        map_boxes: [N, 4] crop boxes; box_indices: [N] frame of each.
+        velo_to_rect: [B, 4, 4]; boxes: [N, 7] camera-frame boxes; viewpoint: [N] local angle.
+
+    Returns:
+        [N, m, m] float32 0/1 (no gradient).
+    """
+    m = int(mask_size)
+    xyz = ops.take(ops.cast(xyz_map, "float32"), xyz_channels, axis=-1)  # [B, H, W, 3] velodyne
+    cells = tf.image.crop_and_resize(xyz, map_boxes, box_indices, [m, m], method="nearest")  # [N, m, m, 3]
+    tr = ops.take(ops.cast(velo_to_rect, "float32"), box_indices, axis=0)  # [N, 4, 4]
+    pts = ops.reshape(cells, (-1, m * m, 3))  # [N, K, 3]
+    pts_rect = ops.einsum("nij,nkj->nki", tr[:, :3, :3], pts) + ops.expand_dims(tr[:, :3, 3], 1)
+    ry = losses.local_to_rotation_y(viewpoint, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+    inside = losses.inside_box_mask(pts_rect, boxes[:, Box3D.CENTER], boxes[:, Box3D.SIZE], ry)
+    return ops.stop_gradient(ops.reshape(inside, (-1, m, m)))
+
+
 def _flatten(x):
     """[B, S, ...] -> [B * S, ...]."""
     return ops.reshape(x, (-1,) + tuple(x.shape[2:]))
@@ -91,12 +145,15 @@ class DistillationModel(keras.Model):
             outputs {"class_prob" [N], "rotation_prob" [N, n], "rotation" [N], "mask_prob" [N, m, m]}.
         teacher: keras.Model on [B, S, S, 3] RGB crops -> {"class_prob", "full_prob",
             "viewpoint_prob", "viewpoint"}; None when teacher outputs come with the batch.
-        xyz_channels: indices of the velodyne x, y, z channels in the XYZ map.
+        xyz_channels: indices of the velodyne x, y, z channels in the (stored) XYZ map.
         seed: sampling seed (config `seed`).
+        student_channels: the student sees `xyz_map[..., :student_channels]` (None: all).
+        rotation_loss: "vs3d" or "categorical" (losses.rotation_loss).
         Remaining arguments: DistillConfig fields (DESIGN.md section 7).
     """
 
     def __init__(self, student, teacher=None, xyz_channels=(0, 1, 2), seed: int = 0,
+                 student_channels: int | None = None, rotation_loss: str = "vs3d",
                  score_mu: float = 0.70, score_sigma: float = 0.15, ambiguous_low: float = 0.4,
                  ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
@@ -107,6 +164,10 @@ class DistillationModel(keras.Model):
         if teacher is not None:
             teacher.trainable = False
         self.xyz_channels = [int(c) for c in xyz_channels]
+        self.student_channels = None if student_channels is None else int(student_channels)
+        if rotation_loss not in losses.ROTATION_LOSSES:
+            raise ValueError(f"rotation_loss must be one of {losses.ROTATION_LOSSES}, got {rotation_loss!r}")
+        self.rotation_loss = rotation_loss
         self.seed = int(seed)
         self.score_mu = score_mu
         self.score_sigma = score_sigma
@@ -126,15 +187,11 @@ class DistillationModel(keras.Model):
     @classmethod
     def from_cfg(cls, student, cfg, teacher=None) -> "DistillationModel":
         """Build from a full `Config` (distill section + xyz_map channels + seed)."""
-        from wspct3d_tf.errors import ConfigError
+        from wspct3d_tf.proposals.xyz_map import xyz_channel_indices
 
         d = cfg.distill
-        ch = list(cfg.xyz_map.channels)
-        missing = [c for c in ("x", "y", "z") if c not in ch]
-        if missing:
-            raise ConfigError(f"xyz_map.channels {ch} lack {missing}: the mask target needs the "
-                              "velodyne x, y, z channels")
-        return cls(student, teacher, xyz_channels=[ch.index(c) for c in ("x", "y", "z")], seed=cfg.seed,
+        return cls(student, teacher, xyz_channels=xyz_channel_indices(cfg.xyz_map), seed=cfg.seed,
+                   student_channels=len(cfg.xyz_map.channels), rotation_loss=d.rotation_loss,
                    score_mu=d.score_mu, score_sigma=d.score_sigma, ambiguous_low=d.ambiguous_low,
                    ambiguous_high=d.ambiguous_high, class_weight=d.class_weight,
                    rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
@@ -157,7 +214,8 @@ class DistillationModel(keras.Model):
             "student": keras.saving.serialize_keras_object(self.student),
             "teacher": (keras.saving.serialize_keras_object(self.teacher)
                         if self.teacher is not None else None),
-            "xyz_channels": self.xyz_channels, "seed": self.seed, "score_mu": self.score_mu,
+            "xyz_channels": self.xyz_channels, "seed": self.seed, "student_channels": self.student_channels,
+            "rotation_loss": self.rotation_loss, "score_mu": self.score_mu,
             "score_sigma": self.score_sigma, "ambiguous_low": self.ambiguous_low,
             "ambiguous_high": self.ambiguous_high, "class_weight": self.class_weight,
             "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
@@ -204,35 +262,32 @@ class DistillationModel(keras.Model):
                                     self.num_negatives, self.ambiguous_high, self.ambiguous_low)
         b = ops.shape(idx)[0]
         s_count = idx.shape[1]
-        map_boxes = _flatten(_gather(ops.cast(data["map_boxes"], "float32"), idx))  # [N, 4]
-        centers_velo = _flatten(_gather(ops.cast(data["bottom_centers"], "float32"), idx))  # [N, 3]
-        boxes = _flatten(_gather(ops.cast(data["boxes"], "float32"), idx))  # [N, 7]
-        s = ops.reshape(_gather(score, idx), (-1,))  # [N]
-        vp = ops.reshape(_gather(viewpoint, idx), (-1,))  # [N]
-        selected = ops.reshape(sel, (-1,))  # [N]
-        box_indices = ops.reshape(ops.repeat(ops.expand_dims(ops.arange(b, dtype="int32"), 1),
-                                             s_count, axis=1), (-1,))  # [N]
+        # Fixed-size student batch of drawn anchors only (fill_slots): never padding.
+        source, counted = fill_slots(ops.reshape(sel, (-1,)))  # [N]
 
-        out = self.student({"xyz_map": xyz_map, "boxes": map_boxes, "box_indices": box_indices,
+        def pick(x):  # [B, A, ...] -> [N, ...] at the slots' sources
+            return ops.take(_flatten(_gather(ops.cast(x, "float32"), idx)), source, axis=0)
+
+        map_boxes = pick(data["map_boxes"])  # [N, 4]
+        centers_velo = pick(data["bottom_centers"])  # [N, 3]
+        boxes = pick(data["boxes"])  # [N, 7]
+        s = ops.reshape(pick(ops.expand_dims(score, -1)), (-1,))  # [N]
+        vp = ops.reshape(pick(ops.expand_dims(viewpoint, -1)), (-1,))  # [N]
+        box_indices = ops.floor_divide(source, s_count)  # [N] frame of each slot
+
+        student_map = xyz_map if self.student_channels is None else xyz_map[..., : self.student_channels]
+        out = self.student({"xyz_map": student_map, "boxes": map_boxes, "box_indices": box_indices,
                             "bottom_centers": centers_velo}, training=training)
 
-        # Mask target: the cells' 3D points inside the box turned to the teacher's rotation.
-        m = out["mask_prob"].shape[-1]
-        xyz = ops.take(xyz_map, self.xyz_channels, axis=-1)  # [B, H, W, 3] velodyne
-        cells = tf.image.crop_and_resize(xyz, map_boxes, box_indices, [m, m], method="nearest")  # [N, m, m, 3]
-        tr = ops.take(ops.cast(data["velo_to_rect"], "float32"), box_indices, axis=0)  # [N, 4, 4]
-        pts = ops.reshape(cells, (-1, m * m, 3))  # [N, K, 3]
-        pts_rect = ops.einsum("nij,nkj->nki", tr[:, :3, :3], pts) + ops.expand_dims(tr[:, :3, 3], 1)
-        ry = losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
-        target = ops.reshape(losses.inside_box_mask(pts_rect, boxes[:, Box3D.CENTER], boxes[:, Box3D.SIZE], ry),
-                             (-1, m, m))  # [N, m, m]
-        target = ops.stop_gradient(target)
+        target = mask_target(xyz_map, self.xyz_channels, map_boxes, box_indices, data["velo_to_rect"], boxes, vp,
+                             out["mask_prob"].shape[-1])
 
         weight = losses.rectify_score(s, self.score_mu, self.score_sigma)  # s'
-        cls = losses.class_loss(out["class_prob"], s, selected, self.score_mu, self.score_sigma,
+        cls = losses.class_loss(out["class_prob"], s, counted, self.score_mu, self.score_sigma,
                                 self.ambiguous_low, self.ambiguous_high)
-        rot = losses.rotation_loss(out["rotation_prob"], vp, weight, selected, self.rotation_variance)
-        msk = losses.mask_loss(out["mask_prob"], target, weight, selected)
+        rot = losses.rotation_loss(out["rotation_prob"], vp, weight, counted, self.rotation_variance,
+                                   self.rotation_loss)
+        msk = losses.mask_loss(out["mask_prob"], target, weight, counted)
         l2 = losses.l2_penalty(self.student.trainable_variables, self.l2)
         total = self.class_weight * cls + self.rotation_weight * rot + self.mask_weight * msk + l2
         positives = ops.sum(sel[:, : self.num_positives]) / ops.cast(b, "float32")  # per frame
@@ -262,6 +317,8 @@ class DistillationModel(keras.Model):
                 self.optimizer.build(self.student.trainable_variables)
 
     def train_step(self, data):
+        if isinstance(data, tuple):  # train_on_batch(x) passes (x, None, None)
+            data = data[0]
         with tf.GradientTape() as tape:
             terms = self.compute_losses(data, training=True)
             # Gradients are summed over replicas: scale so that they average.

@@ -6,9 +6,11 @@ so that s = 1 maps to s' = 1. The student is trained with
 
 * a class cross-entropy against s' (proposals with s in the ambiguous band
   [low, high] give no class loss),
-* a rotation cross-entropy against a soft target centred on the teacher's
-  viewpoint (Gaussian over the circular bin distance, variance 0.1, normalised),
-  weighted by s',
+* a rotation loss against a soft target centred on the teacher's rotation, weighted
+  by s': VS3D's (`rot_to_prob` / `build_loss`) target `exp(-d^2 / 0.1)` over the circular
+  distance d to each bin, normalised, and the mean over bins of the element-wise
+  binary cross-entropy; or ours before issue 13 ("categorical": target
+  `exp(-d^2 / (2 * 0.1))`, cross-entropy summed over bins, about 12x heavier),
 * a mask cross-entropy against "cell's point lies inside the aligned box",
   weighted by s'.
 
@@ -76,41 +78,58 @@ def class_loss(car_prob, teacher_score, valid, mu: float = 0.70, sigma: float = 
     return _weighted_mean(binary_cross_entropy(car_prob, target), ops.ones_like(s), keep)
 
 
-def soft_bin_target(angle, num_bins: int = 16, variance: float = 0.1):
-    """Soft bin target: Gaussian over the circular distance to each bin centre, normalised.
+ROTATION_LOSSES = ("vs3d", "categorical")
+
+
+def soft_bin_target(angle, num_bins: int = 16, variance: float = 0.1, form: str = "gaussian"):
+    """Soft bin target over the circular distance d to each bin centre, normalised.
 
     Bin k is centred at -pi + k * 2 pi / n (geometry.angles.bin_centers).
 
     Args:
         angle: [N] angles in radians.
+        form: "vs3d": `exp(-d^2 / variance)` (VS3D rot_to_prob); "gaussian":
+            `exp(-d^2 / (2 variance))` (geometry.angles.soft_bin_target, the teacher's).
 
     Returns:
         [N, num_bins] float32 rows summing to 1.
     """
+    if form not in ("vs3d", "gaussian"):
+        raise ValueError(f"soft_bin_target form must be 'vs3d' or 'gaussian', got {form!r}")
     centers = ops.convert_to_tensor(
         [-math.pi + k * 2.0 * math.pi / num_bins for k in range(num_bins)], "float32")  # [n]
     diff = ops.expand_dims(ops.cast(angle, "float32"), -1) - centers  # [N, n]
     d = ops.arctan2(ops.sin(diff), ops.cos(diff))  # circular distance in (-pi, pi]
-    w = ops.exp(-ops.square(d) / (2.0 * variance))
+    w = ops.exp(-ops.square(d) / (variance if form == "vs3d" else 2.0 * variance))
     return w / ops.sum(w, axis=-1, keepdims=True)
 
 
-def rotation_loss(rotation_prob, teacher_angle, weight, valid, variance: float = 0.1):
-    """Cross-entropy of the student's bin distribution against the teacher's soft target.
+def rotation_loss(rotation_prob, teacher_angle, weight, valid, variance: float = 0.1, mode: str = "vs3d"):
+    """Rotation loss of the student's bin distribution against the teacher's soft target.
 
     Args:
         rotation_prob: [N, n] student bin probabilities (rows sum to 1).
-        teacher_angle: [N] teacher viewpoint (local angle, radians).
+        teacher_angle: [N] teacher rotation (radians, the angle the bins cover).
         weight: [N] per-proposal weight (s').
         valid: [N] bool/0-1.
+        mode: "vs3d" (VS3D build_loss): per proposal the mean over bins of
+            `-(t log p + (1 - t) log(1 - p))`, t = `soft_bin_target(form="vs3d")`;
+            "categorical" (ours before issue 13): `-sum t log p`, t Gaussian with 2 variance.
 
     Returns:
-        scalar float32.
+        scalar float32: the s'-weighted sum over valid proposals / their count (VS3D's
+        reduce_mean over the sampled proposals).
     """
+    if mode not in ROTATION_LOSSES:
+        raise ValueError(f"rotation loss must be one of {ROTATION_LOSSES}, got {mode!r}")
     n = rotation_prob.shape[-1]
-    target = soft_bin_target(teacher_angle, n, variance)  # [N, n]
-    p = ops.clip(ops.cast(rotation_prob, "float32"), EPS, 1.0)
-    ce = -ops.sum(target * ops.log(p), axis=-1)  # [N]
+    if mode == "vs3d":
+        target = soft_bin_target(teacher_angle, n, variance, form="vs3d")  # [N, n]
+        ce = ops.mean(binary_cross_entropy(rotation_prob, target), axis=-1)  # [N]
+    else:
+        target = soft_bin_target(teacher_angle, n, variance, form="gaussian")
+        p = ops.clip(ops.cast(rotation_prob, "float32"), EPS, 1.0)
+        ce = -ops.sum(target * ops.log(p), axis=-1)  # [N]
     return _weighted_mean(ce, weight, valid)
 
 
@@ -132,16 +151,15 @@ def mask_loss(mask_prob, mask_target, weight, valid):
 
 
 def l2_penalty(variables, scale: float = 1e-5):
-    """VS3D weight decay: scale * sum(w^2) / 2 over kernels (tf l2_regularizer convention).
+    """VS3D weight decay: scale * sum(w^2) / 2 over every trainable variable (tf.nn.l2_loss
+    over `tf.trainable_variables()`, biases and norm scales included).
 
     Args:
-        variables: iterable of keras Variables; only those whose path ends in
-            "kernel" (conv / dense weights, not biases or norms) count.
+        variables: iterable of keras Variables (the student's trainable ones).
     """
     total = ops.convert_to_tensor(0.0, "float32")
     for v in variables:
-        if v.path.endswith("kernel"):
-            total = total + ops.sum(ops.square(ops.cast(v, "float32")))
+        total = total + ops.sum(ops.square(ops.cast(v, "float32")))
     return scale * 0.5 * total
 
 
@@ -178,5 +196,5 @@ def local_to_rotation_y(local, x, z):
     return ops.mod(ry + math.pi, 2.0 * math.pi) - math.pi
 
 
-__all__ = ["rectify_score", "binary_cross_entropy", "class_loss", "soft_bin_target", "rotation_loss",
+__all__ = ["ROTATION_LOSSES", "rectify_score", "binary_cross_entropy", "class_loss", "soft_bin_target", "rotation_loss",
            "mask_loss", "l2_penalty", "inside_box_mask", "local_to_rotation_y"]

@@ -3,18 +3,25 @@
 Per frame, from the cache written by `tools/prepare_data.py`:
 
 * the XYZ map (`xyz_map/ID.npy`),
-* the training-mode proposals (`proposals_{module}_train/ID.npz`: UPM anchors with
-  density score > 0.9, or UVPM proposals), of which up to `max_anchors` (1024) are
-  kept, highest score first (deterministic, so cached teacher outputs line up),
+* the training anchors. UPM with `distill.train_anchors: all` (VS3D main.py): every
+  anchor with density score > 0.9, unaligned, at most `max_anchors` (1024; a seeded
+  random subset of the frame when more pass), cached once in `anchors_upm_train/ID.npz`
+  (`train_anchors`); the student crops the 1.5 x 2.5 x 2.5 m cube at yaw 0 around each
+  (VS3D's filt_lidar box) and the 64 + 64 samples are drawn from them every step.
+  Otherwise (`proposals`, ours before issue 13; and always for UVPM) the cached
+  training proposals (`proposals_{module}_train/ID.npz`), top `max_anchors` by score,
 * the calibration (velodyne -> camera transform, for the mask targets),
-* the teacher's outputs per proposal: by default precomputed once
+* the teacher's outputs per anchor: by default precomputed once
   (`teacher_{module}_train/ID.npz`, see `precompute_teacher_targets`), which is exact
-  because the teacher is frozen and the training proposals are fixed; in "online"
-  mode the 64x64 image crops instead, scored by the teacher inside the train step.
+  because the teacher is frozen and the anchors are fixed; with "all" anchors also the
+  mask-target box (the anchor's car box turned to the teacher's yaw and point-aligned,
+  VS3D's instance_mask box). In "online" mode the 64x64 image crops instead, scored by
+  the teacher inside the train step (with "all" anchors: one stage, on the first cube,
+  and the mask target on the unaligned box, since alignment is numpy).
 
 Every tensor is padded to `max_anchors` with a `valid` mask so that the train step's
-graph never retraces. Frames are shuffled with a seeded `tf.data` shuffle. No label
-file is ever opened here.
+graph never retraces; frames without any anchor are left out. Frames are shuffled with
+a seeded `tf.data` shuffle. No label file is ever opened here.
 """
 
 from __future__ import annotations
@@ -63,10 +70,27 @@ def teacher_targets_path(cache: Path, module: str, frame_id: str) -> Path:
     return Path(cache) / f"teacher_{module}_train" / f"{validate_frame_id(frame_id)}.npz"
 
 
+def train_anchors_path(cache: Path, frame_id: str) -> Path:
+    """`anchors_upm_train/ID.npz`: the frame's VS3D training anchors (`train_anchors`)."""
+    return Path(cache) / "anchors_upm_train" / f"{validate_frame_id(frame_id)}.npz"
+
+
+def uses_all_anchors(cfg: Config, module: str) -> bool:
+    """VS3D's training anchors (every UPM anchor > 0.9) rather than cached proposals."""
+    return module == "upm" and cfg.distill.train_anchors == "all"
+
+
+def map_channels(cfg: Config) -> int:
+    """Channels of the cached maps (proposals.xyz_map.stored_channels)."""
+    from wspct3d_tf.proposals.xyz_map import stored_channels
+
+    return len(stored_channels(cfg.xyz_map))
+
+
 def load_xyz_map(cache: Path, frame_id: str, cfg: Config) -> np.ndarray:
     """[H, W, C] float32 cached map (MissingDataError when absent; shape checked against cfg)."""
     m = cfg.xyz_map
-    out = FrameCache(cache).load_xyz_map(frame_id, (m.height, m.width, len(m.channels)))
+    out = FrameCache(cache).load_xyz_map(frame_id, (m.height, m.width, map_channels(cfg)))
     if out is None:
         raise MissingDataError(f"XYZ map not cached: {xyz_map_path(cache, frame_id)} (run tools/prepare_data.py)")
     return out
@@ -90,40 +114,157 @@ def select_train_proposals(props: Proposals, cfg: Config, module: str) -> Propos
     return props.select(keep[order])
 
 
+def anchor_boxes(centers: np.ndarray, size, rotation_y=None) -> np.ndarray:
+    """[P, 3] bottom centres (camera) -> [P, 7] boxes of `size` (h, w, l), yaw 0 unless given."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    ry = np.zeros(len(c)) if rotation_y is None else np.asarray(rotation_y, np.float64).reshape(-1)
+    return np.concatenate([c, np.tile(np.asarray(size, np.float64), (len(c), 1)), ry[:, None]], 1)
+
+
+def anchors_as_proposals(centers: np.ndarray, scores: np.ndarray, calib, image_shape, cfg: Config) -> Proposals:
+    """Unaligned anchors in the `Proposals` layout the student and teacher read (VS3D filt_lidar).
+
+    `map_boxes` / `image_boxes` are those of the first cube (1.5 x 2.5 x 2.5 m at yaw 0: VS3D
+    crops it for the student and for the teacher's first look); `boxes` is the car box at yaw 0
+    (the detector turns it to the student's yaw). Anchors whose cube leaves the image are dropped.
+    """
+    from wspct3d_tf.geometry.boxes import project_boxes_to_image
+    from wspct3d_tf.proposals.xyz_map import affine, boxes_to_map_boxes
+
+    first = anchor_boxes(centers, cfg.upm.first_crop_size)
+    img, ok = project_boxes_to_image(first, calib.P2, image_shape)
+    if not ok.any():
+        return Proposals.empty()
+    f = np.float32
+    c = np.asarray(centers, np.float64)[ok]
+    return Proposals(boxes=anchor_boxes(c, cfg.upm.box_size).astype(f), score=np.asarray(scores, f)[ok],
+                     density=np.zeros(len(c), f), image_boxes=img[ok].astype(f),
+                     map_boxes=boxes_to_map_boxes(first[ok], calib, cfg.xyz_map),
+                     bottom_centers_velo=affine(c, calib.rect_to_velo).astype(f))
+
+
+def compute_train_anchors(xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape, cfg: Config,
+                          rng: np.random.Generator) -> Proposals:
+    """Every UPM anchor scoring > 0.9 (VS3D), at most `max_anchors` (random subset when more)."""
+    from wspct3d_tf.proposals.upm import UPM
+
+    anchors = UPM(cfg.upm, cfg.xyz_map).score_anchors(xyz_map, plane, calib)
+    keep = np.nonzero(anchors.scores > cfg.upm.train_score_threshold)[0]
+    if len(keep) > cfg.distill.max_anchors:  # VS3D random_keep draws ~1024 of them
+        keep = np.sort(rng.choice(keep, cfg.distill.max_anchors, replace=False))
+    return anchors_as_proposals(anchors.centers[keep], anchors.scores[keep], calib, image_shape, cfg)
+
+
+def ensure_train_anchors(dataset: KittiDataset, cache: str | Path, cfg: Config, show_progress: bool = False) -> int:
+    """Cache every frame's VS3D training anchors (`anchors_upm_train/ID.npz`) that is missing.
+
+    Reads the cached maps and planes (tools/prepare_data.py). Returns frames computed.
+    """
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.prepare import frame_rng
+
+    cache = Path(cache)
+    fc = FrameCache(cache)
+    done = 0
+    for fid in progress(list(dataset.frame_ids), desc="train anchors",
+                        stream=None if show_progress else _NullStream()):
+        path = train_anchors_path(cache, fid)
+        if path.is_file():
+            continue
+        calib = dataset.calib(fid)
+        plane = ground_plane(dataset, fid, cfg.plane, cache=fc, calib=calib)
+        props = compute_train_anchors(load_xyz_map(cache, fid, cfg), plane, calib, dataset.image_shape(fid), cfg,
+                                      frame_rng(cfg.seed, fid))
+        props.save(path)
+        done += 1
+    return done
+
+
+def load_train_anchors(cache: Path, frame_id: str) -> Proposals:
+    p = train_anchors_path(cache, frame_id)
+    if not p.is_file():
+        raise MissingDataError(f"training anchors not cached: {p} (pipeline.ensure_train_anchors)")
+    return Proposals.load(p)
+
+
+def frame_train_proposals(cache: Path, cfg: Config, module: str, frame_id: str) -> Proposals:
+    """The anchors the student trains on (VS3D's all anchors, or the selected proposals)."""
+    if uses_all_anchors(cfg, module):
+        return load_train_anchors(cache, frame_id)
+    return select_train_proposals(load_proposals(cache, module, "train", frame_id), cfg, module)
+
+
 # --------------------------------------------------------------------------- teacher outputs
 
 def precompute_teacher_targets(teacher, dataset: KittiDataset, cache: str | Path, cfg: Config, module: str,
                                overwrite: bool = False, show_progress: bool = True) -> int:
-    """Score every frame's training proposals with the frozen teacher, once; cache the outputs.
+    """Score every frame's training anchors with the frozen teacher, once; cache the outputs.
 
     Writes `teacher_{module}_train/ID.npz` with `teacher_score` [P] (min of class and
-    full probability) and `teacher_viewpoint` [P] (local angle), P = the selected
-    proposals (`select_train_proposals`), plus `image_boxes` to detect stale files.
+    full probability) and `teacher_viewpoint` [P] (local angle), P = the training anchors
+    (`frame_train_proposals`), plus `image_boxes` to detect stale files. With "all"
+    anchors (VS3D filt_image): the teacher looks at the first cube's crop, its viewpoint
+    gives the yaw, and (`teacher_stages` 2) its outputs on the car box at that yaw are the
+    targets; `target_boxes` [P, 7] is that car box point-aligned (the mask target).
 
     Returns:
         number of frames scored (frames already cached and matching are skipped).
     """
-    from wspct3d_tf.models.teacher import TeacherRotation
+    from wspct3d_tf.models.teacher import TeacherRotation, teacher_score
 
     cache = Path(cache)
+    all_anchors = uses_all_anchors(cfg, module)
+    if all_anchors:
+        ensure_train_anchors(dataset, cache, cfg, show_progress)
     provider = TeacherRotation(teacher, batch_size=cfg.distill.teacher_batch)
     done = 0
     for fid in progress(list(dataset.frame_ids), desc=f"teacher scores ({module})",
                         stream=None if show_progress else _NullStream()):
-        props = select_train_proposals(load_proposals(cache, module, "train", fid), cfg, module)
+        props = frame_train_proposals(cache, cfg, module, fid)
         out_path = teacher_targets_path(cache, module, fid)
         if not overwrite and _teacher_file_matches(out_path, props):
             continue
-        if len(props):
+        extra = {}
+        if not len(props):
+            viewpoint = score = np.zeros((0,), np.float32)
+            if all_anchors:
+                extra["target_boxes"] = np.zeros((0, 7), np.float32)
+        elif all_anchors:
+            score, viewpoint, extra["target_boxes"] = _teacher_on_anchors(provider, teacher_score, dataset, cache,
+                                                                          cfg, fid, props)
+        else:
             viewpoint = provider(dataset.image(fid), props.image_boxes)
             score = provider.last_scores
-        else:
-            viewpoint = score = np.zeros((0,), np.float32)
         atomic_save_npz(out_path, teacher_score=score.astype(np.float32),
                         teacher_viewpoint=viewpoint.astype(np.float32),
-                        image_boxes=props.image_boxes.astype(np.float32))
+                        image_boxes=props.image_boxes.astype(np.float32), **extra)
         done += 1
     return done
+
+
+def _teacher_on_anchors(provider, teacher_score, dataset: KittiDataset, cache: Path, cfg: Config, frame_id: str,
+                        props: Proposals):
+    """VS3D's two looks of the teacher at unaligned anchors, and the aligned mask-target boxes."""
+    from wspct3d_tf.geometry.angles import local_to_rotation_y
+    from wspct3d_tf.geometry.boxes import project_boxes_to_image
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.upm import UPM
+
+    image, calib = dataset.image(frame_id), dataset.calib(frame_id)
+    centers = props.boxes[:, :3].astype(np.float64)
+    out = provider.predict(image, props.image_boxes)  # first cube, yaw 0
+    ry = local_to_rotation_y(out["viewpoint"].astype(np.float64), centers[:, 0], centers[:, 2])
+    if cfg.distill.teacher_stages == 2:
+        car_img, ok = project_boxes_to_image(anchor_boxes(centers, cfg.upm.box_size, ry), calib.P2, image.shape[:2])
+        second = np.where(ok[:, None], car_img, props.image_boxes).astype(np.float32)
+        out = provider.predict(image, second)
+        ry = local_to_rotation_y(out["viewpoint"].astype(np.float64), centers[:, 0], centers[:, 2])
+    upm = UPM(cfg.upm, cfg.xyz_map)
+    xyz = load_xyz_map(cache, frame_id, cfg)
+    plane = ground_plane(dataset, frame_id, cfg.plane, cache=FrameCache(cache), calib=calib)
+    aligned = upm.point_align(upm.frame_map(xyz, calib), anchor_boxes(centers, cfg.upm.box_size, ry), plane)
+    return (np.asarray(teacher_score(out), np.float32), out["viewpoint"].astype(np.float32),
+            aligned.astype(np.float32))
 
 
 def _teacher_file_matches(path: Path, props: Proposals) -> bool:
@@ -138,11 +279,13 @@ def _teacher_file_matches(path: Path, props: Proposals) -> bool:
 
 
 def load_teacher_targets(cache: Path, module: str, frame_id: str, props: Proposals) -> dict:
+    """TEACHER_KEYS arrays, plus `target_boxes` when the file has them."""
     p = teacher_targets_path(cache, module, frame_id)
     if not _teacher_file_matches(p, props):
         raise MissingDataError(f"teacher outputs missing or stale: {p} (precompute_teacher_targets)")
     with np.load(p, allow_pickle=False) as z:
-        return {k: z[k].astype(np.float32) for k in TEACHER_KEYS}
+        keys = list(TEACHER_KEYS) + (["target_boxes"] if "target_boxes" in z.files else [])
+        return {k: z[k].astype(np.float32) for k in keys}
 
 
 class _NullStream:
@@ -166,7 +309,7 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
     """
     a = cfg.distill.max_anchors
     xyz = load_xyz_map(cache, frame_id, cfg)
-    props = select_train_proposals(load_proposals(cache, module, "train", frame_id), cfg, module)
+    props = frame_train_proposals(cache, cfg, module, frame_id)
     n = len(props)
 
     def pad(x, width):
@@ -180,6 +323,8 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
           "velo_to_rect": dataset.calib(frame_id).velo_to_rect.astype(np.float32)}
     if teacher_mode == "cached":
         t = load_teacher_targets(cache, module, frame_id, props)
+        if "target_boxes" in t:  # the aligned box of VS3D's mask target ("all" anchors)
+            ex["boxes"] = pad(t.pop("target_boxes"), (7,))
         ex.update({k: pad(v, ()) for k, v in t.items()})
     else:
         ex["image_boxes"] = pad(props.image_boxes, (4,))
@@ -190,7 +335,7 @@ def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
     """tf.TensorSpec of each field of `frame_example` (fixed shapes, no retracing)."""
     a = cfg.distill.max_anchors
     m = cfg.xyz_map
-    sig = {"xyz_map": (m.height, m.width, len(m.channels)), "map_boxes": (a, 4), "bottom_centers": (a, 3),
+    sig = {"xyz_map": (m.height, m.width, map_channels(cfg)), "map_boxes": (a, 4), "bottom_centers": (a, 3),
            "boxes": (a, 7), "valid": (a,), "velo_to_rect": (4, 4)}
     if teacher_mode == "cached":
         sig.update({k: (a,) for k in TEACHER_KEYS})
@@ -202,6 +347,8 @@ def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
 def check_train_cache(dataset: KittiDataset, cache: Path, cfg: Config, module: str,
                       teacher_mode: str = "cached") -> None:
     """Fail early, naming the first missing file, instead of inside a tf.data worker."""
+    if uses_all_anchors(cfg, module):
+        ensure_train_anchors(dataset, cache, cfg)
     for fid in dataset.frame_ids:
         frame_example(dataset, cache, fid, cfg, module, teacher_mode)
         break
@@ -238,7 +385,11 @@ def make_train_dataset(cfg: Config, dataset: KittiDataset, cache: str | Path, mo
     check_train_cache(dataset, cache, cfg, module, teacher_mode)
     sig = example_signature(cfg, teacher_mode)
     keys = list(sig)
-    ids = list(dataset.frame_ids)
+    ids = [fid for fid in dataset.frame_ids if len(frame_train_proposals(cache, cfg, module, fid))]
+    if not ids:
+        raise MissingDataError(f"no training frame under {cache} has any training anchor")
+    if len(ids) < len(dataset):
+        log.info("%d of %d training frames have no anchor and are left out", len(dataset) - len(ids), len(dataset))
 
     def load(index):
         ex = frame_example(dataset, cache, ids[int(index)], cfg, module, teacher_mode)

@@ -280,7 +280,7 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
     from wspct3d_tf.proposals.plane import ground_plane
     from wspct3d_tf.proposals.upm import UPM
     from wspct3d_tf.proposals.uvpm_features import build_pseudo_cloud
-    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map, stored_channels
     from wspct3d_tf.utils.io import atomic_save_npz
 
     tag = "teacher" if teacher is not None else "standalone"
@@ -297,7 +297,7 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
     mc = cfg.xyz_map
     xyz_map = points = None
     if frame_cache is not None:
-        xyz_map = frame_cache.load_xyz_map(frame_id, (mc.height, mc.width, len(mc.channels)))
+        xyz_map = frame_cache.load_xyz_map(frame_id, (mc.height, mc.width, len(stored_channels(mc))))
     if xyz_map is None:
         points = dataset.points(frame_id)
         xyz_map = build_xyz_map(points, mc)
