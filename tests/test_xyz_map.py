@@ -8,7 +8,8 @@ import pytest
 from wspct3d_tf.config import XYZMapConfig
 from wspct3d_tf.data.calibration import default_calibration
 from wspct3d_tf.proposals.xyz_map import (bilinear_sample, boxes_to_map_boxes, build_xyz_map,
-                                          build_xyz_map_with_mask, dense_fill, map_coords)
+                                          build_xyz_map_with_mask, channel_index, dense_fill, map_coords,
+                                          stored_channels)
 
 CFG = XYZMapConfig()
 
@@ -83,10 +84,15 @@ def test_dense_fill_interpolates_down_each_column():
 
 def test_channels_follow_config():
     p = _point(0.0, -0.1, 10.0, 0.3)
-    m = build_xyz_map(p[None], XYZMapConfig(channels=["height", "range", "reflectance"], dense_fill=False))
-    assert m.shape == (64, 512, 3)
+    cfg = XYZMapConfig(channels=["height", "range", "reflectance"], dense_fill=False)
+    m = build_xyz_map(p[None], cfg)
+    # the configured channels first (the student's), then x, y for the proposal geometry
+    assert stored_channels(cfg) == ["height", "range", "reflectance", "x", "y"]
+    assert m.shape == (64, 512, 5)
     occ = m[..., 1] > 0
-    np.testing.assert_allclose(m[occ][0], [p[2], 10.0, 0.3], rtol=1e-5)
+    np.testing.assert_allclose(m[occ][0], [p[2], 10.0, 0.3, p[0], p[1]], rtol=1e-5)
+    assert channel_index(cfg, "z") == 0 and channel_index(cfg, "x") == 3  # height is velodyne z
+    assert stored_channels(XYZMapConfig()) == ["x", "y", "z", "range", "reflectance"]  # default: unchanged
 
 
 def test_real_frames_are_dense_inside_the_covered_field_of_view(kitti_sample, kitti_sample_ids):
