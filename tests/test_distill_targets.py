@@ -19,7 +19,7 @@ from wspct3d_tf.config import Config
 from wspct3d_tf.geometry.boxes import points_in_boxes
 from wspct3d_tf.training.distill_model import DistillationModel, fill_slots, mask_target
 
-H, W, M = 8, 16, 4  # map rows, columns; mask side
+H, W, M = 12, 24, 6  # map rows, columns; mask side
 
 
 def _velo_to_rect():
@@ -33,10 +33,10 @@ def _velo_to_rect():
     return t
 
 
-BOXES = np.array([[2.0, 1.7, 12.0, 1.45, 1.55, 4.0, 0.0],  # camera frame; ry is ignored (the
-                  [-3.0, 1.6, 20.0, 1.45, 1.55, 4.0, 0.0]])  # teacher's yaw is the target's)
+BOXES = np.array([[6.0, 1.7, 8.0, 1.45, 1.55, 4.0, 0.0],  # camera frame; ry is ignored (the
+                  [-8.0, 1.6, 10.0, 1.45, 1.55, 4.0, 0.0]])  # teacher's yaw is the target's)
 VIEWPOINT = np.array([0.4, -2.0])
-MAP_BOXES = np.array([[0.0, 0.0, 3 / 7, 7 / 15], [4 / 7, 8 / 15, 1.0, 1.0]], np.float32)  # y1 x1 y2 x2
+MAP_BOXES = np.array([[0.0, 0.0, 5 / 11, 11 / 23], [6 / 11, 12 / 23, 1.0, 1.0]], np.float32)  # y1 x1 y2 x2
 
 
 def _batch(seed=0):
@@ -45,11 +45,11 @@ def _batch(seed=0):
     t = _velo_to_rect()
     inv = np.linalg.inv(t)
     xyz = np.zeros((1, H, W, 5), np.float32)
-    for i, (rows, cols) in enumerate(((slice(0, 4), slice(0, 8)), (slice(4, 8), slice(8, 16)))):
-        n = 4 * 8
+    for i, (rows, cols) in enumerate(((slice(0, 6), slice(0, 12)), (slice(6, 12), slice(12, 24)))):
+        n = 6 * 12
         cam = BOXES[i, :3] + rng.uniform([-2.5, -2.0, -2.5], [2.5, 0.3, 2.5], size=(n, 3))  # around box i
         velo = cam @ inv[:3, :3].T + inv[:3, 3]
-        xyz[0, rows, cols, :3] = velo.reshape(4, 8, 3)
+        xyz[0, rows, cols, :3] = velo.reshape(6, 12, 3)
     xyz[..., 3] = np.linalg.norm(xyz[..., :3], axis=-1)
     xyz[..., 4] = rng.uniform(0, 1, size=(1, H, W))
     return {"xyz_map": xyz, "map_boxes": MAP_BOXES[None], "bottom_centers": BOXES[None, :, :3].astype(np.float32),
@@ -59,7 +59,7 @@ def _batch(seed=0):
             "teacher_viewpoint": VIEWPOINT[None].astype(np.float32)}
 
 
-def _numpy_mask_target(batch, viewpoint=VIEWPOINT):
+def _numpy_mask_target(batch, viewpoint=VIEWPOINT, atan_sign=-1.0):
     """crop_and_resize "nearest" written out, the transform, and geometry.boxes.points_in_boxes."""
     t = batch["velo_to_rect"][0].astype(np.float64)
     out = []
@@ -70,7 +70,7 @@ def _numpy_mask_target(batch, viewpoint=VIEWPOINT):
         velo = batch["xyz_map"][0][rows[:, None], cols[None, :], :3].reshape(-1, 3).astype(np.float64)
         cam = velo @ t[:3, :3].T + t[:3, 3]
         box = BOXES[i].copy()
-        box[6] = viewpoint[i] + math.pi / 2 - math.atan2(box[2], box[0])  # rotation_y from the viewpoint
+        box[6] = viewpoint[i] + math.pi / 2 + atan_sign * math.atan2(box[2], box[0])  # rotation_y from the viewpoint
         out.append(points_in_boxes(cam, box[None])[0].reshape(M, M))
     return np.stack(out).astype(np.float32)
 
@@ -93,6 +93,7 @@ def test_mask_target_is_points_in_box_of_transformed_cells():
     np.testing.assert_array_equal(got, want)
     # the test can tell a wrong rotation or a frame without the translation apart
     assert not np.array_equal(want, _numpy_mask_target(batch, viewpoint=VIEWPOINT + math.pi / 2))
+    assert not np.array_equal(want, _numpy_mask_target(batch, atan_sign=1.0))
     shifted = dict(batch, velo_to_rect=batch["velo_to_rect"].copy())
     shifted["velo_to_rect"][0, :3, 3] = 0
     assert not np.array_equal(want, _numpy_mask_target(shifted))
@@ -180,7 +181,7 @@ class _PooledBN(keras.layers.Layer):
 def test_batchnorm_statistics_come_from_drawn_anchors_only():
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(1, H, W, 5)).astype(np.float32)
-    xyz[0, :, 12:] = 100.0  # where the padding and the ambiguous anchor point
+    xyz[0, :, 19:] = 100.0  # columns >= 0.8 (W - 1): where the padding and the ambiguous anchor point
     y = rng.uniform(0, 0.5, size=8)
     x = rng.uniform(0, 0.4, size=8)
     map_boxes = np.stack([y, x, y + 0.3, x + 0.3], -1).astype(np.float32)

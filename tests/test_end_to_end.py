@@ -29,6 +29,9 @@ PARITY_FRAMES = ["000002", "000003", "000004"]  # cars at 34 m, 13 m, 38 / 51 m
 def _cfg() -> Config:
     cfg = Config()
     cfg.student.proposals = "upm"
+    # the SavedModel runs the proposals path in-graph (not VS3D's every-anchor test path)
+    cfg.distill.detect_anchors = "proposals"
+    cfg.distill.train_anchors = "proposals"
     return cfg
 
 
