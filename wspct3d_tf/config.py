@@ -153,7 +153,7 @@ class TeacherConfig:
     architecture: str = "vgg16"           # "vgg16" (WSPCT3D) or "vs3d" (VS3D's own teacher)
     crop_size: int = 64                   # 64 x 64 crops (VS3D)
     viewpoint_bins: int = 16              # bins over [-pi, pi) in steps of pi/8 (VS3D)
-    viewpoint_variance: float = 0.1       # soft target exp(-d^2 / (2 * 0.1)) (ours: VS3D released no teacher training)
+    viewpoint_variance: float = 0.1       # soft target exp(-d^2 / (2 * 0.1)) (ours; VS3D teacher/trainer.py: exp(-d^2 / 0.1))
     imagenet_weights: str = ""            # local notop .h5; "" = random init (never downloads)
     learning_rate: float = 2e-5           # Adam; VS3D 1e-5 over 160k steps, 2e-5 for few epochs (1e-4 diverges)
     batch_size: int = 64

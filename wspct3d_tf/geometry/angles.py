@@ -25,12 +25,13 @@ def circular_mean(probs: np.ndarray, n: int | None = None) -> np.ndarray:
 
 
 def soft_bin_target(angle: np.ndarray, n: int = 16, variance: float = 0.1) -> np.ndarray:
-    """Gaussian soft target over the circular bin distance (VS3D), normalised.
+    """Gaussian soft target `exp(-d^2 / (2 variance))` over the circular bin distance, normalised
+    (ours; VS3D's rot_to_prob is `exp(-d^2 / variance)`: training.losses.soft_bin_target(form="vs3d")).
 
     Args:
         angle: [...] angles in radians.
         n: number of bins.
-        variance: Gaussian variance in rad^2 (VS3D: 0.1).
+        variance: Gaussian variance in rad^2 (0.1).
 
     Returns:
         [..., n] float64 rows summing to 1.

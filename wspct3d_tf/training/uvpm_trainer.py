@@ -21,7 +21,8 @@ rules are ours and all thresholds are `UVPMConfig` values):
   positive with target s', beyond `far_distance` negative (target 0), between: ignored.
 * Centre: positive clusters regress the predicted centre to the nearest target (Huber).
 * Rotation: positive clusters, cross-entropy against the soft 16-bin target of the
-  target's rotation (geometry.angles.soft_bin_target, variance 0.1, VS3D), weighted by s'.
+  target's rotation (geometry.angles.soft_bin_target, exp(-d^2 / (2 * 0.1)); ours: VS3D's rot_to_prob
+  is exp(-d^2 / 0.1)), weighted by s'.
 
 No code here reads `label_2`: frames are read through `KittiDataset.points / calib /
 image / plane` only (a test trains on a root whose label_2 folder is removed).
