@@ -15,42 +15,7 @@ from wspct3d_tf.evaluation.ap import average_precision, get_thresholds, interpol
 from wspct3d_tf.evaluation.kitti_eval import evaluate, evaluate_detailed
 from wspct3d_tf.geometry.iou import iou_2d, iou_3d, rotated_iou_bev
 
-# --------------------------------------------------------------------------- helpers
-
-
-def objs(rows, score=None):
-    """ObjectLabels from tuples (type, bbox(4), loc(3)=(0,1.7,10+..), ry, alpha, trunc, occ, dims)."""
-    if not rows:
-        return ObjectLabels.empty()
-    out = {k: [] for k in ("type", "truncated", "occluded", "alpha", "bbox", "dimensions", "location",
-                           "rotation_y", "score")}
-    for i, r in enumerate(rows):
-        r = dict(r)
-        out["type"].append(r.get("type", "Car"))
-        out["truncated"].append(r.get("trunc", 0.0))
-        out["occluded"].append(r.get("occ", 0))
-        out["alpha"].append(r.get("alpha", 0.0))
-        out["bbox"].append(r.get("bbox", (100, 100, 200, 200)))
-        out["dimensions"].append(r.get("dims", (1.5, 1.6, 4.0)))
-        out["location"].append(r.get("loc", (0.0, 1.7, 10.0)))
-        out["rotation_y"].append(r.get("ry", 0.0))
-        out["score"].append(r.get("score", 1.0 if score is None else score[i]))
-    return ObjectLabels(type=np.array(out["type"]), truncated=np.array(out["truncated"], float),
-                        occluded=np.array(out["occluded"], np.int64), alpha=np.array(out["alpha"], float),
-                        bbox=np.array(out["bbox"], float), dimensions=np.array(out["dimensions"], float),
-                        location=np.array(out["location"], float), rotation_y=np.array(out["rotation_y"], float),
-                        score=np.array(out["score"], float))
-
-
-def car(i, **kw):
-    """A valid (easy) car number i: its own 2D box and BEV spot, far from the others."""
-    d = {"type": "Car", "bbox": (10 + 60 * i, 100, 60 + 60 * i, 160), "loc": (5.0 * i, 1.7, 20.0)}
-    d.update(kw)
-    return d
-
-
-def ap_of(res, kind="bbox", iou=0.5, metric="R40", cls="Car"):
-    return res[cls][P.iou_key(iou)][metric][kind]
+from eval_helpers import ap_of, car, objs
 
 
 # --------------------------------------------------------------------------- a loop-by-loop devkit port
@@ -62,6 +27,12 @@ def _overlap(kind, det, gt, criterion="union"):
         b = lambda o: np.c_[o.location[:, 0], o.location[:, 2], o.dimensions[:, 2], o.dimensions[:, 1], o.rotation_y]
         return rotated_iou_bev(b(det), b(gt), criterion)
     return iou_3d(det.boxes3d(), gt.boxes3d(), criterion)
+
+
+# the devkit's constants, written out again here so that a wrong value in `protocol` is caught
+DEVKIT_MIN_HEIGHT = (40, 25, 25)
+DEVKIT_MAX_OCCLUSION = (0, 1, 2)
+DEVKIT_MAX_TRUNCATION = (0.15, 0.3, 0.5)
 
 
 def devkit_reference(gts, dts, cls, diff, kind, thr):
@@ -81,8 +52,9 @@ def devkit_reference(gts, dts, cls, diff, kind, thr):
                 valid = 0
             else:
                 valid = -1
-            ignore = (gt.occluded[i] > P.MAX_OCCLUSION[diff] or gt.truncated[i] > P.MAX_TRUNCATION[diff]
-                      or h < P.MIN_HEIGHT[diff])
+            # cleanData: `height<=MIN_HEIGHT[difficulty]` (a GT box exactly 40 / 25 px tall is ignored)
+            ignore = (gt.occluded[i] > DEVKIT_MAX_OCCLUSION[diff] or gt.truncated[i] > DEVKIT_MAX_TRUNCATION[diff]
+                      or h <= DEVKIT_MIN_HEIGHT[diff])
             if valid == 1 and not ignore:
                 ign_gt.append(0)
                 n_gt += 1
@@ -94,8 +66,8 @@ def devkit_reference(gts, dts, cls, diff, kind, thr):
         dnames = np.char.lower(det.type.astype(str))
         ign_det = []
         for j in range(len(det)):
-            h = int(abs(det.bbox[j, 1] - det.bbox[j, 3]))
-            ign_det.append(1 if h < P.MIN_HEIGHT[diff] else (0 if dnames[j] == cls else -1))
+            h = int(abs(det.bbox[j, 1] - det.bbox[j, 3]))  # int32_t height = fabs(...): truncated
+            ign_det.append(1 if h < DEVKIT_MIN_HEIGHT[diff] else (0 if dnames[j] == cls else -1))
         ov = _overlap(kind, det, gt) if len(det) and len(gt) else np.zeros((len(det), len(gt)))
         dcov = (_overlap("bbox", det, dc, "a") if kind == "bbox" and len(det) and len(dc)
                 else np.zeros((len(det), len(dc))))
@@ -172,19 +144,20 @@ def _stats(gt, det, ign_gt, ign_det, ov, dcov, compute_fp, thr, thresh):
 
 
 def _random_scene(rng, n_frames=12):
-    """Crowded frames full of edge cases: ties, vans, tiny boxes, other classes, DontCare."""
+    """Crowded frames full of edge cases: ties, vans, tiny boxes, other classes, DontCare, and
+    heights / truncations exactly on the difficulty boundaries."""
     gts, dts = [], []
     for _ in range(n_frames):
         rows = []
         for _ in range(rng.integers(0, 6)):
             x1, y1 = rng.uniform(0, 300), rng.uniform(0, 100)
-            h = rng.choice([20.0, 30.0, 45.0, 80.0])
+            h = rng.choice([20.0, 25.0, 30.0, 40.0, 45.0, 80.0])
             rows.append({"type": rng.choice(["Car", "Car", "Van", "Pedestrian", "DontCare"]),
                          "bbox": (x1, y1, x1 + rng.uniform(20, 90), y1 + h),
                          "loc": (rng.uniform(-4, 4), rng.uniform(1.5, 1.9), rng.uniform(10, 16)),
                          "dims": (rng.uniform(1.3, 1.7), rng.uniform(1.4, 1.8), rng.uniform(3.5, 4.5)),
                          "ry": rng.uniform(-np.pi, np.pi), "alpha": rng.uniform(-np.pi, np.pi),
-                         "trunc": rng.choice([0.0, 0.2, 0.4, 0.6]), "occ": int(rng.integers(0, 4))})
+                         "trunc": rng.choice([0.0, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6]), "occ": int(rng.integers(0, 4))})
         gt = objs(rows)
         gts.append(gt)
         drows = []
@@ -197,7 +170,7 @@ def _random_scene(rng, n_frames=12):
                               "score": float(rng.choice([0.3, 0.5, 0.9, rng.uniform()]))})
         for _ in range(rng.integers(0, 3)):
             x1, y1 = rng.uniform(0, 300), rng.uniform(0, 100)
-            drows.append({"type": "Car", "bbox": (x1, y1, x1 + 50, y1 + rng.choice([22.0, 50.0])),
+            drows.append({"type": "Car", "bbox": (x1, y1, x1 + 50, y1 + rng.choice([22.0, 24.9, 25.0, 39.9, 40.0, 50.0])),
                           "loc": (rng.uniform(-4, 4), 1.7, rng.uniform(10, 16)), "score": float(rng.uniform())})
         dts.append(objs(drows))
     return gts, dts

@@ -7,14 +7,18 @@ arguments (the devkit's defaults are in `DEVKIT_MIN_OVERLAP` for reference).
 Rules, exactly as `cleanData` applies them (per class and difficulty):
 
 - Ground truth of the class is *valid* (counts in recall) unless its occlusion > MAX_OCCLUSION,
-  its truncation > MAX_TRUNCATION or its 2D height `y2 - y1` < MIN_HEIGHT; then it is *ignored*
-  (a detection may be matched to it, counting neither TP nor FP). Neighbouring classes (Van for
-  Car, Person_sitting for Pedestrian) are always ignored ground truth. Others do not take part.
+  its truncation > MAX_TRUNCATION or its 2D height `y2 - y1` (a float) <= MIN_HEIGHT; then it is
+  *ignored* (a detection may be matched to it, counting neither TP nor FP). Note the `<=`: a box
+  exactly 40 px tall is not an Easy object, one exactly 25 px tall is neither Moderate nor Hard,
+  while truncation exactly 0.15 / 0.30 / 0.50 and occlusion exactly 0 / 1 / 2 are still inside.
+  Neighbouring classes (Van for Car, Person_sitting for Pedestrian) are always ignored ground
+  truth. Others do not take part.
 - A detection whose 2D height, truncated to an integer (the devkit stores it in an int32), is
-  below MIN_HEIGHT is *ignored*, whatever its class. Kept on purpose although it is a devkit
-  quirk: a small detection of another class can thus be matched to an object of this class,
-  which then counts as neither TP nor FN. Otherwise a detection of the class is valid and one
-  of another class does not take part.
+  below MIN_HEIGHT (strictly: a detection 25.0 px tall is kept at Moderate, one 24.9 px tall is
+  not) is *ignored*, whatever its class. Kept on purpose although it is a devkit quirk: a small
+  detection of another class can thus be matched to an object of this class, which then counts
+  as neither TP nor FN. Otherwise a detection of the class is valid and one of another class
+  does not take part.
 - DontCare regions swallow unmatched valid detections whose overlap with them, measured as
   intersection over the detection's own area, exceeds the IoU threshold. In the devkit this only
   ever happens for the 2D `bbox` metric: DontCare boxes carry 3D location -1000 and size -1, so
@@ -49,7 +53,7 @@ def gt_flags(names: np.ndarray, truncated: np.ndarray, occluded: np.ndarray, hei
         names: [G] lower-case class names.
         truncated: [G] float.
         occluded: [G] int.
-        height: [G] 2D box height y2 - y1 in pixels.
+        height: [G] 2D box height y2 - y1 in pixels (too small when <= MIN_HEIGHT).
         cls: lower-case class under evaluation.
         difficulty: 0 easy, 1 moderate, 2 hard.
 
@@ -60,7 +64,7 @@ def gt_flags(names: np.ndarray, truncated: np.ndarray, occluded: np.ndarray, hei
     own = names == cls
     neighbour = np.isin(names, NEIGHBOURS.get(cls, ()))
     too_hard = ((occluded > MAX_OCCLUSION[difficulty]) | (truncated > MAX_TRUNCATION[difficulty])
-                | (height < MIN_HEIGHT[difficulty]))
+                | (height <= MIN_HEIGHT[difficulty]))
     flags = np.full(len(names), -1, np.int8)
     flags[neighbour | (own & too_hard)] = 1
     flags[own & ~too_hard] = 0
@@ -77,7 +81,7 @@ def det_flags(names: np.ndarray, height: np.ndarray, cls: str, difficulty: int) 
         difficulty: 0 easy, 1 moderate, 2 hard.
 
     Returns:
-        [D] int8: 0 valid, 1 ignored (too small, any class), -1 not taking part.
+        [D] int8: 0 valid, 1 ignored (trunc(height) < MIN_HEIGHT, any class), -1 not taking part.
     """
     small = np.trunc(np.abs(height)) < MIN_HEIGHT[difficulty]
     flags = np.full(len(names), -1, np.int8)
