@@ -12,11 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval_helpers import ap_of, car, objs
 from wspct3d_tf.data.kitti import parse_labels
 from wspct3d_tf.evaluation.ap import average_precision
 from wspct3d_tf.evaluation.kitti_eval import evaluate_detailed, run_evaluation
 from wspct3d_tf.geometry.iou import iou_2d
+
+from eval_helpers import ap_of, car, objs
 
 R11_ONE = 100 / 11  # precision 1 at slot 0 only
 R11_HALF = 50 / 11  # precision 1/2 at slot 0 only
