@@ -142,6 +142,10 @@ def test_pseudo_targets_teacher_and_standalone():
     boxes[:, 2] = [10, 20, 30]
     props = Proposals(boxes, np.ones(3, np.float32), np.array([0.5, 0.1, 0.35], np.float32),
                       np.zeros((3, 4), np.float32), np.zeros((3, 4), np.float32), np.zeros((3, 3), np.float32))
+    t = pseudo_targets(props, cfg, teacher_scores=[0.9, 0.95, 0.5])  # s > 0.7 and D_c >= 0.3
+    np.testing.assert_array_equal(t.centers[:, 0], [0])
+    np.testing.assert_allclose(t.scores, rectify_score([0.9]), rtol=1e-6)
+    cfg.teacher_min_density = 0.0  # the teacher score alone
     t = pseudo_targets(props, cfg, teacher_scores=[0.9, 0.95, 0.5])
     np.testing.assert_array_equal(t.centers[:, 0], [0, 5])
     np.testing.assert_allclose(t.scores, rectify_score([0.9, 0.95]), rtol=1e-6)
@@ -252,7 +256,19 @@ def test_pseudo_cloud_selection_and_padding():
     assert np.all(c.features[3:] == 0) and np.isfinite(c.features).all()
     ct = build_pseudo_cloud(xyz_map, anchors, scores, plane, calib, cfg.xyz_map, cfg.upm, u, training=True)
     assert ct.mask.sum() == 2  # > 0.9
-    assert select_anchors(anchors, scores, 0.8, 2).tolist() == [0, 3]  # best two by score
+
+
+def test_select_anchors_thins_evenly_then_by_score():
+    gx, gz = np.meshgrid(np.arange(10) * 0.2, 10 + np.arange(10) * 0.2, indexing="ij")  # 100 grid anchors
+    anchors = np.stack([gx.ravel(), np.full(100, 1.65), gz.ravel()], 1)
+    scores = np.full(100, 0.95)
+    assert select_anchors(anchors, scores, 0.8, 100).tolist() == list(range(100))  # fits: all kept
+    idx = select_anchors(anchors, scores, 0.8, 30)  # thinned to the 0.4 m grid: 5 x 5 = 25
+    assert len(idx) == 25
+    cells = np.round(anchors[idx][:, [0, 2]] / 0.2).astype(int)
+    assert (cells % 2 == 0).all()
+    scores[idx[:3]] = 0.99
+    assert select_anchors(anchors, scores, 0.8, 3).tolist() == sorted(idx[:3].tolist())  # still too many: best
 
 
 # --------------------------------------------------------------------------- training without labels / proposals
@@ -346,6 +362,7 @@ def test_prepare_frame_teacher_mode(synthetic_root):
     from wspct3d_tf.training.uvpm_trainer import prepare_frame
 
     cfg = _small_cfg()
+    cfg.uvpm.teacher_min_density = 0.0  # the teacher's score alone decides here
     ds = KittiDataset(synthetic_root, split=None)
     ex = None
     for fid in ds.frame_ids:  # the first frame with UPM proposals
@@ -358,3 +375,162 @@ def test_prepare_frame_teacher_mode(synthetic_root):
     c = ex["t_center"][0]
     ry = local_to_rotation_y(0.25, c[0], c[2])
     np.testing.assert_allclose(ex["t_rotation_bins"][0], soft_bin_target(ry), rtol=1e-5, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- issue 14: rotate-and-align, tracing,
+# pseudo-target precision, objectness calibration
+
+class _VotedProposer:
+    """A UVPMProposer whose network output is fixed: one cluster at `center`, rotation head at `head_yaw`."""
+
+    @staticmethod
+    def make(cfg, center, head_yaw):
+        from wspct3d_tf.geometry.angles import soft_bin_target
+        from wspct3d_tf.proposals.upm import UPM
+        from wspct3d_tf.proposals.uvpm_module import UVPMProposer
+
+        class P(UVPMProposer):
+            def forward(self, cloud):
+                k = cfg.uvpm.num_clusters
+                c = np.zeros((k, 3), np.float32)
+                c[0] = center
+                m = np.zeros(k, np.float32)
+                m[0] = 1
+                rot = np.tile(soft_bin_target(np.array([head_yaw]), 16, 0.01).astype(np.float32), (k, 1))
+                s = cfg.uvpm.num_seeds  # no valid seed: the one cluster is the only candidate
+                return {"center": c, "cluster_mask": m, "objectness": np.full(k, 0.9, np.float32),
+                        "rotation_prob": rot, "seed_mask": np.zeros(s, np.float32),
+                        "vote_xyz": np.zeros((s, 3), np.float32), "vote_score_logits": np.zeros(s, np.float32)}
+
+        keras.utils.set_random_seed(0)
+        return P(build_uvpm(cfg.uvpm), cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+
+
+def test_uvpm_boxes_are_rotated_and_aligned():
+    """A voted centre 0.6 m off the car with a rotation head 45 degrees wrong comes out on the car,
+    along it: the rotate-and-align step ran (without it the box keeps the offset and the yaw)."""
+    cfg, calib, xyz_map, plane = _car_scene()  # car along x (ry = 0), bottom centre (0, 1.65, 15)
+    cfg.uvpm = tiny_uvpm_config()
+    proposer = _VotedProposer.make(cfg, (0.6, 1.65, 15.4), head_yaw=np.pi / 4)
+    props = proposer.propose(xyz_map, plane, calib, (375, 1242))
+    assert len(props) == 1
+    b = props.boxes[0]
+    assert abs((float(b[6]) + np.pi / 2) % np.pi - np.pi / 2) < 0.1  # along x (mod pi), not the head's pi/4
+    assert np.hypot(b[0] - 0.0, b[2] - 15.0) < 0.35  # moved onto the car (was 0.72 m off)
+    support = 1 - np.exp(-1 / cfg.uvpm.vote_scale)  # one candidate: one vote
+    assert props.score[0] == pytest.approx((0.9 * props.density[0] * _fit(cfg, calib, xyz_map, b) * support) ** 0.25,
+                                           rel=1e-4)
+    cfg.uvpm.rotation_source = "head"  # the head's yaw only starts the alignment, which still runs
+    props_head = _VotedProposer.make(cfg, (0.6, 1.65, 15.4), head_yaw=0.0).propose(xyz_map, plane, calib, (375, 1242))
+    assert np.hypot(props_head.boxes[0, 0], props_head.boxes[0, 2] - 15.0) < 0.35
+
+
+def _fit(cfg, calib, xyz_map, box):
+    from wspct3d_tf.proposals.alignment import density_and_fit
+    from wspct3d_tf.proposals.upm import UPM
+
+    frame = UPM(cfg.upm, cfg.xyz_map).frame_map(xyz_map, calib)
+    return float(density_and_fit(frame, np.asarray(box, np.float64)[None], cfg.upm.patch_size,
+                                 cfg.upm.ground_margin, cfg.upm.face_tolerance)[1][0])
+
+
+def test_uvpm_forward_traces_once(synthetic_root):
+    """Frames with different anchor counts reuse one trace (fixed input signature)."""
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    cfg = _small_cfg()
+    keras.utils.set_random_seed(0)
+    proposer = make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
+    ds = KittiDataset(synthetic_root, split=None)
+    counts = []
+    for fid in ds.frame_ids[:3]:
+        pts, calib = ds.points(fid), ds.calib(fid)
+        plane = ground_plane(ds, fid, cfg.plane, points=pts, calib=calib)
+        m = build_xyz_map(pts, cfg.xyz_map)
+        counts.append(int(proposer.pseudo_cloud(m, plane, calib).mask.sum()))
+        proposer.propose(m, plane, calib, ds.image_shape(fid))
+    assert len(set(counts)) > 1  # the frames really differ
+    assert proposer.trace_count == 1
+
+
+def test_target_precision_hand_case():
+    from wspct3d_tf.proposals.uvpm_eval import target_precision
+
+    cars = [np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0], [5.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.0]]),
+            np.zeros((0, 7)), np.array([[0.0, 1.6, 30.0, 1.5, 1.6, 3.9, 0.0]])]
+    targets = [np.array([[0.0, 0.0, 10.9], [5.0, 9.0, 21.5], [-3.0, 1.6, 10.0]]),  # 0.9 m (hit), 1.5 m, 3 m
+               np.array([[0.0, 1.6, 10.0]]),  # a frame without cars: a miss
+               np.zeros((0, 3))]  # no targets: nothing counted
+    r = target_precision(targets, cars, 1.0)
+    assert (r["targets"], r["correct"], r["frames"]) == (4, 1, 3)
+    assert r["precision"] == pytest.approx(0.25)
+    assert target_precision(targets, cars, 1.6)["correct"] == 2  # y ignored: BEV distance
+    assert np.isnan(target_precision([np.zeros((0, 3))], [cars[0]])["precision"])
+
+
+class _StubNetwork:
+    """Network stand-in: two clusters per frame at fixed places with fixed objectness."""
+
+    def __init__(self, objectness):
+        self.objectness = objectness  # frame index (from features[0, 0]) -> [2]
+
+    def __call__(self, x, training=False):
+        b = len(x["xyz"])
+        idx = [int(v) for v in np.asarray(x["features"])[:, 0, 0]]
+        cxyz = np.tile(np.array([[0.0, 1.6, 10.0], [10.0, 1.6, 30.0]], np.float32), (b, 1, 1))
+        return {"cluster_xyz": cxyz, "center": cxyz, "cluster_mask": np.ones((b, 2), np.float32),
+                "objectness": np.stack([self.objectness[i] for i in idx]).astype(np.float32),
+                "rotation_prob": np.full((b, 2, 16), 1 / 16, np.float32),
+                # one seed voting onto the first cluster, vote score sigmoid(0) = 0.5
+                "seed_mask": np.ones((b, 1), np.float32), "vote_xyz": cxyz[:, :1],
+                "vote_score_logits": np.zeros((b, 1), np.float32)}
+
+
+def test_calibrate_objectness_uses_training_examples_only():
+    """The threshold is the quantile of the objectness of clusters near the given (training)
+    frames' pseudo targets; it changes with those frames and with nothing else."""
+    from wspct3d_tf.training.uvpm_trainer import calibrate_objectness
+
+    def example(i, targets):
+        t = np.zeros((4, 3), np.float32)
+        t[:len(targets)] = targets
+        mask = (np.arange(4) < len(targets)).astype(np.float32)
+        f = np.zeros((8, 58), np.float32)
+        f[0, 0] = i
+        return {"xyz": np.zeros((8, 3), np.float32), "features": f, "mask": np.ones(8, np.float32),
+                "t_center": t, "t_mask": mask}
+
+    net = _StubNetwork({0: [0.2, 0.9], 1: [0.4, 0.1], 2: [0.8, 0.7]})
+    cfg = tiny_uvpm_config(near_distance=1.0, objectness_quantile=0.0)
+    train = [example(0, [[0.3, 1.6, 10.2]]), example(1, [[0.0, 1.6, 10.0], [10.0, 1.6, 30.5]])]
+    r = calibrate_objectness(net, train, cfg, batch_size=1)
+    # positives: frame 0 cluster 0 (0.2) + its seed (0.5), frame 1 clusters 0, 1 (0.4, 0.1) + seed (0.5)
+    assert r["positive_clusters"] == 5 and r["frames"] == 2
+    assert r["objectness_threshold"] == pytest.approx(0.1)
+    cfg.objectness_quantile = 0.5
+    assert calibrate_objectness(net, train, cfg)["objectness_threshold"] == pytest.approx(0.4)
+    cfg.candidates = "clusters"  # clusters only: 0.2, 0.4, 0.1 -> median 0.2
+    assert calibrate_objectness(net, train, cfg)["objectness_threshold"] == pytest.approx(0.2)
+    # another training set, another threshold: frame 2 alone (cluster 1 near its target)
+    assert calibrate_objectness(net, [example(2, [[10.0, 1.6, 30.0]])], cfg)["objectness_threshold"] == \
+        pytest.approx(0.7)
+
+
+def test_train_uvpm_writes_training_frame_calibration(synthetic_root, tmp_path):
+    """tools/train_uvpm.py's calibration is computed on the training frames and read back by the proposer."""
+    import json
+
+    from wspct3d_tf.proposals.uvpm_module import calibration_path, make_uvpm_proposer
+    from wspct3d_tf.training.uvpm_trainer import train_uvpm
+
+    ids = sorted(p.stem for p in (synthetic_root / "training" / "velodyne").glob("*.bin"))[:2]
+    cfg = _small_cfg()
+    res = train_uvpm(cfg, synthetic_root, tmp_path / "run", frame_ids=ids, epochs=1, verbose=0)
+    cal = json.loads(calibration_path(res["model_path"]).read_text())
+    assert cal["frames"] == 2 and cal == res["calibration"]
+    assert make_uvpm_proposer(res["model_path"], cfg).objectness_threshold == pytest.approx(cal["objectness_threshold"])
+    cfg.uvpm.objectness_threshold = 0.25  # an explicit value wins
+    assert make_uvpm_proposer(res["model_path"], cfg).objectness_threshold == pytest.approx(0.25)

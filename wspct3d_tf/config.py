@@ -104,20 +104,20 @@ class UPMConfig:
 
 @dataclasses.dataclass
 class UVPMConfig:
-    num_input_points: int = 4096          # anchors fed to PointNet++, padded / FPS-subsampled (UPM keeps 800-2300)
+    num_input_points: int = 1024          # anchors fed to PointNet++, padded; more are thinned to the 0.4 m grid (speed, ours)
     feature_channels: int = 58            # per-anchor features (paper); see proposals/uvpm_features.py
-    feature_patch_size: int = 16          # G x G map samples per anchor probe box (ours; VS3D's D_c crop is 32)
+    feature_patch_size: int = 8           # G x G map samples per anchor probe box (ours; 16 was 4x slower, issue 14)
     feature_lifts: list = dataclasses.field(default_factory=lambda: [0.2, 0.4, 0.6])  # m, VS3D's 0.4 +- 0.2
-    sa_npoints: list = dataclasses.field(default_factory=lambda: [2048, 2048, 1024, 512])
-    # ^ SA centres (ours): SA2's 2048 points are the M seeds, the paper's voting output (2048, 4)
+    sa_npoints: list = dataclasses.field(default_factory=lambda: [512, 256, 128, 64])
+    # ^ SA centres (ours): SA2's points are the M seeds; the paper's 2048 cost ~3 s a frame on CPU (issue 14)
     sa_radii: list = dataclasses.field(default_factory=lambda: [0.2, 0.4, 0.8, 1.2])  # m (paper)
     sa_radius_scale: float = 1.5          # radii x 1.5 = 0.3..1.8 m for the 0.2 m anchor grid (ours, see models/uvpm.py)
-    sa_nsamples: list = dataclasses.field(default_factory=lambda: [64, 32, 16, 16])  # VoteNet
+    sa_nsamples: list = dataclasses.field(default_factory=lambda: [16, 16, 16, 16])  # ours (VoteNet 64, 32, 16, 16; speed)
     sa_mlp: list = dataclasses.field(default_factory=lambda: [64, 64, 128])  # each SA MLP (paper)
     fp_mlps: list = dataclasses.field(default_factory=lambda: [[128, 128], [256, 256]])  # (paper)
-    num_seeds: int = 2048                 # M seed anchors; voting output (2048, 4) (paper)
+    num_seeds: int = 256                  # M seed anchors = sa_npoints[1] (paper 2048; speed, ours)
     vote_mlp: list = dataclasses.field(default_factory=lambda: [256, 256])  # VoteNet voting MLP
-    num_clusters: int = 128               # K vote clusters (ours: VS3D's 128 proposals per frame)
+    num_clusters: int = 64                # K vote clusters (ours; ~5 cars a frame, NMS keeps fewer)
     cluster_radius: float = 1.0           # m, vote grouping radius (ours; VoteNet 0.3 m indoors)
     cluster_nsample: int = 16             # votes per cluster (VoteNet)
     cluster_mlp: list = dataclasses.field(default_factory=lambda: [128, 128, 128])  # VoteNet
@@ -127,14 +127,20 @@ class UVPMConfig:
     learning_rate: float = 1e-3           # Adam (VoteNet)
     batch_size: int = 4                   # frames per step (ours; VoteNet 8)
     epochs: int = 20                      # ours (short CPU self-training)
-    objectness_threshold: float = 0.02    # keep clusters above (ours: self-trained objectness runs low;
-    # ^ 0.02 kept 9.6 proposals/frame at near-car recall 0.82 on synthetic val; VoteNet's supervised 0.5 kept none)
+    objectness_threshold: float = -1.0    # keep clusters above; < 0 = the value calibrated on the training
+    # ^ frames (label-free, `uvpm_trainer.calibrate_objectness`), stored beside the model (uvpm.calibration.json)
+    objectness_quantile: float = 0.1      # calibration: keep 90% of the training clusters near a pseudo target (ours)
+    candidates: str = "clusters+seeds"  # box candidates: vote clusters and every seed's vote (ours, issue 14)
+    vote_scale: float = 4.0               # score's vote support 1 - exp(-votes / 4) (ours, issue 14)
+    rotation_source: str = "geometric"    # initial yaw of the voted centres before rotate-and-align: "geometric"
+    # ^ (UPM's GeometricRotation, measured better, issue 14) or "head" (the network's rotation bins)
     positive_distance: float = 1.0        # m; seeds within this of a pseudo target centre vote for it
     near_distance: float = 1.0            # m; cluster within -> objectness positive (VoteNet 0.3 indoors)
     far_distance: float = 2.0             # m; cluster beyond -> negative, between: ignored (VoteNet 0.6)
     max_targets: int = 64                 # pseudo targets per frame (padded); VS3D's 64 positives
     teacher_threshold: float = 0.7        # teacher score s > 0.7 = confident car (VS3D positives)
     standalone_density: float = 0.3       # no teacher: UPM proposals with D_c >= 0.3 are targets (ours)
+    teacher_min_density: float = 0.3      # teacher mode: targets also need D_c >= 0.3 (precision 0.58 -> 0.76, issue 14)
     score_mu: float = 0.70                # objectness target = rectified teacher score (VS3D mu)
     score_sigma: float = 0.15             # (VS3D sigma)
     vote_weight: float = 1.0              # VoteNet loss weights: vote 1, objectness 0.5, box 1

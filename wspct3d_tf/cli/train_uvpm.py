@@ -1,8 +1,10 @@
 """`tools/train_uvpm.py --data-root D [--split train] [--teacher T.keras] [--epochs E] [--cache-dir C] --out DIR`.
 
 Self-trains UVPM (WSPCT3D's voting proposal module) from UPM pseudo targets, without
-labels: teacher-scored UPM proposals with `--teacher`, else UPM proposals with high
-density D_c (stand-alone). Writes DIR/uvpm.keras, DIR/checkpoints/ (every epoch),
+labels: teacher-scored UPM proposals with `--teacher` (the recommended source: measured
+right far more often, issue 14), else UPM proposals with high density D_c (stand-alone).
+Writes DIR/uvpm.keras, DIR/uvpm.calibration.json (objectness threshold from the training
+frames), DIR/checkpoints/ (every epoch),
 DIR/backup/ (an interrupted run resumes), DIR/config.yaml, DIR/history.json.
 With `--write-proposals SPLIT[,SPLIT]` it then caches UVPM train/test proposals of
 those splits for the distillation trainer. Thin wrapper over
@@ -54,7 +56,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trained UVPM on {res['frames']} frames "
               f"({sum(res['targets_per_frame']) / max(res['frames'], 1):.1f} pseudo targets/frame), "
               f"final loss {loss[-1]:.4f}")
-        print(f"wrote {res['model_path']}")
+        print(f"wrote {res['model_path']} (objectness threshold "
+              f"{res['calibration']['objectness_threshold']:.4f}, calibrated on the training frames)")
+        if not args.teacher:
+            print("note: stand-alone pseudo targets (no --teacher) are right less often than teacher-scored ones",
+                  file=sys.stderr)
         if args.write_proposals:
             from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
             from wspct3d_tf.proposals.uvpm_module import cache_uvpm_proposals, make_uvpm_proposer

@@ -328,11 +328,21 @@ def _probe_corners(a: np.ndarray, side: float, height: float, up: np.ndarray) ->
 
 
 def select_anchors(anchors: np.ndarray, scores: np.ndarray, threshold: float,
-                   max_points: int) -> np.ndarray:
-    """Indices of anchors scoring > threshold, the highest-scoring `max_points` if more
-    (ties broken by index, deterministic)."""
+                   max_points: int, grid_step: float = 0.2) -> np.ndarray:
+    """Indices of anchors scoring > threshold (ascending).
+
+    When more than `max_points` pass, the cloud is thinned evenly first: only anchors on
+    the grid of twice the step (every other anchor along x and z) are kept, so every
+    object keeps a quarter of its anchors (a top-score cut would drop whole cars: scores
+    saturate near 1 and ties fall in index = x order). If still too many, the
+    highest-scoring `max_points` (ties by index, deterministic).
+    """
     s = np.asarray(scores, dtype=np.float64)
     idx = np.flatnonzero(s > threshold)
+    if len(idx) > max_points:
+        xz = np.asarray(anchors, np.float64).reshape(-1, 3)[idx][:, [0, 2]]
+        cell = np.round(xz / grid_step).astype(np.int64)
+        idx = idx[(cell[:, 0] % 2 == 0) & (cell[:, 1] % 2 == 0)]
     if len(idx) > max_points:
         order = np.argsort(-s[idx], kind="stable")[:max_points]
         idx = np.sort(idx[order])
@@ -353,11 +363,11 @@ def build_pseudo_cloud(xyz_map: np.ndarray, anchors: np.ndarray, anchor_scores: 
         training: threshold > upm.train_score_threshold (0.9) instead of the test one (0.8).
 
     Returns:
-        PseudoCloud padded to cfg.num_input_points (highest-scoring anchors if more).
+        PseudoCloud padded to cfg.num_input_points (thinned if more, `select_anchors`).
     """
     thr = upm_cfg.train_score_threshold if training else upm_cfg.test_score_threshold
     n = int(cfg.num_input_points)
-    idx = select_anchors(anchors, anchor_scores, thr, n)
+    idx = select_anchors(anchors, anchor_scores, thr, n, upm_cfg.grid_step)
     sel = np.asarray(anchors, np.float64).reshape(-1, 3)[idx]
     feats = anchor_features(xyz_map, sel, np.asarray(anchor_scores)[idx], plane, calib, map_cfg, upm_cfg, cfg)
     xyz = np.zeros((n, 3), np.float32)

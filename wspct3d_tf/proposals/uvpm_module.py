@@ -7,13 +7,24 @@ Pipeline for one frame (DESIGN.md 4.2):
    (`uvpm_features.build_pseudo_cloud`).
 2. The UVPM network (PointNet++ -> votes -> K clusters) predicts per cluster a centre,
    an objectness and a rotation distribution.
-3. Clusters with objectness > `objectness_threshold` are kept; each centre is projected
-   onto the road plane (bottom centre), gets the car size (1.45, 1.55, 4.00) and a yaw:
-   the rotation head's circular mean, or the rotation provider's (teacher) when given.
-4. UPM's point and rotation alignment (`UPM.align`), density D_c, the D_c < delta and
-   wholeness checks, as in `UPM.propose`.
-5. Test only: NMS on the projected image boxes (IoU 0.3) ordered by objectness x D_c,
-   at most 128 (VS3D).
+3. Candidates (`candidates`: the vote clusters and the seeds' votes) with objectness > the threshold (calibrated on the training frames, see
+   `uvpm_trainer.calibrate_objectness`) are kept; each centre is projected onto the road
+   plane (bottom centre) and gets the car size (1.45, 1.55, 4.00).
+4. Rotate and align (the paper: "we make the centers rotate and align"), every box:
+   initial yaw from UPM's `GeometricRotation` (`uvpm.rotation_source` = "geometric",
+   measured better than the network's rotation head, issue 14; "head" keeps the head's
+   circular mean; a rotation provider (teacher) overrides both), then UPM's point
+   alignment, merge of boxes aligned onto the same spot, rotation alignment; D_c, face
+   fit, the D_c < delta and wholeness checks, as in `UPM.propose`.
+5. Score (label-free, `proposal_score`) = (objectness x D_c x face fit x vote support)^(1/4),
+   vote support = 1 - exp(-votes / 4), votes = candidates merged onto the box: the network's
+   evidence that it is a car, UPM's evidence that the box is well aligned, and how many
+   seeds voted for it (on 20 synthetic val frames this ranked near cars better than
+   (objectness x D_c x fit)^(1/3): recall in the top 3 0.28 against 0.18, issue 14).
+   Test only: NMS on the projected image boxes (IoU 0.3) in score order, at most 128 (VS3D).
+
+The network runs in one `tf.function` with a fixed input signature ([1, N, 3], [1, N, F],
+[1, N]): every frame is padded to N, so it is traced once per proposer (`trace_count`).
 """
 
 from __future__ import annotations
@@ -32,6 +43,45 @@ from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.proposals.uvpm_features import PseudoCloud, build_pseudo_cloud
 
 
+def candidates(out: dict, which: str = "clusters+seeds") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Box candidates from one frame's network outputs (batch axis removed).
+
+    "clusters": the K vote clusters' centres with their objectness and rotation bins.
+    "clusters+seeds" (default, ours): also every valid seed's vote (the anchor moved to
+    the centre it votes for) with its vote score (the 4th voting channel, sigmoid) and a
+    uniform rotation distribution: the 64 clusters alone left near cars uncovered (recall
+    at 20 proposals 0.62 on synthetic val, issue 14), the votes cover every object with
+    seeds, and rotate-and-align plus the merge of boxes aligned onto the same spot
+    reduce them again.
+
+    Returns:
+        centres [P, 3] float64, objectness [P] float64, rotation_prob [P, n].
+    """
+    cm = out["cluster_mask"] > 0.5
+    centers = [out["center"][cm]]
+    obj = [out["objectness"][cm]]
+    rot = [out["rotation_prob"][cm]]
+    if which == "clusters+seeds":
+        sm = out["seed_mask"] > 0.5
+        n = out["rotation_prob"].shape[-1]
+        centers.append(out["vote_xyz"][sm])
+        obj.append(1.0 / (1.0 + np.exp(-out["vote_score_logits"][sm].astype(np.float64))))
+        rot.append(np.full((int(sm.sum()), n), 1.0 / n, np.float32))
+    elif which != "clusters":
+        raise ValueError(f"uvpm.candidates must be 'clusters' or 'clusters+seeds', got {which!r}")
+    return (np.concatenate(centers).astype(np.float64), np.concatenate(obj).astype(np.float64),
+            np.concatenate(rot))
+
+
+def proposal_score(objectness, density, fit, votes, vote_scale: float = 4.0) -> np.ndarray:
+    """Label-free UVPM score (module doc, step 5): the geometric mean of the network's
+    objectness, UPM's D_c and face fit, and the vote support 1 - exp(-votes / vote_scale)
+    (votes = candidates that rotate-and-align merged onto the box), so the score stays a
+    [0, 1] number comparable across frames (AP ranks by it) and each factor counts alike."""
+    support = 1.0 - np.exp(-np.asarray(votes, np.float64) / vote_scale)
+    return (np.asarray(objectness, np.float64) * density * fit * support) ** 0.25
+
+
 class UVPMProposer:
     """The UVPM proposal module, a drop-in for `UPM` wherever proposals are made.
 
@@ -48,7 +98,17 @@ class UVPMProposer:
         n = int(model.input["xyz"].shape[1]) if isinstance(model.input, dict) else cfg.num_input_points
         if n != cfg.num_input_points:
             raise ValueError(f"model takes {n} points but uvpm.num_input_points = {cfg.num_input_points}")
-        self._forward = tf.function(lambda x: model(x, training=False), reduce_retracing=True)
+        f = int(model.input["features"].shape[-1]) if isinstance(model.input, dict) else cfg.feature_channels
+        self.objectness_threshold = max(float(cfg.objectness_threshold), 0.0)  # see make_uvpm_proposer
+        self.trace_count = 0  # Python side effect: runs only when tf.function traces
+        spec = {"xyz": tf.TensorSpec((1, n, 3), tf.float32), "features": tf.TensorSpec((1, n, f), tf.float32),
+                "mask": tf.TensorSpec((1, n), tf.float32)}
+
+        def run(x):
+            self.trace_count += 1
+            return model(x, training=False)
+
+        self._forward = tf.function(run, input_signature=[spec])
 
     def pseudo_cloud(self, xyz_map: np.ndarray, plane: np.ndarray, calib, training: bool = False) -> PseudoCloud:
         """The frame's padded anchor pseudo cloud (step 1)."""
@@ -63,14 +123,35 @@ class UVPMProposer:
 
     def _align(self, frame, boxes: np.ndarray, scores: np.ndarray, plane: np.ndarray):
         """UPM's alignment chain, as in `UPM.propose`: point alignment, merge of boxes moved
-        onto the same spot (best score kept), rotation alignment."""
+        onto the same spot (best score kept; votes = candidates merged there), rotation alignment.
+
+        Returns:
+            boxes [P', 7], scores [P'], votes [P'].
+        """
         boxes = self.upm.point_align(frame, boxes, plane)
-        if hasattr(self.upm, "dedupe"):
-            sel = self.upm.dedupe(boxes, scores)
-            if isinstance(sel, tuple):  # (keep, votes); UVPM ranks by objectness, not votes
-                sel = sel[0]
-            boxes, scores = boxes[sel], scores[sel]
-        return self.upm.rotation_align(frame, boxes), scores
+        sel, votes = self.upm.dedupe(boxes, scores)
+        boxes, scores = boxes[sel], scores[sel]
+        return self.upm.rotation_align(frame, boxes), scores, votes.astype(np.float64)
+
+    def initial_boxes(self, frame, centers: np.ndarray, rotation_prob: np.ndarray, image, image_shape,
+                      calib, rotation_provider=None) -> np.ndarray:
+        """[P, 7] car boxes at the voted bottom centres with their initial yaw (step 4)."""
+        from wspct3d_tf.proposals.rotation import GeometricRotation
+
+        ucfg = self.upm.cfg
+        boxes = self.upm.initial_boxes(centers, ucfg.box_size)
+        first = self.upm.initial_boxes(centers, ucfg.first_crop_size)
+        if rotation_provider is not None:
+            first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
+            local = np.asarray(rotation_provider(image, first_img.astype(np.float32), first), np.float64)
+            boxes[:, Box3D.RY] = local_to_rotation_y(local.reshape(-1), centers[:, 0], centers[:, 2])
+        elif self.cfg.rotation_source == "geometric":
+            boxes[:, Box3D.RY] = GeometricRotation(frame, ucfg).rotation_y(first)
+        elif self.cfg.rotation_source == "head":
+            boxes[:, Box3D.RY] = circular_mean(rotation_prob)
+        else:
+            raise ValueError(f"uvpm.rotation_source must be 'geometric' or 'head', got {self.cfg.rotation_source!r}")
+        return boxes
 
     def propose(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
                 image: np.ndarray | None = None, rotation_provider=None, training: bool = False,
@@ -89,9 +170,9 @@ class UVPMProposer:
             timings: optional dict receiving per-stage seconds.
 
         Returns:
-            `Proposals` (possibly empty); `score` is the cluster objectness.
+            `Proposals` (possibly empty), best first; `score` as in the module doc (step 5).
         """
-        from wspct3d_tf.proposals.alignment import density, wholeness_ratio
+        from wspct3d_tf.proposals.alignment import density_and_fit, wholeness_ratio
         from wspct3d_tf.proposals.plane import plane_height_at
         from wspct3d_tf.proposals.upm import nms_2d
         from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
@@ -107,33 +188,27 @@ class UVPMProposer:
         out = self.forward(cloud)
         stamp["network"] = time.perf_counter() - t
         t = time.perf_counter()
-        keep = (out["cluster_mask"] > 0.5) & (out["objectness"] > self.cfg.objectness_threshold)
-        centers = out["center"][keep].astype(np.float64)  # [P, 3]
-        obj = out["objectness"][keep].astype(np.float64)
+        centers, obj, rot_prob = candidates(out, self.cfg.candidates)
+        keep = obj > self.objectness_threshold
+        centers, obj, rot_prob = centers[keep], obj[keep], rot_prob[keep]
         if len(centers) == 0:
             return Proposals.empty()
         centers[:, 1] = plane_height_at(plane, centers[:, 0], centers[:, 2])
-        boxes = self.upm.initial_boxes(centers, ucfg.box_size)
         frame = self.upm.frame_map(xyz_map, calib)
-        if rotation_provider is not None:
-            first = self.upm.initial_boxes(centers, ucfg.first_crop_size)
-            first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
-            local = np.asarray(rotation_provider(image, first_img.astype(np.float32), first), np.float64)
-            boxes[:, Box3D.RY] = local_to_rotation_y(local.reshape(-1), centers[:, 0], centers[:, 2])
-        else:
-            boxes[:, Box3D.RY] = circular_mean(out["rotation_prob"][keep])
-        boxes, obj = self._align(frame, boxes, obj, plane)
-        dens = density(frame, boxes, ucfg.patch_size, ucfg.ground_margin)
+        boxes = self.initial_boxes(frame, centers, rot_prob, image, image_shape, calib, rotation_provider)
+        boxes, obj, votes = self._align(frame, boxes, obj, plane)
+        dens, fit = density_and_fit(frame, boxes, ucfg.patch_size, ucfg.ground_margin, ucfg.face_tolerance)
         ok = dens >= ucfg.density_threshold
         ratio = wholeness_ratio(frame, boxes[ok], ucfg.align_patch_size, ucfg.ground_margin,
                                 ucfg.wholeness_epsilon)
         ok[np.nonzero(ok)[0][ratio > ucfg.wholeness_ratio]] = False
         img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
         ok &= valid
-        boxes, obj, dens, img_boxes = boxes[ok], obj[ok], dens[ok], img_boxes[ok]
+        score = proposal_score(obj, dens, fit, votes, self.cfg.vote_scale)
+        boxes, score, dens, img_boxes = boxes[ok], score[ok], dens[ok], img_boxes[ok]
         if not training and len(boxes):
-            sel = nms_2d(img_boxes, obj * dens, ucfg.nms_iou, ucfg.max_proposals)
-            boxes, obj, dens, img_boxes = boxes[sel], obj[sel], dens[sel], img_boxes[sel]
+            sel = nms_2d(img_boxes, score, ucfg.nms_iou, ucfg.max_proposals)
+            boxes, score, dens, img_boxes = boxes[sel], score[sel], dens[sel], img_boxes[sel]
         stamp["postprocess"] = time.perf_counter() - t
         if timings is not None:
             timings.update(stamp)
@@ -141,9 +216,37 @@ class UVPMProposer:
             return Proposals.empty()
         f = np.float32
         return Proposals(
-            boxes=boxes.astype(f), score=obj.astype(f), density=dens.astype(f),
+            boxes=boxes.astype(f), score=score.astype(f), density=dens.astype(f),
             image_boxes=img_boxes.astype(f), map_boxes=boxes_to_map_boxes(boxes, calib, self.upm.map_cfg),
             bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
+
+
+CALIBRATION_SUFFIX = ".calibration.json"  # uvpm.keras -> uvpm.calibration.json (tools/train_uvpm.py)
+
+
+def calibration_path(model_path: str | Path) -> Path:
+    """Where the objectness calibration of a saved UVPM network lives."""
+    p = Path(model_path)
+    return p.with_name(p.stem + CALIBRATION_SUFFIX)
+
+
+def resolve_objectness_threshold(cfg: UVPMConfig, model_path: str | Path | None) -> float:
+    """`uvpm.objectness_threshold` when >= 0, else the training-frame calibration saved
+    beside the model, else 0 (keep every cluster; the score still ranks them)."""
+    import json
+
+    if cfg.objectness_threshold >= 0:
+        return float(cfg.objectness_threshold)
+    if model_path is not None:
+        cp = calibration_path(model_path)
+        if cp.is_file():
+            try:
+                return float(json.loads(cp.read_text())["objectness_threshold"])
+            except (ValueError, KeyError, TypeError) as e:
+                from wspct3d_tf.errors import DataFormatError
+
+                raise DataFormatError(cp, f"bad UVPM calibration file ({e})") from None
+    return 0.0
 
 
 def make_uvpm_proposer(model: keras.Model | str | Path, cfg: Config) -> UVPMProposer:
@@ -151,8 +254,11 @@ def make_uvpm_proposer(model: keras.Model | str | Path, cfg: Config) -> UVPMProp
     from wspct3d_tf.proposals.upm import UPM
     from wspct3d_tf.training.uvpm_trainer import load_uvpm
 
-    net = load_uvpm(model) if isinstance(model, (str, Path)) else model
-    return UVPMProposer(net, cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+    path = model if isinstance(model, (str, Path)) else None
+    net = load_uvpm(model) if path is not None else model
+    prop = UVPMProposer(net, cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
+    prop.objectness_threshold = resolve_objectness_threshold(cfg.uvpm, path)
+    return prop
 
 
 _PROPOSERS: dict = {}  # (model path, mtime) -> UVPMProposer, so a run loads the network once

@@ -5,8 +5,10 @@ rules are ours and all thresholds are `UVPMConfig` values):
 
 * Pseudo targets of a frame come from UPM's test-mode proposals (aligned, NMS'ed, at
   most 128) of that frame:
-    - teacher mode: the proposals the teacher scores as confident cars, teacher score
-      s > `teacher_threshold` (0.7, VS3D's positives); objectness target = the rectified
+    - teacher mode (the default of tools/train_uvpm.py, the source measured right most
+      often): the proposals the teacher scores as confident cars, teacher score
+      s > `teacher_threshold` (0.7, VS3D's positives) whose D_c >= `teacher_min_density`
+      (0.3); objectness target = the rectified
       score s' = alpha / (exp(-(s - mu) / sigma) + 1) (VS3D, mu 0.7, sigma 0.15); rotation
       target from the teacher's viewpoint (rotation_y = local + pi/2 - atan2(z, x)).
     - stand-alone mode (no teacher): the proposals with normalised density
@@ -113,7 +115,9 @@ def pseudo_targets(proposals: Proposals, cfg: UVPMConfig, teacher_scores=None,
         s = np.asarray(teacher_scores, np.float64).reshape(-1)
         if len(s) != len(boxes):
             raise ValueError(f"teacher_scores has {len(s)} entries for {len(boxes)} proposals")
-        keep = s > cfg.teacher_threshold
+        # D_c as well: on synthetic train the teacher alone was right (within 1 m of a car) for
+        # 58% of its confident proposals, together with D_c >= 0.3 for 76% (issue 14)
+        keep = (s > cfg.teacher_threshold) & (np.asarray(proposals.density, np.float64) >= cfg.teacher_min_density)
         score = rectify_score(s, cfg.score_mu, cfg.score_sigma)
     else:
         keep = np.asarray(proposals.density, np.float64) >= cfg.standalone_density
@@ -350,6 +354,45 @@ def make_uvpm_dataset(examples: list[dict], batch_size: int, shuffle: bool = Tru
     return ds.batch(batch_size).prefetch(tf.data.AUTOTUNE)
 
 
+# --------------------------------------------------------------------------- objectness calibration
+
+def calibrate_objectness(network: keras.Model, examples: list[dict], cfg: UVPMConfig,
+                         batch_size: int = 4) -> dict:
+    """Objectness threshold from the training frames, label-free.
+
+    The network runs on the training frames' pseudo clouds; the box candidates
+    (`uvpm_module.candidates`: clusters, and seed votes by default) within `near_distance`
+    (BEV) of one of the frame's pseudo targets are the ones self-training called objects,
+    and the threshold is the `objectness_quantile` quantile of their objectness (0.1: 90%
+    of them pass). No label and no val frame is read: `examples` are
+    `prepare_frame` outputs of the training split.
+
+    Returns:
+        {"objectness_threshold", "positive_clusters", "frames", "quantile"}.
+    """
+    from wspct3d_tf.proposals.uvpm_module import candidates
+
+    vals = []
+    # graph mode: the point ops' while loops are slow eagerly (a stand-in callable runs as is)
+    forward = tf.function(lambda x: network(x, training=False)) if isinstance(network, keras.Model) else network
+    for i in range(0, len(examples), batch_size):
+        chunk = examples[i:i + batch_size]
+        x = {k: np.stack([e[k] for e in chunk]).astype(np.float32) for k in INPUT_KEYS}
+        out = forward(x)
+        out = {k: np.asarray(v) for k, v in out.items()}
+        for j, e in enumerate(chunk):
+            t = e["t_center"][e["t_mask"] > 0.5]
+            c, o, _ = candidates({k: v[j] for k, v in out.items()}, cfg.candidates)
+            if len(t) == 0 or len(c) == 0:
+                continue
+            d = np.hypot(c[:, None, 0] - t[None, :, 0], c[:, None, 2] - t[None, :, 2]).min(1)
+            vals.append(o[d < cfg.near_distance])
+    v = np.concatenate(vals) if vals else np.zeros(0)
+    thr = float(np.quantile(v, cfg.objectness_quantile)) if len(v) else 0.0
+    return {"objectness_threshold": thr, "positive_clusters": int(len(v)), "frames": len(examples),
+            "quantile": float(cfg.objectness_quantile)}
+
+
 # --------------------------------------------------------------------------- training
 
 def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: str = "train",
@@ -360,7 +403,8 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
 
     Output folder: `config.yaml` (resolved config), `checkpoints/uvpm.weights.h5`
     (ModelCheckpoint, every epoch), `backup/` (BackupAndRestore: an interrupted run
-    resumes), `uvpm.keras` (the network, written atomically), `history.json`.
+    resumes), `uvpm.keras` (the network, written atomically), `uvpm.calibration.json`
+    (objectness threshold from the training frames, `calibrate_objectness`), `history.json`.
 
     Args:
         cfg: project config; cfg.seed seeds weights and shuffling.
@@ -422,11 +466,17 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
                        shuffle=False, verbose=verbose)  # the tf.data pipeline shuffles (seeded)
     model_path = out / "uvpm.keras"
     save_network(network, model_path)
+    from wspct3d_tf.proposals.uvpm_module import calibration_path
+
+    calib = calibrate_objectness(network, examples, u)
+    atomic_write_json(calibration_path(model_path), calib)
+    log.info("objectness threshold %.4f (calibrated on %d training frames)", calib["objectness_threshold"],
+             len(examples))
     history = {k: [float(v) for v in vals] for k, vals in hist.history.items()}
     atomic_write_json(out / "history.json", {"history": history, "frames": len(examples),
                                               "targets_per_frame": n_targets})
     return {"model_path": str(model_path), "history": history, "frames": len(examples),
-            "targets_per_frame": n_targets}
+            "targets_per_frame": n_targets, "calibration": calib}
 
 
 def save_network(network: keras.Model, path: str | Path) -> None:
