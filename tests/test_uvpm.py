@@ -328,7 +328,7 @@ def test_proposer_returns_proposals_structure(synthetic_root):
     props = proposer.propose(xyz_map, plane, calib, ds.image_shape(fid))
     assert isinstance(props, Proposals)
     p = len(props)
-    assert 0 < p <= min(cfg.upm.max_proposals, cfg.uvpm.num_clusters)
+    assert 0 < p <= min(cfg.upm.max_proposals, cfg.uvpm.num_clusters + cfg.uvpm.num_seeds)  # clusters + seed votes
     assert props.boxes.shape == (p, 7) and props.image_boxes.shape == (p, 4)
     assert props.map_boxes.shape == (p, 4) and props.bottom_centers_velo.shape == (p, 3)
     assert props.score.shape == props.density.shape == (p,)

@@ -10,7 +10,7 @@ that fell into it; empty cells are VS3D's column interpolation of real points).
 Per anchor (bottom centre `a` on the road, camera frame) a *probe box* is built: the car
 box's height, a square footprint of side max(l, w) (4 m: it contains the car box at any
 rotation) centred on `a`. Its 8 corners are projected into the map and a G x G grid
-(G = `feature_patch_size`, 16) of map cells is read inside the projected rectangle, so the
+(G = `feature_patch_size`, 8) of map cells is read inside the projected rectangle, so the
 patch has a fixed size whatever the distance (like D_c's 32 x 32 crop). Each sample s gives
 a real point p_s (camera frame), its height above the road h_s (signed distance to the
 plane), its object-frame offset (dx_s, dz_s) = p_s - a (x, z), range and reflectance.
