@@ -104,7 +104,7 @@ def test_resolve_model_run_folder(tmp_path, student_file):
 def test_detect_cli_reports_missing_model(tmp_path, capsys):
     rc = detect_cli.main(["--model", str(tmp_path / "missing"), "--data-root", str(tmp_path), "--out",
                           str(tmp_path / "o")])
-    assert rc == 2
+    assert rc == 1
     assert "missing" in capsys.readouterr().err
 
 
@@ -144,5 +144,5 @@ def test_uvpm_without_model_or_cache_fails_early(tmp_path, student_file, capsys)
     (tmp_path / "kitti" / "training" / "calib").mkdir()
     rc = detect_cli.main(["--model", str(student_file), "--proposals", "uvpm", "--data-root",
                           str(tmp_path / "kitti"), "--out", str(tmp_path / "o")])
-    assert rc == 2 and "--uvpm-model" in capsys.readouterr().err
+    assert rc == 1 and "--uvpm-model" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

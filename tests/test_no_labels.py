@@ -74,7 +74,7 @@ def test_cli_train_student_without_labels(unlabelled_root, tmp_path):
 
     rc = main(["--config", "variant4", "--data-root", str(unlabelled_root), "--cache-dir", str(tmp_path / "nope"),
                "--steps", "1", "--out", str(tmp_path / "run")])
-    assert rc == 2
+    assert rc == 1
 
 
 class _CrashAt(keras.callbacks.Callback):

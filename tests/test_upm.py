@@ -244,8 +244,8 @@ def test_cache_round_trip_and_bad_files(tmp_path, scene):
     with pytest.raises(DataFormatError, match="shape"):
         cache.load_xyz_map("000001", (64, 512, 3))
     cache.xyz_map_path("000002").write_bytes(b"not a numpy file")
-    with pytest.raises(DataFormatError, match="000002.npy"):
-        cache.load_xyz_map("000002")
+    assert cache.load_xyz_map("000002") is None  # damaged: removed (with a warning) so it is rebuilt
+    assert not cache.xyz_map_path("000002").exists()
     props = upm.propose(xyz, PLANE, CALIB, IMAGE)
     cache.save_proposals("upm", "test", "000001", props)
     back = cache.load_proposals("upm", "test", "000001")

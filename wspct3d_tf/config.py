@@ -342,6 +342,24 @@ class Config:
         unknown_ch = set(self.xyz_map.channels) - {"x", "y", "z", "range", "reflectance", "height"}
         if unknown_ch:
             raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
+        # sizes and counts a run cannot work with (a 0-step run would still train one step)
+        positive = {"student.crop_size": s.crop_size, "student.mask_size": s.mask_size,
+                    "student.sa_grid": s.sa_grid, "student.rotation_bins": s.rotation_bins,
+                    "student.fc_units": s.fc_units, "xyz_map.height": self.xyz_map.height,
+                    "xyz_map.width": self.xyz_map.width, "distill.steps": self.distill.steps,
+                    "distill.steps_per_epoch": self.distill.steps_per_epoch,
+                    "distill.batch_frames": self.distill.batch_frames,
+                    "distill.max_anchors": self.distill.max_anchors, "teacher.epochs": self.teacher.epochs,
+                    "teacher.batch_size": self.teacher.batch_size, "teacher.crop_size": self.teacher.crop_size,
+                    "uvpm.epochs": self.uvpm.epochs, "uvpm.batch_size": self.uvpm.batch_size}
+        for key, value in positive.items():
+            if value < 1:
+                raise ConfigError(f"{source}: {key} must be >= 1, got {value}")
+        if not 0 <= self.teacher.val_fraction < 1:
+            raise ConfigError(f"{source}: teacher.val_fraction must be in [0, 1), got {self.teacher.val_fraction}")
+        bad_iou = [t for t in self.eval.iou_thresholds if not 0 < t <= 1]
+        if bad_iou:
+            raise ConfigError(f"{source}: eval.iou_thresholds must be in (0, 1], got {bad_iou}")
         return self
 
 
@@ -432,7 +450,13 @@ def resolve_config_path(path_or_name: str | Path) -> Path:
     for cand in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
         if cand.is_file():
             return cand
-    raise ConfigError(f"config file not found: {path_or_name} (also looked in {CONFIG_DIR})")
+    known = ", ".join(sorted(c.stem for c in CONFIG_DIR.glob("*.yaml")))
+    if p.stem.startswith("variant"):
+        from wspct3d_tf.variants import VARIANTS
+
+        raise ConfigError(f"unknown variant config {path_or_name!r}; known variants: "
+                          f"{', '.join(f'variant{v}' for v in sorted(VARIANTS))} (configs: {known})")
+    raise ConfigError(f"config file not found: {path_or_name} (also looked in {CONFIG_DIR}; known: {known})")
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:

@@ -22,8 +22,13 @@ class DataFormatError(WSPCT3DError, ValueError):
     def __init__(self, path, message: str, line: int | None = None):
         self.path = str(path)
         self.line = line
+        self.message = message
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):
+        # pickle (e.g. a multiprocessing worker's error) re-calls __init__ with these, not the formatted text
+        return (type(self), (self.path, self.message, self.line))
 
 
 class PointCloudFormatError(DataFormatError):

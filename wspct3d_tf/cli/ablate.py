@@ -13,12 +13,15 @@ import argparse
 import logging
 import sys
 
+from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.config import parse_override
 from wspct3d_tf.errors import WSPCT3DError
 
+PROG = prog("ablate")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ablate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--variant", type=int, action="append", choices=range(0, 6), default=[],
                    help="variant to run (repeatable); 0 = VS3D's student")
     p.add_argument("--all", action="store_true", help="variants 1..5")
@@ -26,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher", help="trained teacher .keras")
     p.add_argument("--uvpm", help="trained UVPM .keras (variant 5, when its proposals are not cached)")
     p.add_argument("--cache-dir", help="prepared cache (default ROOT/cache)")
-    p.add_argument("--steps", type=int, help="training steps per variant")
+    p.add_argument("--steps", type=positive_int, help="training steps per variant")
     p.add_argument("--reuse", action="store_true", help="reuse OUT/variantN/student.keras when present")
     p.add_argument("--no-baselines", action="store_true", help="skip untrained-student / raw-proposal rows")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -35,12 +38,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not (args.variant or args.all):
+        parser.error("give --variant N (repeatable) or --all")  # a usage error: exit 2
+    return run_tool(PROG, lambda: run(args), resumable=True)
+
+
+def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     variants = sorted(set(args.variant) | (set(range(1, 6)) if args.all else set()))
-    if not variants:
-        print("ablate: error: give --variant N (repeatable) or --all", file=sys.stderr)
-        return 2
     from wspct3d_tf.inference.ablation import ablate
 
     try:
@@ -48,6 +55,6 @@ def main(argv: list[str] | None = None) -> int:
                overrides=dict(parse_override(o) for o in args.overrides), cache_dir=args.cache_dir,
                uvpm_model=args.uvpm, baselines=not args.no_baselines)
     except WSPCT3DError as e:
-        print(f"ablate: error: {e}", file=sys.stderr)
-        return 2
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
     return 0

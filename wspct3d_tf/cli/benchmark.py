@@ -17,8 +17,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.config import load_config, parse_override
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("benchmark")
 
 REPO = Path(__file__).resolve().parents[2]
 KITTI_SAMPLE = REPO.parent / "shared" / "kitti_sample"  # the six real frames next to the checkout
@@ -27,7 +30,7 @@ KITTI_SAMPLE = REPO.parent / "shared" / "kitti_sample"  # the six real frames ne
 def build_parser() -> argparse.ArgumentParser:
     from wspct3d_tf.benchmarks.stages import STAGES
 
-    p = argparse.ArgumentParser(prog="benchmark", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
     src = p.add_mutually_exclusive_group()
@@ -63,6 +66,10 @@ def machine() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.benchmarks.stages import format_table, run_benchmark, synthetic_dataset
     from wspct3d_tf.data.dataset import KittiDataset
 
@@ -93,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         if tmp is not None:
             tmp.cleanup()
     except (WSPCT3DError, ValueError) as e:
-        print(f"benchmark: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     return 0
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("convert-vs3d")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d convert-vs3d", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("ckpt", help="TF1 checkpoint prefix or folder")
     p.add_argument("--out", required=True, help="output .keras file")
     p.add_argument("--crop-size", type=int, default=64, help="crop side the checkpoint was trained on (VS3D 64)")
@@ -24,12 +27,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.models.teacher_vs3d import convert_vs3d_checkpoint
 
         model = convert_vs3d_checkpoint(args.ckpt, args.out, args.crop_size, args.viewpoint_bins)
     except WSPCT3DError as e:
-        print(f"wspct3d convert-vs3d: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     print(f"wrote {args.out} ({model.count_params()} parameters)")
     return 0

@@ -13,15 +13,18 @@ import dataclasses
 import logging
 import sys
 
+from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="demo folder (resumable)")
     p.add_argument("--variant", type=int, default=5, choices=range(0, 6))
-    p.add_argument("--frames", type=int, help="synthetic frames (default 48; 8 with --quick)")
-    p.add_argument("--steps", type=int, help="student training steps")
+    p.add_argument("--frames", type=positive_int, help="synthetic frames (default 48; 8 with --quick)")
+    p.add_argument("--steps", type=positive_int, help="student training steps")
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every stage")
     p.add_argument("--seed", type=int, default=0)
     return p
@@ -29,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args), resumable=True)
+
+
+def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from wspct3d_tf.inference.demo import QUICK, DemoSize, run_demo
 
@@ -40,6 +47,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_demo(args.out, variant=args.variant, size=size, seed=args.seed)
     except WSPCT3DError as e:
-        print(f"demo: error: {e}", file=sys.stderr)
-        return 2
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
     return 0

@@ -5,7 +5,8 @@
     tools/detect.py --model student.keras --proposals upm --bin F.bin --calib C.txt [--image I.png] --out DIR
 
 A frame with bad input (truncated / empty .bin, malformed calib) is skipped with an
-error naming the file; the others are processed and the exit status is 1.
+error naming the file (and its result file from an earlier run removed, so evaluate
+never scores a stale one); the others are processed and the exit status is 1.
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ import argparse
 import logging
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.config import parse_override
 from wspct3d_tf.errors import WSPCT3DError
 
+PROG = prog("detect")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="detect", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--model", required=True, help="student .keras, or a train_student run folder "
                    "(student.keras + config.yaml)")
@@ -47,29 +51,27 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # disk full, permission: one line, exit 1; the file being written was not left half-written
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.inference.detect_tool import run_detect
 
-    try:
-        if args.bin and args.data_root:
-            raise WSPCT3DError("give either --data-root or --bin, not both")
-        report = run_detect(args.model, args.out, data_root=args.data_root, split=args.split,
-                            frame_ids=args.frames, subset=args.subset, bin_path=args.bin,
-                            calib_path=args.calib, image_path=args.image, config=args.config,
-                            overrides=dict(parse_override(o) for o in args.overrides),
-                            proposals=args.proposals, cache_dir=args.cache_dir, uvpm_model=args.uvpm_model,
-                            pictures=args.pictures, show_progress=not args.quiet)
-    except WSPCT3DError as e:
-        print(f"detect: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:  # disk full, permission: the file being written was not left half-written
-        print(f"detect: error writing results: {e}", file=sys.stderr)
-        return 2
+    if args.bin and args.data_root:
+        raise WSPCT3DError("give either --data-root or --bin, not both")
+    report = run_detect(args.model, args.out, data_root=args.data_root, split=args.split,
+                        frame_ids=args.frames, subset=args.subset, bin_path=args.bin,
+                        calib_path=args.calib, image_path=args.image, config=args.config,
+                        overrides=dict(parse_override(o) for o in args.overrides),
+                        proposals=args.proposals, cache_dir=args.cache_dir, uvpm_model=args.uvpm_model,
+                        pictures=args.pictures, show_progress=not args.quiet)
     n = sum(report.detections.values())
     print(f"wrote {len(report.written)} result files ({n} detections) to {args.out}")
     if report.pictures:
         print(f"wrote {len(report.pictures)} pictures to {report.pictures[0].parent}")
     if report.failed:
-        print(f"detect: {len(report.failed)} frame(s) failed:", file=sys.stderr)
+        print(f"{PROG}: {len(report.failed)} frame(s) failed:", file=sys.stderr)
         for fid, msg in report.failed.items():
             print(f"  {fid}: {msg}", file=sys.stderr)
         return 1

@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import iou_threshold, prog, run_tool
 from wspct3d_tf.config import load_config
 from wspct3d_tf.errors import WSPCT3DError
 
+PROG = prog("evaluate")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--label-dir", required=True, help="KITTI label_2 folder")
     p.add_argument("--result-dir", required=True,
                    help="folder of NNNNNN.txt result files (or its data/ subfolder, devkit layout); "
@@ -21,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trained-classes", nargs="+", default=None,
                    help="classes the detector was trained for (default: those in the results); "
                         "others are reported as 'not trained'")
-    p.add_argument("--iou", nargs="+", type=float, default=None,
+    p.add_argument("--iou", nargs="+", type=iou_threshold, default=None,
                    help="IoU thresholds (default: eval.iou_thresholds, 0.3 0.5)")
     p.add_argument("--metric", choices=["R11", "R40", "both"], default=None,
                    help="R11 (11 recall points, VS3D / paper tables), R40 (40 points) or both "
@@ -35,30 +38,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from wspct3d_tf.evaluation.kitti_eval import run_evaluation
     from wspct3d_tf.evaluation.report import format_table, write_json
 
+    # output paths checked before the (long) evaluation: a folder given as --json, a file as --plot-dir
+    if args.json and Path(args.json).is_dir():
+        raise WSPCT3DError(f"--json {args.json} is a folder; give a file name, e.g. {Path(args.json) / 'ap.json'}")
+    if args.plot_dir and Path(args.plot_dir).exists() and not Path(args.plot_dir).is_dir():
+        raise WSPCT3DError(f"--plot-dir {args.plot_dir} is a file; give a folder")
+    cfg = load_config(args.config).eval
+    if args.metric is None:
+        metrics = list(cfg.metrics)
+    else:
+        metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
     try:
-        cfg = load_config(args.config).eval
-        if args.metric is None:
-            metrics = list(cfg.metrics)
-        else:
-            metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
         res = run_evaluation(args.label_dir, args.result_dir, args.split, classes=args.classes or cfg.classes,
                              iou_thresholds=args.iou or cfg.iou_thresholds, metrics=metrics,
                              kinds=args.kinds or cfg.kinds, trained_classes=args.trained_classes)
-        print(format_table(res))
-        if args.json:
-            write_json(res, args.json)
-            print(f"wrote {args.json}")
-        if args.plot_dir:
-            from wspct3d_tf.evaluation.plots import save_pr_curves
+    except ValueError as e:  # e.g. an unknown class name
+        if isinstance(e, WSPCT3DError):
+            raise
+        raise WSPCT3DError(str(e)) from None
+    print(format_table(res))
+    if args.json:
+        write_json(res, args.json)
+        print(f"wrote {args.json}")
+    if args.plot_dir:
+        from wspct3d_tf.evaluation.plots import save_pr_curves
 
-            paths = save_pr_curves(res, args.plot_dir)
-            print(f"wrote {len(paths)} PR curves to {args.plot_dir}")
-    except (WSPCT3DError, ValueError) as e:
-        print(f"evaluate: {e}", file=sys.stderr)
-        return 1
+        paths = save_pr_curves(res, args.plot_dir)
+        print(f"wrote {len(paths)} PR curves to {args.plot_dir}")
     return 0
 
 

@@ -16,11 +16,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("export")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d export", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="student .keras file (loaded with safe_mode=True)")
     p.add_argument("--out", required=True, help="output folder (student.keras, saved_model/)")
     p.add_argument("--tflite", action="store_true",
@@ -70,12 +73,16 @@ def run_end_to_end_export(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         if args.end_to_end:
             return run_end_to_end_export(args)
         return run_student_export(args)
     except WSPCT3DError as e:
-        print(f"wspct3d export: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
 
 

@@ -10,14 +10,17 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("make-crops")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from wspct3d_tf.data.crops import CropGenConfig
 
     d = CropGenConfig()
-    p = argparse.ArgumentParser(prog="wspct3d make-crops", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True, help="KITTI-format root with training/{image_2,label_2}")
     p.add_argument("--out", required=True, help="output crop folder")
     p.add_argument("--split", default="train", help="ImageSets split name, or 'all' for every frame")
@@ -31,6 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.data.crops import CropGenConfig, generate_crops_from_scenes
 
@@ -39,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         idx = generate_crops_from_scenes(args.data_root, args.out, None if args.split == "all" else args.split,
                                          seed=args.seed, crop_size=args.crop_size, cfg=cfg)
     except WSPCT3DError as e:
-        print(f"wspct3d make-crops: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     car = idx.cls == 1
     print(f"wrote {len(idx)} crops to {args.out}: {int((car & (idx.full == 1)).sum())} whole cars, "

@@ -14,11 +14,14 @@ import json
 import sys
 from pathlib import Path
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("proposals")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d proposals", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True, help="KITTI object folder with training/label_2")
     p.add_argument("--split", default="val", help="ImageSets split or file; 'all' = every frame (default: val)")
     p.add_argument("--module", default="upm", help="proposal module (upm, uvpm, ...)")
@@ -37,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.config import load_config, parse_override
         from wspct3d_tf.data.dataset import KittiDataset
@@ -64,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             atomic_write_json(args.json, res)
     except (WSPCT3DError, KeyError) as e:
-        print(f"wspct3d proposals: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     print(f"{res['module']} ({res['mode']}) on {res['frames']} frames: {res['proposals_per_frame']:.1f} proposals/frame, "
           f"{1e3 * res['seconds_per_frame']:.0f} ms/frame")

@@ -8,13 +8,16 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("show-frame")
 from wspct3d_tf.visualization.overlay import frame_picture, save_picture
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="show_frame", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("root", help="KITTI object folder (holds training/)")
     p.add_argument("frame_id", help="frame id, e.g. 000003")
     p.add_argument("--out", required=True, help="output picture (.png or .jpg)")
@@ -32,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         ds = KittiDataset(args.root, split=None, subset=args.subset, frame_ids=[args.frame_id], require_images=True)
         fid = ds.frame_ids[0]
@@ -41,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
                             points_on_image=args.points_on_image)
         out = save_picture(args.out, img, args.color_bits)
     except WSPCT3DError as e:
-        print(f"show_frame: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     print(f"wrote {out} ({img.shape[1]}x{img.shape[0]})")
     return 0

@@ -13,22 +13,25 @@ import argparse
 import dataclasses
 import sys
 
+from wspct3d_tf.cli.common import fraction, positive_float, positive_int, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("train-teacher")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d train-teacher", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--crops", required=True, help="crop folder (labels.csv + images)")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--epochs", type=int, help="epochs (config: teacher.epochs)")
+    p.add_argument("--epochs", type=positive_int, help="epochs (config: teacher.epochs)")
     val = p.add_mutually_exclusive_group()
     val.add_argument("--val-crops", help="validation crop folder")
-    val.add_argument("--val-fraction", type=float, help="hold out this share of --crops (config: teacher.val_fraction)")
+    val.add_argument("--val-fraction", type=fraction, help="hold out this share of --crops (config: teacher.val_fraction)")
     p.add_argument("--imagenet-weights", help="local VGG16 notop .h5 (vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5)")
     p.add_argument("--architecture", choices=["vgg16", "vs3d"], help="teacher network (config: teacher.architecture)")
-    p.add_argument("--crop-size", type=int, help="crop side (config: teacher.crop_size, VS3D 64)")
-    p.add_argument("--batch-size", type=int, help="crops per batch (config: teacher.batch_size)")
-    p.add_argument("--learning-rate", type=float, help="Adam learning rate (config: teacher.learning_rate)")
+    p.add_argument("--crop-size", type=positive_int, help="crop side (config: teacher.crop_size, VS3D 64)")
+    p.add_argument("--batch-size", type=positive_int, help="crops per batch (config: teacher.batch_size)")
+    p.add_argument("--learning-rate", type=positive_float, help="Adam learning rate (config: teacher.learning_rate)")
     p.add_argument("--strategy", default="default", choices=["default", "mirrored", "multiworker"],
                    help="tf.distribute strategy")
     p.add_argument("--seed", type=int, help="seed (config: seed)")
@@ -52,6 +55,10 @@ def resolve(args: argparse.Namespace):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args), resumable=True)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.training.teacher_trainer import train_teacher
 
@@ -59,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         res = train_teacher(teacher, args.crops, args.out, val_crops=args.val_crops, strategy=args.strategy,
                             seed=seed, verbose=2 if args.quiet else 1)
     except WSPCT3DError as e:
-        print(f"wspct3d train-teacher: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     m = res["metrics"]
     print(f"teacher: {args.out}/teacher.keras  held-out n={m['n']} class accuracy {m['class_accuracy']:.3f}  "

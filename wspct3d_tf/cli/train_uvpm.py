@@ -14,15 +14,18 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("train-uvpm")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d train-uvpm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True, help="KITTI object folder (label_2 is not read)")
     p.add_argument("--split", default="train", help="ImageSets split to train on (default: train)")
     p.add_argument("--teacher", help="saved teacher .keras: teacher-scored pseudo targets (needs image_2)")
-    p.add_argument("--epochs", type=int, help="epochs (default: uvpm.epochs)")
+    p.add_argument("--epochs", type=positive_int, help="epochs (default: uvpm.epochs)")
     p.add_argument("--cache-dir", help="per-frame UVPM example cache (default OUT/cache)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--max-frames", type=int, help="only the first N frames of the split")
@@ -38,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args), resumable=True)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.config import load_config, parse_override
         from wspct3d_tf.data.dataset import KittiDataset
@@ -66,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                 n = cache_uvpm_proposals(ds, cfg, cache, proposer, overwrite=True)
                 print(f"cached {n} UVPM proposal files of split {split.strip()} under {cache.root}")
     except WSPCT3DError as e:
-        print(f"wspct3d train-uvpm: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     return 0
 

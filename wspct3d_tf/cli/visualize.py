@@ -13,11 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("visualize")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="visualize", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--data-root", required=True, help="KITTI object folder")
     p.add_argument("--subset", default="training", choices=["training", "testing"])
@@ -35,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args))
+
+
+def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.config import load_config
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.inference.detect_tool import visualize_frames
@@ -47,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                                  show_proposals=args.proposals, cache_dir=args.cache_dir, module=args.module,
                                  color_bits=args.color_bits, width=args.width)
     except WSPCT3DError as e:
-        print(f"visualize: error: {e}", file=sys.stderr)
-        return 2
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
     print(f"wrote {len(paths)} pictures to {args.out}")
     return 0
 

@@ -11,6 +11,8 @@ Layout (KITTI's own)::
 
 from __future__ import annotations
 
+import collections
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,9 @@ import numpy as np
 from wspct3d_tf.data.calibration import Calibration, read_calibration
 from wspct3d_tf.data.kitti import (ObjectLabels, read_image, read_labels, read_plane, read_velodyne,
                                    validate_frame_id)
-from wspct3d_tf.errors import MissingDataError
+from wspct3d_tf.errors import DataFormatError, MissingDataError
+
+log = logging.getLogger(__name__)
 
 REQUIRED_FOLDERS = ("velodyne", "calib")
 
@@ -57,7 +61,7 @@ class KittiDataset:
             ids = sorted(p.stem for p in (self.dir / "velodyne").glob("*.bin"))
         else:
             ids = read_split(self._split_path(split))
-        self.frame_ids = [validate_frame_id(i) for i in ids]
+        self.frame_ids = unique_ids([validate_frame_id(i) for i in ids], "the frame list")
 
     def _split_path(self, split: str | Path) -> Path:
         p = Path(split)
@@ -126,4 +130,18 @@ def read_split(path: str | Path) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise MissingDataError(f"split file not found: {path}")
-    return [validate_frame_id(line) for line in path.read_text().split()]
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise DataFormatError(path, "split file is not text") from None
+    return unique_ids([validate_frame_id(line) for line in text.split()], str(path))
+
+
+def unique_ids(ids: list[str], source: str) -> list[str]:
+    """`ids` in order without repeats; a repeat (counted twice in evaluation, detected twice) is a warning."""
+    seen: dict[str, None] = dict.fromkeys(ids)
+    if len(seen) < len(ids):
+        dup = sorted(i for i, n in collections.Counter(ids).items() if n > 1)
+        log.warning("%s: %d duplicated frame id(s) ignored: %s", source, len(ids) - len(seen),
+                    ", ".join(dup[:10]) + (" ..." if len(dup) > 10 else ""))
+    return list(seen)

@@ -20,6 +20,7 @@ from wspct3d_tf.errors import (EmptyPointCloudError, ImageFormatError, InvalidFr
 log = logging.getLogger(__name__)
 
 POINT_BYTES = 16  # float32 x, y, z, reflectance
+SENSOR_RANGE_M = 120.0  # Velodyne HDL-64E datasheet range: a cloud with every point beyond it is suspect
 FRAME_ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 
@@ -52,6 +53,10 @@ def parse_velodyne(data: bytes, path: str | Path = "<velodyne>", drop_nonfinite:
     pts = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     if len(pts) == 0:
         raise EmptyPointCloudError(path, "point cloud is empty")
+    if not _plausible_points(pts) and len(data) % (2 * POINT_BYTES) == 0 \
+            and _plausible_points(np.frombuffer(data, dtype="<f8").reshape(-1, 4)):
+        log.warning("%s: looks like float64 points (KITTI .bin files are float32 x, y, z, reflectance); "
+                    "convert it with points.astype(np.float32).tofile(...)", path)
     finite = np.isfinite(pts).all(axis=1)
     n_bad = int((~finite).sum())
     if n_bad:
@@ -61,7 +66,20 @@ def parse_velodyne(data: bytes, path: str | Path = "<velodyne>", drop_nonfinite:
         pts = pts[finite]
         if len(pts) == 0:
             raise EmptyPointCloudError(path, "no finite points")
+    ranges = np.sqrt(np.square(pts[:, :3], dtype=np.float64).sum(axis=1))
+    if ranges.min() > SENSOR_RANGE_M:
+        log.warning("%s: all %d points are beyond %.0f m (the sensor's range; nearest %.0f m): "
+                    "wrong units or not a velodyne file?", path, len(pts), SENSOR_RANGE_M, ranges.min())
     return np.array(pts, dtype=np.float32)  # own copy, writable
+
+
+def _plausible_points(pts: np.ndarray, sample: int = 4096) -> bool:
+    """Whether (a sample of) [N, 4] values look like LiDAR points: finite, none absurdly large or
+    denormal-small. float64 bytes read as float32 fail this (their low words are noise)."""
+    with np.errstate(all="ignore"):
+        v = np.abs(np.asarray(pts[:sample], np.float64))
+        odd = ~np.isfinite(v) | (v > 1e5) | ((v > 0) & (v < 1e-20))
+    return float(odd.mean()) < 0.01
 
 
 def read_velodyne(path: str | Path, drop_nonfinite: bool = True) -> np.ndarray:
@@ -185,7 +203,11 @@ def read_labels(path: str | Path, allow_score: bool = True) -> ObjectLabels:
     path = Path(path)
     if not path.is_file():
         raise MissingDataError(f"label file not found: {path}")
-    return parse_labels(path.read_text(), path, allow_score)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise LabelFormatError(path, "not a text file (KITTI label / result files are text)") from None
+    return parse_labels(text, path, allow_score)
 
 
 # --------------------------------------------------------------------------- planes
@@ -226,9 +248,10 @@ def read_plane(path: str | Path) -> np.ndarray:
     return parse_plane(path.read_text(), path)
 
 
-def plane_to_text(plane: np.ndarray) -> str:
-    """Serialise a plane in the AVOD/VS3D format."""
-    return "# Plane\nWidth 4\nHeight 1\n" + " ".join(f"{v:.6e}" for v in plane) + "\n"
+def plane_to_text(plane: np.ndarray, full_precision: bool = False) -> str:
+    """Serialise a plane in the AVOD/VS3D format (`full_precision`: 17 significant digits, exact round trip)."""
+    fmt = "{:.17g}" if full_precision else "{:.6e}"
+    return "# Plane\nWidth 4\nHeight 1\n" + " ".join(fmt.format(float(v)) for v in plane) + "\n"
 
 
 # --------------------------------------------------------------------------- images

@@ -27,7 +27,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from wspct3d_tf.data.kitti import ObjectLabels, parse_labels, read_labels, validate_frame_id
+from wspct3d_tf.data.kitti import ObjectLabels, read_labels, validate_frame_id
 from wspct3d_tf.errors import MissingDataError
 from wspct3d_tf.evaluation import protocol as P
 from wspct3d_tf.evaluation.ap import average_precision, get_thresholds, interpolate
@@ -313,7 +313,7 @@ def load_annotations(label_dir: str | Path, result_dir: str | Path, frame_ids: S
         rp = res / f"{fid}.txt"
         if rp.is_file():
             found += 1
-            dts.append(parse_labels(rp.read_text(), rp, allow_score=True))
+            dts.append(read_labels(rp, allow_score=True))  # names the file when it is not text
         else:
             dts.append(ObjectLabels.empty())
     if found == 0:

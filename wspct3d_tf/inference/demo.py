@@ -76,6 +76,8 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "teacher.learning_rate": size.teacher_lr,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
+    if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it
+        cfg.uvpm.model_path = str((out / "uvpm" / "uvpm.keras").resolve())
     return cfg
 
 

@@ -3,7 +3,8 @@
 The loop's error policy (documented for users and tested in tests/test_hardening.py):
 a frame whose input is bad (a truncated or empty `.bin`, a malformed calib, a missing
 file) is reported with the error, which names the file, and skipped: no result file
-is written for it, the other frames are still processed, and the command exits
+is written for it (one left by an earlier run is removed, so evaluation never scores
+a stale file), the other frames are still processed, and the command exits
 non-zero listing the failed frames. Errors writing results (disk full, permission)
 stop the run at once: the result file being written is never left half-written
 (`utils.io.atomic_write_text`), and files from earlier frames stay intact.
@@ -81,11 +82,14 @@ def make_detector(model: str | Path, cfg: Config, cache_dir: str | Path | None =
     """
     from wspct3d_tf.inference.detector import Detector, load_student
 
-    student_path, _ = resolve_model(model)
+    student_path, model_cfg = resolve_model(model)
+    model_cfg_dir = model_cfg.parent if model_cfg is not None else None
     student = load_student(student_path)
     proposer = None
     if cfg.student.proposals == "uvpm":
         path = uvpm_model or cfg.uvpm.model_path
+        if path and not uvpm_model and model_cfg_dir is not None and not Path(path).is_absolute():
+            path = model_cfg_dir / path  # a run folder's config.yaml names its UVPM model relative to itself
         if path:
             from wspct3d_tf.proposals.upm import UPM
             from wspct3d_tf.proposals.uvpm_module import UVPMProposer
@@ -127,7 +131,8 @@ class RawFrameSource:
         for p in (self.bin_path, self.calib_path) + ((self.image_path,) if self.image_path else ()):
             if not p.is_file():
                 raise MissingDataError(f"file not found: {p}")
-        self.frame_ids = [validate_frame_id(frame_id or self.bin_path.stem)]
+        # a raw file's name need not be a frame id ("my frame.v2.bin"): its result file gets a safe stem
+        self.frame_ids = [validate_frame_id(frame_id or raw_frame_id(self.bin_path))]
         # Detector looks for DIR/image_2 to decide whether images exist; the raw frame has none there
         self.dir = self.bin_path.parent / ".no-kitti-layout"
         self._image_shape = None
@@ -170,6 +175,15 @@ class RawFrameSource:
 
     def labels(self, frame_id: str) -> ObjectLabels:
         raise MissingDataError(f"raw frame {frame_id} has no labels")
+
+
+def raw_frame_id(bin_path: str | Path) -> str:
+    """A frame id (result file stem) from any `.bin` name: characters other than letters,
+    digits, '_' and '-' become '_' ("my frame.v2.bin" -> "my_frame_v2")."""
+    import re
+
+    stem = re.sub(r"[^A-Za-z0-9_\-]", "_", Path(bin_path).stem)[:64]
+    return stem if stem.strip("_") else "frame"
 
 
 def source_has_image(source) -> bool:
@@ -231,6 +245,10 @@ def detect_frames(detector, source, frame_ids, out_dir: str | Path, pictures: bo
         except (DataFormatError, MissingDataError) as e:
             log.error("frame %s skipped: %s", fid, e)
             report.failed[fid] = str(e)
+            stale = out / f"{fid}.txt"
+            if stale.is_file():  # an earlier run's result for this frame: evaluate would score it
+                stale.unlink()
+                log.warning("removed %s from an earlier run (frame %s failed now)", stale, fid)
             continue
         report.written[fid] = write_results(out, fid, labels)
         report.detections[fid] = len(labels)

@@ -206,16 +206,17 @@ class Detector:
                 from wspct3d_tf.errors import MissingDataError
 
                 raise MissingDataError(
-                    f"no cached UVPM test proposals under {self.cache_dir} and no UVPM proposer given "
-                    "(pass Detector(proposer=UVPMProposer(...)) or run tools/prepare_data.py)")
+                    f"no cached UVPM test proposals under {self.cache_dir} and no UVPM model: pass "
+                    "--uvpm-model PATH (a trained uvpm.keras; uvpm.model_path in the config), cache them "
+                    "with tools/train_uvpm.py --write-proposals, or use --proposals upm")
         return self._proposer
 
     def xyz_map(self, dataset: KittiDataset, frame_id: str) -> np.ndarray:
         if self.cache_dir is not None:
-            from wspct3d_tf.training.pipeline import load_xyz_map, xyz_map_path
-
-            if xyz_map_path(self.cache_dir, frame_id).is_file():
-                return load_xyz_map(self.cache_dir, frame_id, self.cfg)
+            m = self.cfg.xyz_map
+            cached = self._frame_cache().load_xyz_map(frame_id, (m.height, m.width, len(m.channels)))
+            if cached is not None:  # None: absent, or damaged (removed with a warning) and rebuilt below
+                return cached
         from wspct3d_tf.proposals.xyz_map import build_xyz_map
 
         return build_xyz_map(dataset.points(frame_id), self.cfg.xyz_map)
@@ -234,10 +235,9 @@ class Detector:
                   image_shape) -> Proposals:
         """Test-mode proposals: cached, else from the proposer."""
         if self.cache_dir is not None:
-            from wspct3d_tf.training.pipeline import load_proposals, proposals_path
-
-            if proposals_path(self.cache_dir, self.module, "test", frame_id).is_file():
-                return load_proposals(self.cache_dir, self.module, "test", frame_id)
+            cached = self._frame_cache().load_proposals(self.module, "test", frame_id)
+            if cached is not None:  # None: absent, or damaged (removed with a warning)
+                return cached
         plane = self.plane(dataset, frame_id)
         image = dataset.image(frame_id) if (dataset.dir / "image_2").is_dir() else None
         return self.proposer.propose(xyz_map, plane, calib, image_shape, image=image, training=False)
@@ -349,15 +349,31 @@ def load_student(path: str | Path) -> keras.Model:
     """Load a saved student (`.keras`, safe_mode=True); CheckpointError names the file."""
     from wspct3d_tf.errors import CheckpointError
 
+    import zipfile
+
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"student model file not found: {p}")
+    if not zipfile.is_zipfile(p):
+        raise CheckpointError(f"{p}: not a .keras archive (expected a zip file saved by keras)")
     import wspct3d_tf.models.factory  # noqa: F401  (registers the student layers)
+    import wspct3d_tf.models.teacher  # noqa: F401  (and the teachers', so a teacher given here is named as one)
+    import wspct3d_tf.models.teacher_vs3d  # noqa: F401
 
     try:
-        return keras.saving.load_model(str(p), safe_mode=True, compile=False)
+        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
     except Exception as e:  # keras raises many types for a bad file
-        raise CheckpointError(f"{p}: cannot load student model: {e}") from e
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise CheckpointError(f"{p}: cannot load student model: {type(e).__name__}: {first}") from e
+    try:
+        inputs = model.input
+    except AttributeError:  # a model never called on a tensor
+        inputs = None
+    names = sorted(inputs) if isinstance(inputs, dict) else []
+    if not {"xyz_map", "boxes", "box_indices", "bottom_centers"} <= set(names):  # e.g. the teacher
+        raise CheckpointError(f"{p}: not a student model (inputs {names or type(model).__name__}); "
+                              "give the student.keras that tools/train_student.py wrote")
+    return model
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -164,8 +164,9 @@ def export_student(model: keras.Model, out_dir: str | os.PathLike, tflite: bool 
         {"keras": path, "saved_model": path, "tflite": path or None, "tflite_error": str or None}.
     """
     out_dir = Path(out_dir).resolve()
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=out_dir.parent))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # staged inside the target itself: os.replace never crosses filesystems (a mount point as OUT)
+    tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out_dir))
     result = {"keras": out_dir / KERAS_NAME, "saved_model": out_dir / SAVED_MODEL_NAME,
               "tflite": None, "tflite_error": None}
     try:

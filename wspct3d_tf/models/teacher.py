@@ -21,10 +21,7 @@ distillation is `min(class_prob[:, 1], full_prob[:, 1])` (DESIGN.md section 7).
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import keras
@@ -151,18 +148,11 @@ def build_teacher(architecture: str = "vgg16", crop_size: int = 64, viewpoint_bi
 
 
 def atomic_save_model(model: keras.Model, path: str | Path) -> None:
-    """`model.save(path)` through a temporary file + `os.replace` (path must end in .keras)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
-    os.close(fd)
-    try:
+    """`model.save(path)` atomically (`utils.io.atomic_path`; path must end in .keras)."""
+    from wspct3d_tf.utils.io import atomic_path
+
+    with atomic_path(path) as tmp:
         model.save(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def load_teacher(path: str | Path) -> keras.Model:

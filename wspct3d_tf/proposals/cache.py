@@ -4,16 +4,18 @@ data root may be read-only).
 Layout::
 
     CACHE/xyz_map/ID.npy                   [H, W, C] float32 map (np.save, no pickle)
-    CACHE/planes/ID.txt                    fitted ground plane (AVOD format, plane_to_text)
+    CACHE/planes/ID.txt                    fitted ground plane (AVOD format, 17 significant digits)
     CACHE/proposals_{module}_{mode}/ID.npz `Proposals.save` (mode "train" or "test")
 
 Every write is atomic (utils.io), so an interrupted run leaves only complete files
-and a re-run resumes by skipping frames whose files exist. Unreadable files raise a
-`DataFormatError` naming the file.
+and a re-run resumes by skipping frames whose files exist. An unreadable entry (e.g.
+damaged by another tool) is removed with a warning naming it and rebuilt; a map of the
+wrong shape (another config) raises a `DataFormatError` naming the file.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,16 @@ from wspct3d_tf.errors import DataFormatError, PlaneFormatError
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_save_npy, atomic_write_text
 
+log = logging.getLogger(__name__)
+
 MODES = ("train", "test")
+
+
+def _discard(path: Path, what: str, error: Exception) -> None:
+    """A damaged cache entry: warn naming it, remove it and report it absent (the caller rebuilds it)."""
+    log.warning("%s: cached %s unreadable (%s: %s); rebuilding it", path, what, type(error).__name__, error)
+    path.unlink(missing_ok=True)
+    return None
 
 
 def default_cache_dir(data_root: str | Path, cache_dir: str | Path | None = None) -> Path:
@@ -58,15 +69,15 @@ class FrameCache:
         """Cached [H, W, C] map, or None when absent.
 
         Raises:
-            DataFormatError: the file is unreadable or its shape differs from `shape`.
+            DataFormatError: its shape differs from `shape` (an unreadable file is removed, None).
         """
         p = self.xyz_map_path(frame_id)
         if not p.is_file():
             return None
         try:
             m = np.load(p, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise DataFormatError(p, f"cannot read cached XYZ map ({e}); delete it to rebuild") from None
+        except Exception as e:  # any unreadable entry (truncated, not .npy, ...) is rebuilt
+            return _discard(p, "XYZ map", e)
         if m.ndim != 3 or (shape is not None and tuple(m.shape) != tuple(shape)):
             raise DataFormatError(p, f"cached XYZ map has shape {m.shape}, expected {shape} "
                                      "(built with another config? delete the cache folder to rebuild)")
@@ -77,28 +88,33 @@ class FrameCache:
 
     # ------------------------------------------------------------------ planes
     def load_plane(self, frame_id: str) -> np.ndarray | None:
-        """Cached [4] plane, or None when absent (raises PlaneFormatError when malformed)."""
+        """Cached [4] plane, or None when absent or unreadable (removed with a warning)."""
         p = self.plane_path(frame_id)
         if not p.is_file():
             return None
         try:
             return parse_plane(p.read_text(), p)
-        except UnicodeDecodeError:
-            raise PlaneFormatError(p, "not a text file") from None
+        except (UnicodeDecodeError, PlaneFormatError, OSError) as e:
+            return _discard(p, "ground plane", e)
 
-    def save_plane(self, frame_id: str, plane: np.ndarray) -> None:
-        atomic_write_text(self.plane_path(frame_id), plane_to_text(np.asarray(plane, np.float64)))
+    def save_plane(self, frame_id: str, plane: np.ndarray) -> np.ndarray:
+        """Cache a fitted plane at full precision; returns the plane exactly as `load_plane` will read it
+        (parse_plane normalises), so a fresh run and a rerun from the cache give the same results."""
+        text = plane_to_text(np.asarray(plane, np.float64), full_precision=True)
+        path = self.plane_path(frame_id)
+        atomic_write_text(path, text)
+        return parse_plane(text, path)
 
     # ------------------------------------------------------------------ proposals
     def load_proposals(self, module: str, mode: str, frame_id: str) -> Proposals | None:
-        """Cached proposals, or None when absent (DataFormatError when unreadable)."""
+        """Cached proposals, or None when absent or unreadable (removed with a warning)."""
         p = self.proposals_path(module, mode, frame_id)
         if not p.is_file():
             return None
         try:
             return Proposals.load(p)
-        except (ValueError, OSError, KeyError, EOFError) as e:
-            raise DataFormatError(p, f"cannot read cached proposals ({e}); delete it to rebuild") from None
+        except Exception as e:  # zipfile.BadZipFile, KeyError, ValueError, EOFError, ...
+            return _discard(p, "proposals", e)
 
     def save_proposals(self, module: str, mode: str, frame_id: str, proposals: Proposals) -> None:
         proposals.save(self.proposals_path(module, mode, frame_id))

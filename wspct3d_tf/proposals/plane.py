@@ -155,5 +155,5 @@ def ground_plane(dataset, frame_id: str, cfg: PlaneConfig, cache=None, points: n
     points = points if points is not None else dataset.points(frame_id)
     fit = fit_ground_plane(points, calib, cfg)
     if cache is not None:
-        cache.save_plane(frame_id, fit.plane)
+        return cache.save_plane(frame_id, fit.plane)  # the cached value, bit for bit (a rerun reads it)
     return fit.plane

@@ -16,6 +16,7 @@ import numpy as np
 
 from wspct3d_tf.config import Config
 from wspct3d_tf.data.dataset import KittiDataset
+from wspct3d_tf.errors import WSPCT3DError
 from wspct3d_tf.proposals.cache import MODES, FrameCache
 from wspct3d_tf.proposals.plane import ground_plane
 from wspct3d_tf.proposals.upm import UPM
@@ -107,7 +108,12 @@ def _init_worker(root: str, split, subset: str, frame_ids, cfg: Config, cache_ro
 
 def _work(frame_id: str) -> tuple[str, bool]:
     w = _WORKER
-    return frame_id, prepare_frame(w["dataset"], frame_id, w["cfg"], w["cache"], w["modes"], w["upm"])
+    try:
+        return frame_id, prepare_frame(w["dataset"], frame_id, w["cfg"], w["cache"], w["modes"], w["upm"])
+    except (WSPCT3DError, OSError):
+        raise  # picklable (tests/test_hardening.py), so the pool hands it to the main process
+    except Exception as e:  # an exception that cannot be unpickled would leave the pool waiting forever
+        raise RuntimeError(f"frame {frame_id}: {type(e).__name__}: {e}") from None
 
 
 def prepare_dataset(dataset: KittiDataset, cfg: Config, cache_dir: str | Path, modes=("test",), workers: int = 1,

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import keras
+
+from wspct3d_tf.utils.io import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -33,15 +33,8 @@ class AtomicModelCheckpoint(keras.callbacks.Callback):
         self.keep = int(keep)
 
     def _save(self, path: Path) -> None:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".weights.h5", dir=path.parent)
-        os.close(fd)
-        try:
+        with atomic_path(path) as tmp:
             self.model.save_weights(tmp, overwrite=True)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
 
     def on_epoch_end(self, epoch, logs=None):
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -52,6 +45,78 @@ class AtomicModelCheckpoint(keras.callbacks.Callback):
             old = sorted(self.directory.glob("epoch_*.weights.h5"))[: -self.keep]
             for p in old:
                 p.unlink(missing_ok=True)
+
+
+class ResumableBackup(keras.callbacks.BackupAndRestore):
+    """`BackupAndRestore(double_checkpoint=True)` that says what it restored.
+
+    Keras keeps the previous backup beside the latest; a backup damaged while being
+    written (Ctrl-C, full disk) falls back to that one. Keras does so silently and only
+    for `OSError`; here any unreadable backup does, with a warning naming the file and the
+    epoch recovered, and when nothing is usable a `CheckpointError` says what to delete.
+
+    Args:
+        backup_dir: the backup folder (RUN_DIR/backup).
+        log_file: the run's CSV log; rows of epochs that will be re-run are dropped from
+            it, so a resumed run does not duplicate them.
+
+    Attributes:
+        resumed_epoch: the epoch training resumed at (0 = fresh start).
+        recovered: a sentence on what was recovered from a damaged backup, else None.
+    """
+
+    def __init__(self, backup_dir: str | Path, log_file: str | Path | None = None):
+        super().__init__(str(backup_dir), double_checkpoint=True)
+        self.log_file = Path(log_file) if log_file is not None else None
+        self.resumed_epoch = 0
+        self.recovered = None
+
+    def on_train_begin(self, logs=None):
+        from wspct3d_tf.errors import CheckpointError
+
+        try:
+            self._load_model()
+        except Exception as e:  # h5py / json / shape errors: all mean "this backup is unusable"
+            damaged = Path(self._weights_path)
+            prev = Path(self._prev_weights_path)
+            if not prev.is_file():
+                raise CheckpointError(f"{damaged}: backup unreadable ({type(e).__name__}) and no earlier copy; "
+                                      f"delete {self.backup_dir} to start the run over") from None
+            os.replace(prev, damaged)
+            prev_meta = Path(self._prev_training_metadata_path)
+            if prev_meta.is_file():
+                os.replace(prev_meta, self._training_metadata_path)
+            try:
+                self._load_model()
+            except Exception as e2:
+                raise CheckpointError(f"{damaged}: backup and its earlier copy unreadable "
+                                      f"({type(e).__name__}, {type(e2).__name__}); delete {self.backup_dir} "
+                                      "to start the run over") from None
+            self.recovered = (f"{damaged} was damaged ({type(e).__name__}); recovered the previous backup: "
+                              f"resuming after epoch {self.model._initial_epoch}")
+            log.warning("%s", self.recovered)
+        self.resumed_epoch = int(getattr(self.model, "_initial_epoch", 0) or 0)
+        if self.resumed_epoch:
+            log.info("resuming from %s after epoch %d", self.backup_dir, self.resumed_epoch)
+            self._trim_log(self.resumed_epoch)
+
+    def _trim_log(self, epoch: int) -> None:
+        """Drop CSV rows of epochs >= `epoch` (0-based, Keras' CSVLogger numbering): they run again."""
+        if self.log_file is None or not self.log_file.is_file():
+            return
+        lines = self.log_file.read_text().splitlines(keepends=True)
+        keep = lines[:1] + [ln for ln in lines[1:] if not _csv_epoch(ln) >= epoch]
+        if len(keep) != len(lines):
+            from wspct3d_tf.utils.io import atomic_write_text
+
+            atomic_write_text(self.log_file, "".join(keep))
+
+
+def _csv_epoch(line: str) -> float:
+    try:
+        return float(line.split(",", 1)[0])
+    except ValueError:
+        return -1.0
 
 
 class ProgressLogger(keras.callbacks.Callback):

@@ -9,9 +9,13 @@ A run folder holds::
     RUN_DIR/training_log.csv   per-epoch losses, learning rate, val AP
     RUN_DIR/student.keras      the trained student (what users keep)
 
-BackupAndRestore saves at epoch ends; a killed run restarts at the last finished
-epoch with weights, Adam state and `optimizer.iterations` (hence the learning-rate
-schedule) restored. Labels are read only by the evaluation callback, on the val split.
+BackupAndRestore saves at epoch ends (keeping the previous backup too); a killed run
+restarts at the last finished epoch with weights, Adam state and `optimizer.iterations`
+(hence the learning-rate schedule) restored, and a damaged latest backup falls back to
+the previous one (`callbacks.ResumableBackup`). A resume whose config changes the
+model's shape is refused before anything is written (`check_resume`); `config.yaml` is
+written only once the config has built a model. Labels are read only by the
+evaluation callback, on the val split.
 """
 
 from __future__ import annotations
@@ -23,10 +27,10 @@ from pathlib import Path
 
 import keras
 
-from wspct3d_tf.config import Config, save_config
+from wspct3d_tf.config import Config, config_to_dict, save_config
 from wspct3d_tf.data.dataset import KittiDataset
-from wspct3d_tf.errors import CheckpointError
-from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, make_eval_callback
+from wspct3d_tf.errors import CheckpointError, ConfigError
+from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, ResumableBackup, make_eval_callback
 from wspct3d_tf.training.distill_model import DistillationModel
 from wspct3d_tf.training.pipeline import cache_dir_for, make_train_dataset, precompute_teacher_targets
 from wspct3d_tf.training.schedule import make_optimizer
@@ -34,6 +38,9 @@ from wspct3d_tf.training.schedule import make_optimizer
 log = logging.getLogger(__name__)
 
 STUDENT_FILE = "student.keras"
+BACKUP_DIR = "backup"
+LOG_FILE = "training_log.csv"
+MODEL_SECTIONS = ("student", "xyz_map")  # config sections that shape the network (a backup needs them equal)
 
 
 @dataclasses.dataclass
@@ -42,6 +49,8 @@ class TrainResult:
     student_path: Path
     history: dict
     steps: int
+    resumed_epoch: int = 0  # > 0: resumed from RUN_DIR/backup after this many epochs
+    recovered: str | None = None  # what was recovered from a damaged backup
 
 
 def tensorboard_available() -> bool:
@@ -51,9 +60,63 @@ def tensorboard_available() -> bool:
     return importlib.util.find_spec("tensorboard") is not None
 
 
+def run_state(out_dir: str | Path) -> str:
+    """"new", "interrupted" (a backup to resume from) or "finished" (student.keras, no backup)."""
+    out = Path(out_dir)
+    if (out / BACKUP_DIR).is_dir():
+        return "interrupted"
+    return "finished" if (out / STUDENT_FILE).is_file() else "new"
+
+
+def changed_model_keys(cfg: Config, saved: dict) -> list[str]:
+    """Dotted `MODEL_SECTIONS` keys whose value in `cfg` differs from a saved config dict."""
+    now = config_to_dict(cfg)
+    keys = []
+    for section in MODEL_SECTIONS:
+        old, new = saved.get(section) or {}, now[section]
+        keys += [f"{section}.{k}={old.get(k)!r}->{new[k]!r}" for k in new if old.get(k) != new[k]]
+    return keys
+
+
+def check_resume(cfg: Config, out_dir: str | Path) -> None:
+    """Refuse to resume an interrupted run with a config that shapes another model.
+
+    Raises:
+        ConfigError: naming the changed keys (old -> new value).
+    """
+    import yaml
+
+    out = Path(out_dir)
+    saved_path = out / "config.yaml"
+    if run_state(out) != "interrupted" or not saved_path.is_file():
+        return
+    try:
+        saved = yaml.safe_load(saved_path.read_text()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{saved_path}: unreadable ({type(e).__name__}); cannot check the resume") from None
+    changed = changed_model_keys(cfg, saved)
+    if changed:
+        raise ConfigError(f"{out} holds an interrupted run of another model shape ({', '.join(changed)}); "
+                          f"resume it with its own settings ({saved_path}), use another --out, "
+                          "or --force to start it over")
+
+
+def clear_run(out_dir: str | Path) -> None:
+    """Forget an earlier run in this folder (backup, checkpoints, log) so training starts over."""
+    import shutil
+
+    out = Path(out_dir)
+    for sub in (BACKUP_DIR, "checkpoints"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+    (out / LOG_FILE).unlink(missing_ok=True)
+
+
 def plan_epochs(cfg: Config, steps: int | None = None, epochs: int | None = None) -> tuple[int, int]:
     """(epochs, steps_per_epoch) from a step budget or an epoch count (config defaults)."""
     spe = cfg.distill.steps_per_epoch
+    for name, value in (("steps", steps), ("epochs", epochs)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{name} must be >= 1, got {value}")
     if steps is not None:
         spe = max(1, min(spe, steps))
         return max(1, math.ceil(steps / spe)), spe
@@ -100,21 +163,12 @@ def load_teacher_model(teacher):
 
 
 def save_student(student: keras.Model, path: str | Path) -> Path:
-    """Save the student as `.keras`, atomically (temporary file in the same folder, then rename)."""
-    import os
-    import tempfile
+    """Save the student as `.keras`, atomically (`utils.io.atomic_path`: usual file mode, fsynced)."""
+    from wspct3d_tf.utils.io import atomic_path
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".keras", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         student.save(tmp, overwrite=True)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
@@ -122,7 +176,7 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
                   cache_dir: str | Path | None = None, strategy="default", steps: int | None = None,
                   epochs: int | None = None, student: keras.Model | None = None,
                   student_builder=None, extra_callbacks=(), evaluate: bool = True,
-                  verbose: int = 1) -> TrainResult:
+                  verbose: int = 1, force: bool = False) -> TrainResult:
     """Distil the teacher into the student on the training split; save RUN_DIR/student.keras.
 
     Args:
@@ -137,16 +191,18 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
         student_builder: callable() -> student, called inside the strategy scope.
         extra_callbacks: more keras callbacks (tests use one that crashes).
         evaluate: add the KITTI val-AP callback when the val split has labels.
+        force: start over, discarding an interrupted run's backup and log in `out_dir`.
 
     Returns:
         TrainResult (run dir, student path, history dict, optimizer steps done).
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     root = Path(data_root or cfg.data.root)
     cfg.data.root = str(root)
+    if force:
+        clear_run(out)
+    check_resume(cfg, out)  # before anything in the run folder is touched
     cache = cache_dir_for(cfg, root, cache_dir)
-    save_config(cfg, out / "config.yaml")
     module = cfg.student.proposals
     dataset = KittiDataset(root, split=cfg.data.train_split)  # never opens label_2
 
@@ -164,15 +220,18 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
             student = student_builder() if student_builder is not None else build_student_model(cfg)
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
         model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")  # only now: the config is valid and builds a model
 
     if not is_chief(strat):  # other workers write their own copies, never over the chief's files
         out = out / f"worker_{strat.cluster_resolver.task_id}"
         out.mkdir(parents=True, exist_ok=True)
     n_epochs, spe = plan_epochs(cfg, steps, epochs)
+    backup = ResumableBackup(out / BACKUP_DIR, log_file=out / LOG_FILE)
     callbacks = [
-        keras.callbacks.BackupAndRestore(str(out / "backup")),
+        backup,
         AtomicModelCheckpoint(out / "checkpoints"),
-        keras.callbacks.CSVLogger(str(out / "training_log.csv"), append=True),
+        keras.callbacks.CSVLogger(str(out / LOG_FILE), append=True),
     ]
     if tensorboard_available():
         callbacks.append(keras.callbacks.TensorBoard(str(out / "logs"), update_freq="epoch",
@@ -188,4 +247,5 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
         callbacks.append(ProgressLogger(n_epochs, spe))
     hist = model.fit(ds, epochs=n_epochs, steps_per_epoch=spe, callbacks=callbacks, verbose=0, shuffle=False)
     path = save_student(model.student, out / STUDENT_FILE)
-    return TrainResult(out, path, dict(hist.history), int(model.optimizer.iterations.numpy()))
+    return TrainResult(out, path, dict(hist.history), int(model.optimizer.iterations.numpy()),
+                       resumed_epoch=backup.resumed_epoch, recovered=backup.recovered)

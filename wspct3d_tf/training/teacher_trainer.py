@@ -137,6 +137,27 @@ def _as_index(crops) -> CropIndex:
     return crops if isinstance(crops, CropIndex) else load_crop_index(crops)
 
 
+def check_crop_images(index: CropIndex) -> None:
+    """Decode every crop image once before training: a corrupt one would otherwise stop `fit`
+    mid-epoch with a TensorFlow traceback that does not name the file.
+
+    Raises:
+        ImageFormatError: naming the first undecodable file (and how many are bad).
+    """
+    from wspct3d_tf.data.kitti import read_image
+    from wspct3d_tf.errors import ImageFormatError
+
+    bad = []
+    for path in dict.fromkeys(index.paths):
+        try:
+            read_image(path)
+        except ImageFormatError:
+            bad.append(path)
+    if bad:
+        more = f" ({len(bad)} bad crop images in all; first shown)" if len(bad) > 1 else ""
+        raise ImageFormatError(bad[0], f"cannot decode crop image{more}")
+
+
 def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
                   strategy: str = "default", seed: int = 0, callbacks: list | None = None,
                   verbose: int = 2) -> dict:
@@ -166,6 +187,8 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
         train_idx, val_idx = index, _as_index(val_crops)
     else:
         train_idx, val_idx = split_crop_index(index, cfg.val_fraction, seed)
+    for idx in (train_idx, val_idx):
+        check_crop_images(idx)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "train_args.json", {
         "teacher": dataclasses.asdict(cfg), "crops": str(index.folder),

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from pathlib import Path
 
 import keras
@@ -430,16 +429,12 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
 
 
 def save_network(network: keras.Model, path: str | Path) -> None:
-    """Save the UVPM network as `.keras` atomically (temporary file + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.keras")
-    try:
+    """Save the UVPM network as `.keras` atomically (`utils.io.atomic_path`: a unique temporary name,
+    so two runs saving into one folder never share a temporary file)."""
+    from wspct3d_tf.utils.io import atomic_path
+
+    with atomic_path(path) as tmp:
         network.save(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def load_uvpm(path: str | Path) -> keras.Model:
