@@ -47,33 +47,32 @@ def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.evaluation.kitti_eval import run_evaluation
     from wspct3d_tf.evaluation.report import format_table, write_json
 
-    # output paths checked before the (long) evaluation: a folder given as --json, a file as --plot-dir
-    if args.json and Path(args.json).is_dir():
-        raise WSPCT3DError(f"--json {args.json} is a folder; give a file name, e.g. {Path(args.json) / 'ap.json'}")
-    if args.plot_dir and Path(args.plot_dir).exists() and not Path(args.plot_dir).is_dir():
-        raise WSPCT3DError(f"--plot-dir {args.plot_dir} is a file; give a folder")
-    cfg = load_config(args.config).eval
-    if args.metric is None:
-        metrics = list(cfg.metrics)
-    else:
-        metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
     try:
+        # output paths checked before the (long) evaluation: a folder given as --json, a file as --plot-dir
+        if args.json and Path(args.json).is_dir():
+            raise WSPCT3DError(f"--json {args.json} is a folder; give a file name, e.g. {Path(args.json) / 'ap.json'}")
+        if args.plot_dir and Path(args.plot_dir).exists() and not Path(args.plot_dir).is_dir():
+            raise WSPCT3DError(f"--plot-dir {args.plot_dir} is a file; give a folder")
+        cfg = load_config(args.config).eval
+        if args.metric is None:
+            metrics = list(cfg.metrics)
+        else:
+            metrics = ["R11", "R40"] if args.metric == "both" else [args.metric]
         res = run_evaluation(args.label_dir, args.result_dir, args.split, classes=args.classes or cfg.classes,
                              iou_thresholds=args.iou or cfg.iou_thresholds, metrics=metrics,
                              kinds=args.kinds or cfg.kinds, trained_classes=args.trained_classes)
-    except ValueError as e:  # e.g. an unknown class name
-        if isinstance(e, WSPCT3DError):
-            raise
-        raise WSPCT3DError(str(e)) from None
-    print(format_table(res))
-    if args.json:
-        write_json(res, args.json)
-        print(f"wrote {args.json}")
-    if args.plot_dir:
-        from wspct3d_tf.evaluation.plots import save_pr_curves
+        print(format_table(res))
+        if args.json:
+            write_json(res, args.json)
+            print(f"wrote {args.json}")
+        if args.plot_dir:
+            from wspct3d_tf.evaluation.plots import save_pr_curves
 
-        paths = save_pr_curves(res, args.plot_dir)
-        print(f"wrote {len(paths)} PR curves to {args.plot_dir}")
+            paths = save_pr_curves(res, args.plot_dir)
+            print(f"wrote {len(paths)} PR curves to {args.plot_dir}")
+    except (WSPCT3DError, ValueError) as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

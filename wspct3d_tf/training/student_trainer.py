@@ -74,7 +74,8 @@ def changed_model_keys(cfg: Config, saved: dict) -> list[str]:
     keys = []
     for section in MODEL_SECTIONS:
         old, new = saved.get(section) or {}, now[section]
-        keys += [f"{section}.{k}={old.get(k)!r}->{new[k]!r}" for k in new if old.get(k) != new[k]]
+        # keys the saved config lacks (written by an older version) are not counted as changed
+        keys += [f"{section}.{k}={old[k]!r}->{new[k]!r}" for k in new if k in old and old[k] != new[k]]
     return keys
 
 

@@ -11,7 +11,7 @@ Run folder OUT::
     OUT/train_args.json    resolved arguments + TeacherConfig (what this run ran)
     OUT/best.keras         best validation loss so far (atomic writes)
     OUT/last.keras         end of the latest epoch (atomic writes)
-    OUT/backup/            BackupAndRestore: a killed run resumes from its last epoch
+    OUT/backup/            BackupAndRestore (callbacks.ResumableBackup): a killed run resumes from its last epoch
     OUT/logs/              TensorBoard (when the tensorboard package is installed)
     OUT/history.csv        one row per epoch (appended across resumes)
     OUT/teacher.keras      the final teacher (the best-validation weights)
@@ -33,6 +33,7 @@ from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
 from wspct3d_tf.models.teacher import MaskedAngularError, atomic_save_model, build_teacher, load_teacher
+from wspct3d_tf.training.callbacks import ResumableBackup
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
 
@@ -211,7 +212,7 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
     epochs_run: list[int] = []
     record = keras.callbacks.LambdaCallback(on_epoch_end=lambda epoch, logs: epochs_run.append(int(epoch)))
     cbs = [
-        keras.callbacks.BackupAndRestore(str(out / "backup")),
+        ResumableBackup(out / "backup", log_file=out / "history.csv"),  # falls back on a damaged backup
         AtomicModelCheckpoint(out / "best.keras", monitor="val_loss", save_best_only=True),
         AtomicModelCheckpoint(out / "last.keras"),
         keras.callbacks.CSVLogger(str(out / "history.csv"), append=True),
