@@ -462,6 +462,12 @@ def test_resume_with_another_model_shape_is_refused_naming_the_keys(killed_run, 
     with pytest.raises(ConfigError, match=r"student\.crop_size=128->64"):
         train_student(cfg, run, student=tiny_student((64, 512, 5)), **kw)
     assert (run / "config.yaml").read_text() == saved
+    import yaml
+
+    from wspct3d_tf.training.student_trainer import changed_model_keys
+
+    cfg.student.crop_size, cfg.student.proposals = 128, "uvpm"  # proposals feed the model, do not shape it
+    assert changed_model_keys(cfg, yaml.safe_load(saved)) == []
     rc = ts_cli.main(["--config", "variant4", "--set", "student.crop_size=0", "--out", str(run)])  # invalid
     assert rc == 1 and "student.crop_size must be >= 1" in _one_line(capsys.readouterr().err)
     assert (run / "config.yaml").read_text() == saved  # validated before anything was written
@@ -492,6 +498,28 @@ def test_finished_run_is_reported_and_not_retrained(tmp_path, capsys):
     assert rc == 0 and "finished run" in capsys.readouterr().out
     assert (run / "training_log.csv").read_text() == "epoch,loss\n0,1.0\n"
     assert (run / "student.keras").read_bytes() == b"a trained student"
+
+
+def test_force_trains_a_finished_run_again_from_scratch(tmp_path, monkeypatch, capsys):
+    import wspct3d_tf.training.student_trainer as st
+    from wspct3d_tf.cli import train_student as ts_cli
+
+    run = tmp_path / "run"
+    for sub in ("backup", "checkpoints"):
+        (run / sub).mkdir(parents=True)
+    (run / "training_log.csv").write_text("epoch,loss\n0,1.0\n")
+    st.clear_run(run)  # what force=True does first
+    assert sorted(p.name for p in run.iterdir()) == []
+    (run / "student.keras").write_bytes(b"a trained student")
+    calls = []
+
+    def record(cfg, out, **kw):
+        calls.append(kw)
+        return st.TrainResult(Path(out), Path(out) / "student.keras", {}, 3)
+
+    monkeypatch.setattr(st, "train_student", record)
+    assert ts_cli.main(["--config", "variant4", "--force", "--out", str(run)]) == 0
+    assert len(calls) == 1 and calls[0]["force"] is True and "trained 3 steps" in capsys.readouterr().out
 
 
 # --- item 6: nonsense values are one-line errors; duplicated ids are de-duplicated with a warning

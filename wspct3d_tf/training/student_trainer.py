@@ -41,6 +41,7 @@ STUDENT_FILE = "student.keras"
 BACKUP_DIR = "backup"
 LOG_FILE = "training_log.csv"
 MODEL_SECTIONS = ("student", "xyz_map")  # config sections that shape the network (a backup needs them equal)
+NOT_SHAPING = {"student.proposals", "student.attention_dropout", "student.crop_impl"}  # same variables
 
 
 @dataclasses.dataclass
@@ -75,7 +76,8 @@ def changed_model_keys(cfg: Config, saved: dict) -> list[str]:
     for section in MODEL_SECTIONS:
         old, new = saved.get(section) or {}, now[section]
         # keys the saved config lacks (written by an older version) are not counted as changed
-        keys += [f"{section}.{k}={old[k]!r}->{new[k]!r}" for k in new if k in old and old[k] != new[k]]
+        keys += [f"{section}.{k}={old[k]!r}->{new[k]!r}" for k in new
+                 if k in old and old[k] != new[k] and f"{section}.{k}" not in NOT_SHAPING]
     return keys
 
 
