@@ -11,7 +11,7 @@ Run folder OUT::
     OUT/train_args.json    resolved arguments + TeacherConfig (what this run ran)
     OUT/best.keras         best validation loss so far (atomic writes)
     OUT/last.keras         end of the latest epoch (atomic writes)
-    OUT/backup/            BackupAndRestore: a killed run resumes from its last epoch
+    OUT/backup/            BackupAndRestore (callbacks.ResumableBackup): a killed run resumes from its last epoch
     OUT/logs/              TensorBoard (when the tensorboard package is installed)
     OUT/history.csv        one row per epoch (appended across resumes)
     OUT/teacher.keras      the final teacher (the best-validation weights)
@@ -33,6 +33,7 @@ from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
 from wspct3d_tf.models.teacher import MaskedAngularError, atomic_save_model, build_teacher, load_teacher
+from wspct3d_tf.training.callbacks import ResumableBackup
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
 
@@ -137,6 +138,27 @@ def _as_index(crops) -> CropIndex:
     return crops if isinstance(crops, CropIndex) else load_crop_index(crops)
 
 
+def check_crop_images(index: CropIndex) -> None:
+    """Decode every crop image once before training: a corrupt one would otherwise stop `fit`
+    mid-epoch with a TensorFlow traceback that does not name the file.
+
+    Raises:
+        ImageFormatError: naming the first undecodable file (and how many are bad).
+    """
+    from wspct3d_tf.data.kitti import read_image
+    from wspct3d_tf.errors import ImageFormatError
+
+    bad = []
+    for path in dict.fromkeys(index.paths):
+        try:
+            read_image(path)
+        except ImageFormatError:
+            bad.append(path)
+    if bad:
+        more = f" ({len(bad)} bad crop images in all; first shown)" if len(bad) > 1 else ""
+        raise ImageFormatError(bad[0], f"cannot decode crop image{more}")
+
+
 def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
                   strategy: str = "default", seed: int = 0, callbacks: list | None = None,
                   verbose: int = 2) -> dict:
@@ -166,6 +188,8 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
         train_idx, val_idx = index, _as_index(val_crops)
     else:
         train_idx, val_idx = split_crop_index(index, cfg.val_fraction, seed)
+    for idx in (train_idx, val_idx):
+        check_crop_images(idx)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "train_args.json", {
         "teacher": dataclasses.asdict(cfg), "crops": str(index.folder),
@@ -188,7 +212,7 @@ def train_teacher(cfg: TeacherConfig, crops, out: str | Path, val_crops=None,
     epochs_run: list[int] = []
     record = keras.callbacks.LambdaCallback(on_epoch_end=lambda epoch, logs: epochs_run.append(int(epoch)))
     cbs = [
-        keras.callbacks.BackupAndRestore(str(out / "backup")),
+        ResumableBackup(out / "backup", log_file=out / "history.csv"),  # falls back on a damaged backup
         AtomicModelCheckpoint(out / "best.keras", monitor="val_loss", save_best_only=True),
         AtomicModelCheckpoint(out / "last.keras"),
         keras.callbacks.CSVLogger(str(out / "history.csv"), append=True),
