@@ -7,9 +7,10 @@ Pipeline for one frame (DESIGN.md 4.2):
    (`uvpm_features.build_pseudo_cloud`).
 2. The UVPM network (PointNet++ -> votes -> K clusters) predicts per cluster a centre,
    an objectness and a rotation distribution.
-3. Candidates (`candidates`: the vote clusters and the seeds' votes) with objectness > the threshold (calibrated on the training frames, see
-   `uvpm_trainer.calibrate_objectness`) are kept; each centre is projected onto the road
-   plane (bottom centre) and gets the car size (1.45, 1.55, 4.00).
+3. Candidates (`candidates`: the vote clusters and the seeds' votes) with objectness above
+   the threshold (calibrated on the training frames, `uvpm_trainer.calibrate_objectness`)
+   are kept; each centre is projected onto the road plane (bottom centre) and gets the car
+   size (1.45, 1.55, 4.00).
 4. Rotate and align (the paper: "we make the centers rotate and align"), every box:
    initial yaw from UPM's `GeometricRotation` (`uvpm.rotation_source` = "geometric",
    measured better than the network's rotation head, issue 14; "head" keeps the head's
