@@ -358,7 +358,6 @@ class Config:
         unknown_ch = set(self.xyz_map.channels) - {"x", "y", "z", "range", "reflectance", "height"}
         if unknown_ch:
             raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
-<<<<<<< HEAD
         d = self.distill
         for key, value, allowed in (("rotation_loss", d.rotation_loss, ("vs3d", "categorical")),
                                     ("train_anchors", d.train_anchors, ("all", "proposals")),
@@ -367,7 +366,6 @@ class Config:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
         if d.teacher_stages not in (1, 2):
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
-=======
         # sizes and counts a run cannot work with (a 0-step run would still train one step)
         positive = {"student.crop_size": s.crop_size, "student.mask_size": s.mask_size,
                     "student.sa_grid": s.sa_grid, "student.rotation_bins": s.rotation_bins,
@@ -386,7 +384,6 @@ class Config:
         bad_iou = [t for t in self.eval.iou_thresholds if not 0 < t <= 1]
         if bad_iou:
             raise ConfigError(f"{source}: eval.iou_thresholds must be in (0, 1], got {bad_iou}")
->>>>>>> main
         return self
 
 
