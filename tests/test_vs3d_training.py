@@ -41,8 +41,9 @@ def test_three_channel_map_prepare_train_detect_with_all_anchors(synthetic_root,
         n = len(a["score"])
         assert 0 < n <= 48 and np.all(a["score"] > 0.9)  # every anchor > 0.9 (up to max_anchors)
         assert t["target_boxes"].shape == (n, 7) and t["teacher_score"].shape == (n,)
-        # the mask-target box is the anchor's car box, moved by point alignment only along the ground
-        assert np.abs(t["target_boxes"][:, [0, 2]] - a["boxes"][:, [0, 2]]).max() < 3.0
+        # the mask-target box is the anchor's car box, moved by point alignment (onto the plane)
+        np.testing.assert_allclose(t["target_boxes"][:, 3:6], np.tile(cfg.upm.box_size, (n, 1)), atol=1e-5)
+        assert np.abs(t["target_boxes"][:, [0, 2]] - a["boxes"][:, [0, 2]]).max() > 0.05  # it did move
     val = KittiDataset(synthetic_root, split="val")
     fid = val.frame_ids[0]
     for mode in ("all", "proposals"):
