@@ -362,6 +362,7 @@ def test_damaged_cache_entries_are_rebuilt_with_a_warning(syn_root, student, tmp
     from wspct3d_tf.proposals.cache import FrameCache
 
     cfg = _cfg()
+    cfg.distill.detect_anchors = "proposals"  # the detector reads the cached test proposals
     cache_dir = tmp_path / "cache"
     prepare_cache(syn_root, cache_dir, cfg, split="val", modes=("test",))
     ds = KittiDataset(syn_root, split="val")
