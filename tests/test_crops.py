@@ -237,3 +237,67 @@ def test_crop_frame_proposals_on_real_kitti(kitti_sample, kitti_sample_ids):
     np.testing.assert_allclose(crops[0], numpy_crop(image.astype(np.float64), boxes[0], 8), atol=1e-2)
     np.testing.assert_allclose(crops[1][0, 0], image[0, 0], atol=1e-3)  # corners land on the image corners
     np.testing.assert_allclose(crops[1][-1, -1], image[-1, -1], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- proposal-like crops (issue 13)
+
+def test_label_crop_boxes_rules():
+    from wspct3d_tf.data.crops import ProposalCropConfig, label_crop_boxes
+
+    car = np.array([[100.0, 100.0, 200.0, 160.0]])
+    van = np.array([[400.0, 100.0, 500.0, 170.0]])
+    boxes = np.array([
+        [100, 100, 200, 160],   # the car: whole
+        [150, 100, 250, 160],   # half off: IoU 1/3 -> part of a car
+        [600, 100, 700, 160],   # far from everything: background
+        [50, 40, 350, 250],     # holds the whole car but IoU < 0.25: ambiguous, dropped
+        [400, 100, 500, 170],   # the van: ignored, dropped
+        [180, 100, 280, 160],   # IoU 20/180 and 20 % of the car inside: background (boxes offset off a car)
+    ], np.float64)
+    keep, cls, full, az = label_crop_boxes(boxes, car, [0.7], van, ProposalCropConfig())
+    np.testing.assert_array_equal(keep, [True, True, True, False, False, True])
+    np.testing.assert_array_equal(cls[keep], [1, 1, 0, 0])
+    np.testing.assert_array_equal(full[keep], [1, 0, 0, 0])
+    np.testing.assert_allclose(az[[0, 1]], [0.7, 0.7], atol=1e-6)
+    assert np.isnan(az[[2, 5]]).all()
+
+
+def test_proposal_like_boxes_are_car_shaped_and_jittered():
+    from wspct3d_tf.data.crops import ProposalCropConfig, proposal_like_boxes
+
+    cfg = ProposalCropConfig(jitter_per_car=400, offset_per_car=0, partial_per_car=0, context_per_frame=0)
+    car = np.array([[900.0, 400.0, 1000.0, 450.0]])  # 50 px high, far from the image edges
+    b = proposal_like_boxes(car, (2000, 2000), np.random.default_rng(0), cfg)
+    assert len(b) == 400
+    h = b[:, 3] - b[:, 1]
+    aspect = (b[:, 2] - b[:, 0]) / h
+    h0, w0, l0 = cfg.car_size
+    assert (h >= 0.8 * 50 - 1e-6).all() and (h <= 1.3 * 50 + 1e-6).all()
+    assert aspect.min() >= w0 / h0 - 1e-6 and aspect.max() <= (l0 + w0) / h0 * cfg.perspective + 1e-6
+    assert aspect.max() > 2.5 and aspect.min() < 1.3  # side views and end views both occur
+    offset = np.abs((b[:, 0] + b[:, 2]) / 2 - 950.0)
+    car_width = 50 * w0 / h0
+    assert offset.max() <= car_width + 1e-6 and offset.max() > 0.8 * car_width
+    assert np.abs(b[:, 3] - 450.0).max() <= cfg.max_vertical_shift * 50 + 1e-6
+
+
+def test_proposal_crops_use_cached_proposals(synthetic_root, tmp_path):
+    from distill_stubs import prepare_cache
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.data.crops import ProposalCropConfig, generate_crops_from_scenes
+
+    cfg = load_config("variant4")
+    cfg.distill.max_anchors = 32
+    cache = tmp_path / "cache"
+    prepare_cache(synthetic_root, cache, cfg, modes=("train",))
+    pc = ProposalCropConfig(jitter_per_car=1, offset_per_car=0, partial_per_car=0, context_per_frame=0,
+                            proposal_negatives_per_frame=4)
+    plain = generate_crops_from_scenes(synthetic_root, tmp_path / "a", split="train", crop_size=16,
+                                       show_progress=False, proposal_cfg=pc)
+    with_props = generate_crops_from_scenes(synthetic_root, tmp_path / "b", split="train", crop_size=16,
+                                            show_progress=False, proposal_cfg=pc, proposal_cache=cache)
+    assert len(with_props) > len(plain) and (with_props.cls == 0).sum() > (plain.cls == 0).sum()
+    assert np.isfinite(with_props.azimuth[with_props.cls == 1]).all()
+    with pytest.raises(MissingDataError):
+        generate_crops_from_scenes(synthetic_root, tmp_path / "c", split="train", crop_size=16,
+                                   show_progress=False, proposal_cache=tmp_path / "empty")

@@ -25,6 +25,7 @@ SUBCOMMANDS = {
     "export": "export",
     "benchmark": "benchmark",
     "demo": "demo",
+    "diagnose": "diagnose",
 }
 
 

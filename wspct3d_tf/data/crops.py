@@ -451,22 +451,242 @@ def frame_crop_boxes(car_boxes: np.ndarray, car_alpha: np.ndarray, image_shape: 
             np.concatenate(out_full).astype(np.int64), np.concatenate(out_az).astype(np.float32))
 
 
+# --------------------------------------------------------------------------- proposal-like crops
+
+@dataclasses.dataclass
+class ProposalCropConfig:
+    """Crops that look like what the teacher scores: proposals' image boxes (values ours).
+
+    Every box is labelled by its 2D overlap with the labelled 2D boxes only (image-level
+    labels: class, 2D box, alpha), never by a 3D box:
+
+    - IoU >= `positive_iou` with a kept car: a whole car (class 1, full 1, its alpha);
+    - `partial_iou` <= IoU < `positive_iou`: a part of a car (class 1, full 0): the
+      teacher score min(class, full) stays low on boxes that miss a car;
+    - IoU < `partial_iou` and at most `background_max_cover` of any car inside: background;
+    - anything else, and boxes overlapping an ignored object (van, small / truncated /
+      occluded car, DontCare) by IoU >= `ignore_iou`, is left out (ambiguous).
+
+    Box shapes follow the proposals: a car-sized 3D box (`car_size`, UPM's cube) seen at a
+    random yaw projects to a box `(l |sin t| + w |cos t|) / h` times as wide as high, so
+    the crop's aspect is drawn that way, around the 2D box's height (its distance).
+
+    Attributes:
+        jitter_per_car: boxes around each kept car, offset by up to `max_offset` car
+            widths (a car width ~ the 2D box height times w / h) and scaled 0.8-1.3.
+        offset_per_car: boxes pushed `offset_range` car widths off each car (hard negatives).
+        partial_per_car: boxes over one end of the car (a part of it, full = 0).
+        context_per_frame: car-sized boxes at a labelled car's height and road line, moved
+            anywhere along the row or up (buildings, walls, poles, trees, road edges).
+        proposal_negatives_per_frame: background boxes taken from the frame's unsupervised
+            proposals (`generate_crops_from_scenes(proposal_cache=...)`); their car boxes
+            are all kept.
+        perspective: extra width of a projected box for its near face (uniform 1..this).
+    """
+
+    jitter_per_car: int = 8
+    offset_per_car: int = 2
+    partial_per_car: int = 2
+    context_per_frame: int = 16
+    proposal_negatives_per_frame: int = 24
+    max_offset: float = 1.0
+    offset_range: tuple = (1.2, 2.5)
+    scale_range: tuple = (0.8, 1.3)
+    max_vertical_shift: float = 0.15
+    car_size: tuple = (1.45, 1.55, 4.00)  # h, w, l: UPM's car cube (VS3D), not a label
+    perspective: float = 1.15
+    positive_iou: float = 0.5
+    partial_iou: float = 0.25
+    background_max_cover: float = 0.3
+    ignore_iou: float = 0.25
+    min_box_height: float = 20.0
+    max_truncation: float = 0.3
+    max_occlusion: int = 1
+    min_side: float = 8.0
+
+
+def _iou_and_cover(boxes: np.ndarray, objects: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[N, 4], [M, 4] x1y1x2y2 -> IoU [N, M] and area(box & object) / area(object) [N, M]."""
+    if len(objects) == 0 or len(boxes) == 0:
+        z = np.zeros((len(boxes), len(objects)))
+        return z, z
+    cover = _overlap_fraction(boxes, objects)  # [N, M] inter / area(object)
+    area_o = (objects[:, 2] - objects[:, 0]) * (objects[:, 3] - objects[:, 1])
+    area_b = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    inter = cover * area_o[None, :]
+    return inter / np.maximum(area_b[:, None] + area_o[None, :] - inter, 1e-9), cover
+
+
+def label_crop_boxes(boxes, car_boxes, car_alpha, ignore_boxes=None, cfg: ProposalCropConfig | None = None):
+    """Image-level labels of arbitrary boxes by 2D overlap (rules: `ProposalCropConfig`).
+
+    Args:
+        boxes: [N, 4] x1, y1, x2, y2 candidate crop boxes.
+        car_boxes: [M, 4] the kept cars' 2D boxes; car_alpha: [M] their alpha.
+        ignore_boxes: [K, 4] objects neither car nor background (vans, DontCare, ...).
+
+    Returns:
+        keep [N] bool (unambiguous), cls [N] int64, full [N] int64, azimuth [N] float32
+        (NaN for background; values of dropped boxes are meaningless).
+    """
+    cfg = cfg or ProposalCropConfig()
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    car_boxes = np.asarray(car_boxes, np.float64).reshape(-1, 4)
+    car_alpha = np.asarray(car_alpha, np.float64).reshape(-1)
+    ign = np.zeros((0, 4)) if ignore_boxes is None else np.asarray(ignore_boxes, np.float64).reshape(-1, 4)
+    n = len(boxes)
+    iou, cover = _iou_and_cover(boxes, car_boxes)
+    best = iou.argmax(1) if len(car_boxes) else np.zeros(n, np.int64)
+    best_iou = iou.max(1) if len(car_boxes) else np.zeros(n)
+    max_cover = cover.max(1) if len(car_boxes) else np.zeros(n)
+    ign_iou = _iou_and_cover(boxes, ign)[0].max(1) if len(ign) else np.zeros(n)
+    positive = best_iou >= cfg.positive_iou
+    partial = ~positive & (best_iou >= cfg.partial_iou)
+    background = (best_iou < cfg.partial_iou) & (max_cover <= cfg.background_max_cover)
+    keep = (positive | partial | background) & (positive | (ign_iou < cfg.ignore_iou))
+    cls = (positive | partial).astype(np.int64)
+    full = positive.astype(np.int64)
+    az = np.where(cls == 1, car_alpha[best] if len(car_boxes) else np.nan, np.nan).astype(np.float32)
+    return keep, cls, full, az
+
+
+def _car_shaped(cx, bottom, height, rng, cfg: ProposalCropConfig) -> np.ndarray:
+    """Boxes [N, 4] of car-sized 3D boxes at a random yaw: centre x, bottom y, height given."""
+    h, w, l = cfg.car_size
+    t = rng.uniform(-np.pi, np.pi, len(cx))
+    aspect = (l * np.abs(np.sin(t)) + w * np.abs(np.cos(t))) / h * rng.uniform(1.0, cfg.perspective, len(cx))
+    width = height * aspect
+    return np.stack([cx - width / 2, bottom - height, cx + width / 2, bottom], -1)
+
+
+def proposal_like_boxes(car_boxes: np.ndarray, image_shape: tuple[int, int], rng: np.random.Generator,
+                        cfg: ProposalCropConfig | None = None) -> np.ndarray:
+    """Unlabelled candidate boxes shaped like proposals around and away from the cars (2D boxes only).
+
+    Returns:
+        [N, 4] float64 x1, y1, x2, y2, clipped to the image (label them with `label_crop_boxes`).
+    """
+    cfg = cfg or ProposalCropConfig()
+    hgt, wid = image_shape
+    cars = np.asarray(car_boxes, np.float64).reshape(-1, 4)
+    out = []
+    if len(cars):
+        bh = cars[:, 3] - cars[:, 1]
+        cw = bh * cfg.car_size[1] / cfg.car_size[0]  # one car width in pixels at that distance
+        cx = (cars[:, 0] + cars[:, 2]) / 2
+
+        def around(k, lo, hi, sign_random):
+            m = len(cars)
+            mag = rng.uniform(lo, hi, (m, k))
+            if sign_random:
+                mag = mag * np.where(rng.uniform(size=(m, k)) < 0.5, -1.0, 1.0)
+            x = (cx[:, None] + mag * cw[:, None]).reshape(-1)
+            bottom = (cars[:, 3:4] + rng.uniform(-1, 1, (m, k)) * cfg.max_vertical_shift * bh[:, None]).reshape(-1)
+            height = (bh[:, None] * rng.uniform(*cfg.scale_range, (m, k))).reshape(-1)
+            return _car_shaped(x, bottom, height, rng, cfg)
+
+        if cfg.jitter_per_car:
+            out.append(around(cfg.jitter_per_car, -cfg.max_offset, cfg.max_offset, False))
+        if cfg.offset_per_car:
+            out.append(around(cfg.offset_per_car, *cfg.offset_range, True))
+        if cfg.partial_per_car:
+            m, k = len(cars), cfg.partial_per_car
+            bw = cars[:, 2] - cars[:, 0]
+            frac = rng.uniform(0.3, 0.6, (m, k))
+            left = rng.uniform(size=(m, k)) < 0.5
+            x1 = np.where(left, cars[:, 0:1], cars[:, 2:3] - frac * bw[:, None])
+            out.append(np.stack([x1, np.broadcast_to(cars[:, 1:2], (m, k)), x1 + frac * bw[:, None],
+                                 np.broadcast_to(cars[:, 3:4], (m, k))], -1).reshape(-1, 4))
+    nc = cfg.context_per_frame
+    if nc:
+        if len(cars):  # a car's height and road line, anywhere along the row, sometimes lifted
+            j = rng.integers(0, len(cars), nc)
+            height = (cars[j, 3] - cars[j, 1]) * rng.uniform(*cfg.scale_range, nc)
+            lift = np.where(rng.uniform(size=nc) < 0.3, rng.uniform(0.3, 1.5, nc), 0.0) * height
+            bottom = cars[j, 3] - lift
+        else:
+            height = rng.uniform(25.0, max(26.0, 0.4 * hgt), nc)
+            bottom = rng.uniform(0.5 * hgt, hgt, nc)
+        out.append(_car_shaped(rng.uniform(0, wid, nc), bottom, height, rng, cfg))
+    if not out:
+        return np.zeros((0, 4))
+    boxes = np.concatenate(out)
+    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, wid - 1)  # proposals' image boxes are clipped too
+    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, hgt - 1)
+    ok = ((boxes[:, 2] - boxes[:, 0]) >= cfg.min_side) & ((boxes[:, 3] - boxes[:, 1]) >= cfg.min_side)
+    return boxes[ok]
+
+
+def split_label_objects(labels, cfg, classes=("Car",)):
+    """Kept cars (box, alpha) and the boxes to ignore, from a frame's `ObjectLabels` (2D fields only)."""
+    is_car = np.isin(labels.type, list(classes))
+    h_px = labels.bbox[:, 3] - labels.bbox[:, 1]
+    keep = (is_car & (h_px >= cfg.min_box_height) & (labels.truncated <= cfg.max_truncation)
+            & (labels.occluded <= cfg.max_occlusion))
+    ignore = ~keep & (labels.type != "Pedestrian") & (labels.type != "Cyclist")  # vans, DontCare, hard cars
+    return labels.bbox[keep], labels.alpha[keep], labels.bbox[ignore]
+
+
+def proposal_crop_boxes(labels, image_shape, rng, cfg: ProposalCropConfig | None = None, proposal_boxes=None,
+                        classes=("Car",)):
+    """One frame's proposal-like crop boxes and their image-level labels.
+
+    Args:
+        labels: the frame's `ObjectLabels` (only type, truncated, occluded, alpha, bbox are read).
+        image_shape: (H, W).
+        rng: numpy generator.
+        proposal_boxes: [P, 4] image boxes of the frame's unsupervised proposals, or None.
+
+    Returns:
+        boxes [C, 4] float32; cls [C]; full [C]; azimuth [C] (NaN for background).
+    """
+    cfg = cfg or ProposalCropConfig()
+    cars, alpha, ignore = split_label_objects(labels, cfg, classes)
+    boxes = proposal_like_boxes(cars, image_shape, rng, cfg)
+    keep, cls, full, az = label_crop_boxes(boxes, cars, alpha, ignore, cfg)
+    parts = [(boxes[keep], cls[keep], full[keep], az[keep])]
+    if proposal_boxes is not None and len(proposal_boxes):
+        pb = np.asarray(proposal_boxes, np.float64).reshape(-1, 4)
+        pk, pc, pf, pa = label_crop_boxes(pb, cars, alpha, ignore, cfg)
+        car_idx = np.nonzero(pk & (pc == 1))[0]
+        bg_idx = np.nonzero(pk & (pc == 0))[0]
+        bg_idx = rng.permutation(bg_idx)[: cfg.proposal_negatives_per_frame]
+        sel = np.sort(np.concatenate([car_idx, bg_idx]))
+        parts.append((pb[sel], pc[sel], pf[sel], pa[sel]))
+    return (np.concatenate([p[0] for p in parts]).astype(np.float32), np.concatenate([p[1] for p in parts]),
+            np.concatenate([p[2] for p in parts]), np.concatenate([p[3] for p in parts]).astype(np.float32))
+
+
+CROP_STYLES = ("proposals", "centred")
+
+
 def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: str | None = "train",
                                seed: int = 0, crop_size: int = 64, cfg: CropGenConfig | None = None,
-                               classes: tuple = ("Car",), show_progress: bool = True) -> CropIndex:
+                               classes: tuple = ("Car",), show_progress: bool = True,
+                               style: str = "proposals", proposal_cfg: ProposalCropConfig | None = None,
+                               proposal_cache: str | Path | None = None,
+                               proposal_module: str = "upm") -> CropIndex:
     """Build a crop folder from a labelled KITTI-format scene folder (synthetic scenes).
 
-    Uses `label_2` only as image-level crop labels (class, whole/partial, alpha), the
-    stand-in for Pascal3D+/ImageNet crops; see the module docstring.
+    Uses `label_2` only as image-level crop labels (class, whole/partial, alpha of 2D
+    boxes), the stand-in for Pascal3D+/ImageNet crops; see the module docstring. No 3D
+    field of a label is read.
 
     Args:
         data_root: KITTI-format root with training/{image_2,label_2,calib,velodyne}.
-        out: output crop folder (created); crops are `NNNNNN_KK.png`.
+        out: output crop folder (created); crops are `NNNNNN_KKK.png`.
         split: ImageSets split name, or None for all frames.
         seed: seeds the crop boxes.
         crop_size: saved crop side (the pipeline resizes anyway).
-        cfg: generation settings.
+        cfg: settings of the "centred" style.
         classes: label types counted as cars.
+        style: "proposals" (default: boxes shaped and placed like proposals, hard
+            negatives; `ProposalCropConfig`) or "centred" (square crops centred on the
+            cars, random background: `CropGenConfig`).
+        proposal_cfg: settings of the "proposals" style.
+        proposal_cache: a prepared cache folder; with it, the image boxes of the frames'
+            training-mode proposals (unsupervised) become crop locations too.
+        proposal_module: which cached proposals ("upm" or "uvpm").
 
     Returns:
         The validated index of the written folder.
@@ -477,7 +697,10 @@ def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: st
     from wspct3d_tf.utils.io import atomic_write_bytes
     from wspct3d_tf.utils.progress import progress
 
+    if style not in CROP_STYLES:
+        raise ValueError(f"crop style must be one of {CROP_STYLES}, got {style!r}")
     cfg = cfg or CropGenConfig()
+    pcfg = proposal_cfg or ProposalCropConfig()
     ds = KittiDataset(data_root, split=split, require_images=True)
     if not ds.has_labels:
         raise MissingDataError(f"{Path(data_root) / 'training' / 'label_2'}: crop generation needs "
@@ -490,12 +713,17 @@ def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: st
     for fid in frames:
         image = ds.image(fid)
         labels = ds.labels(fid)
-        is_car = np.isin(labels.type, list(classes))
-        h_px = labels.bbox[:, 3] - labels.bbox[:, 1]
-        keep = (is_car & (h_px >= cfg.min_box_height) & (labels.truncated <= cfg.max_truncation)
-                & (labels.occluded <= cfg.max_occlusion))
-        boxes, c, f, a = frame_crop_boxes(labels.bbox[keep], labels.alpha[keep], image.shape[:2], rng, cfg,
-                                          avoid_boxes=labels.bbox)
+        if style == "proposals":
+            boxes, c, f, a = proposal_crop_boxes(labels, image.shape[:2], rng, pcfg,
+                                                 _cached_proposal_boxes(proposal_cache, proposal_module, fid),
+                                                 classes)
+        else:
+            is_car = np.isin(labels.type, list(classes))
+            h_px = labels.bbox[:, 3] - labels.bbox[:, 1]
+            keep = (is_car & (h_px >= cfg.min_box_height) & (labels.truncated <= cfg.max_truncation)
+                    & (labels.occluded <= cfg.max_occlusion))
+            boxes, c, f, a = frame_crop_boxes(labels.bbox[keep], labels.alpha[keep], image.shape[:2], rng, cfg,
+                                              avoid_boxes=labels.bbox)
         if len(boxes) == 0:
             continue
         crops = crop_proposals(image, boxes, crop_size).numpy()  # [C, S, S, 3] float32
@@ -514,3 +742,16 @@ def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: st
         raise DataFormatError(Path(data_root), "no crops could be generated (no frames or no usable cars)")
     write_crop_index(out, files, np.concatenate(cls), np.concatenate(full), np.concatenate(az))
     return load_crop_index(out)
+
+
+def _cached_proposal_boxes(cache, module: str, frame_id: str):
+    """Image boxes of a frame's cached training-mode proposals (None without a cache)."""
+    if cache is None:
+        return None
+    from wspct3d_tf.proposals.cache import FrameCache
+
+    props = FrameCache(cache).load_proposals(module, "train", frame_id)
+    if props is None:
+        raise MissingDataError(f"proposals not cached: {FrameCache(cache).proposals_path(module, 'train', frame_id)} "
+                               "(run tools/prepare_data.py before cutting crops at proposals)")
+    return props.image_boxes

@@ -4,8 +4,14 @@ For each requested variant: train the student (or reuse a finished run folder),
 detect on the val split, evaluate (R11 and R40, IoU 0.3 and 0.5), and print the rows
 of the tables next to the paper's. Two reference rows are always added so users see
 what distillation buys: the *untrained* student (same architecture, random weights)
-and the *raw proposals* (cached test proposals as detections, score = density score /
-objectness).
+and the *raw proposals* (cached test proposals as detections, ranked by the best
+label-free score we have: the order of the proposal module's own NMS, UPM votes x D_c x
+face fit, UVPM objectness x D_c; not the density score, which is ~1 for hundreds of
+anchors a frame).
+
+Student rows come first with the paper's yaw (the student's own rotation, VS3D), then
+the same student with the diagnostic yaw modes (`snapped`, `geometric`, `proposal`),
+named "(diagnostic)".
 
 Tables are written as Markdown and JSON (atomic).
 """
@@ -116,12 +122,59 @@ def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: P
     return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
 
-def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:
-    """Raw cached test proposals as detections (score = density score / objectness)."""
-    from wspct3d_tf.inference.detector import proposal_detections
+PAPER_ROTATION = "student"  # the paper's method: the student's own yaw (VS3D)
+DIAGNOSTIC_ROTATIONS = ("snapped", "geometric", "proposal")
 
-    dets = {fid: proposal_detections(val, fid, cfg, cache_dir, module) for fid in val.frame_ids}
-    return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
+
+def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
+                  results_dir: Path | None = None, modes=None) -> list[Row]:
+    """One row per detection yaw: the config's first (its results written), then the others.
+
+    The paper's yaw is named "(paper's method)", the others "(diagnostic)".
+    """
+    first = cfg.distill.detect_rotation
+    modes = list(modes or (PAPER_ROTATION,) + DIAGNOSTIC_ROTATIONS)
+    modes = [first] + [m for m in modes if m != first]
+    rows = []
+    for k, m in enumerate(modes):
+        tag = "paper's method, VS3D" if m == PAPER_ROTATION else "diagnostic"
+        rows.append(student_row(f"{name}, rotation {m} ({tag})", student, cfg, val, cache_dir, proposer,
+                                results_dir=results_dir if k == 0 else None, rotation=m))
+    return rows
+
+
+def nms_rank_scores(count: int) -> np.ndarray:
+    """Scores [count] that keep the cached NMS order: 1 for the first, down to 0.1 for the last.
+
+    Test proposals are cached in the order of their module's own NMS (UPM: votes x D_c x
+    face fit; UVPM: objectness x D_c), the best label-free ranking we have; the values stay
+    above the detector's `min_score` (0.05) so that no proposal is dropped for its rank.
+    """
+    if count <= 1:
+        return np.ones(count, np.float64)
+    return 1.0 - 0.9 * np.arange(count) / (count - 1)
+
+
+def ranked_proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache_dir: Path, module: str):
+    """A frame's raw test proposals as detections, ranked by `nms_rank_scores` (own yaw and alignment)."""
+    from wspct3d_tf.geometry.angles import rotation_y_to_local
+    from wspct3d_tf.geometry.boxes import Box3D
+    from wspct3d_tf.inference.detector import decode_detections
+    from wspct3d_tf.training.pipeline import load_proposals
+
+    props = load_proposals(Path(cache_dir), module, "test", frame_id)
+    b = props.boxes.astype(np.float64)
+    local = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else np.zeros(0)
+    score = nms_rank_scores(len(props))
+    return decode_detections(props, score, local, dataset.calib(frame_id), dataset.image_shape(frame_id), cfg,
+                             score_override=score)
+
+
+def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:
+    """Raw cached test proposals as detections, ranked by their module's own NMS order (label-free)."""
+    dets = {fid: ranked_proposal_detections(val, fid, cfg, cache_dir, module) for fid in val.frame_ids}
+    rank = "votes x D_c x fit" if module == "upm" else "objectness x D_c"
+    return Row(f"{name} (ranked by {rank})", row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
 
 def untrained_student(cfg: Config):
@@ -179,12 +232,7 @@ def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, s
             student = load_student(student)
         val = KittiDataset(data_root, split=cfg.data.val_split)
         proposer = _uvpm_proposer(uvpm_model, cfg) if cfg.student.proposals == "uvpm" else None
-        rows.append(student_row(f"variant {v} (ours, rotation {cfg.distill.detect_rotation})", student, cfg, val,
-                                cache, proposer, run / "results"))
-        for mode in ("student", "snapped", "geometric", "proposal"):
-            if mode != cfg.distill.detect_rotation:
-                rows.append(student_row(f"variant {v}: rotation {mode}", student, cfg, val, cache, proposer,
-                                        rotation=mode))
+        rows += rotation_rows(f"variant {v} (ours)", student, cfg, val, cache, proposer, run / "results")
         if baselines:
             if len([r for r in rows if r.name.startswith("untrained")]) == 0:
                 rows.append(student_row(f"untrained student (variant {v})", untrained_student(cfg), cfg, val,

@@ -3,13 +3,19 @@
 Stages, each skipped when its marker `OUT/stages/NAME.done` exists (resumable)::
 
     synthetic   generate a small synthetic KITTI folder (OUT/data)
-    crops       image-level teacher crops from the train scenes (OUT/crops)
-    teacher     train the teacher briefly (OUT/teacher/teacher.keras)
-    prepare     XYZ maps, planes, UPM proposals (train: training mode, val: test mode)
+    prepare     XYZ maps, planes, UPM proposals (train: training mode, val: test mode; label-free)
+    crops       image-level teacher crops from the train scenes, shaped and placed like
+                proposals (OUT/crops; 2D boxes, class and alpha only)
+    teacher     train the teacher (OUT/teacher/teacher.keras)
     uvpm        (variant 5) train UVPM briefly, cache its proposals
     student     distil the teacher into the student (OUT/student, label_2 never read)
-    evaluate    detect on val, KITTI AP of the student, the untrained student and the
-                raw proposals -> OUT/table.md, OUT/table.json, OUT/results/
+    diagnose    the training signal against the labels (diagnosis only): teacher precision
+                and viewpoint error, sampling, student yaw -> OUT/diagnosis.json, printed
+    oracle      (only with `DemoSize.oracle`) an ORACLE student trained from the labels in
+                place of the teacher (OUT/oracle_cache, OUT/oracle_student), rows "ORACLE"
+    evaluate    detect on val, KITTI AP of the student (first row: its own yaw, the paper's
+                method; then diagnostic yaw rows), the untrained student and the raw
+                proposals -> OUT/table.md, OUT/table.json, OUT/results/
     pictures    BEV + image overlays of a few val frames (OUT/pictures/)
 
 Sizes are chosen for 2 CPU cores (small crops, few steps); `quick` shrinks them
@@ -33,10 +39,11 @@ from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 
 log = logging.getLogger(__name__)
 
-# Detection yaw rows of the table (Detector rotation modes; the first row uses the config's).
-ROTATION_ROWS = ("student", "snapped", "geometric", "proposal")
+# The paper's method: the student's own yaw (VS3D); the table's first row, then the diagnostic yaw rows.
+PAPER_ROTATION = "student"
 
-STAGES = ("synthetic", "crops", "teacher", "prepare", "uvpm", "student", "evaluate", "pictures")
+STAGES = ("synthetic", "prepare", "crops", "teacher", "uvpm", "student", "diagnose", "oracle", "evaluate",
+          "pictures")
 
 
 @dataclasses.dataclass
@@ -47,20 +54,20 @@ class DemoSize:
     teacher_epochs: int = 8
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-3            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
+    teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     uvpm_epochs: int = 3
     student_steps: int = 200          # measured: 60 steps on 24 frames gave an unstable margin over raw UPM
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
-    # Detection yaw, measured on 40 synthetic val frames (AP3D@0.5 R11 moderate, snapped with 2 / 4
-    # directions vs VS3D's student yaw): v4 200 steps on 40 train frames (around the proposal yaw)
-    # 64.7 / 39.2 vs 5.6; v5 60 steps (around the points' yaw) 44.1 / 10.7 vs 1.4 (raw UPM 28.1,
-    # raw UVPM 16.1).
-    detect_rotation: str = "snapped"
+    # Detection yaw: the paper's method (the student's own yaw, VS3D); the table adds `snapped`,
+    # `geometric` and `proposal` as diagnostic rows.
+    detect_rotation: str = PAPER_ROTATION
     snap_directions: int = 2
     pictures: int = 3            # val frames drawn
     picture_boxes: int = 8       # best-scoring detections drawn per picture
+    oracle: bool = False         # also train an ORACLE student (labels as teacher; an upper bound, labelled)
 
 
 QUICK = DemoSize(frames=8, teacher_epochs=2, uvpm_epochs=1, student_steps=6, pictures=1)
@@ -129,8 +136,11 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
     def crops():
         from wspct3d_tf.data.crops import generate_crops_from_scenes
 
+        # Crop locations include the train frames' UPM proposals (unsupervised, cached by
+        # `prepare`), labelled by 2D-box overlap only: the teacher learns on what it scores.
         generate_crops_from_scenes(data, out / "crops", split=cfg.data.train_split, seed=seed,
-                                   crop_size=cfg.teacher.crop_size)
+                                   crop_size=cfg.teacher.crop_size, style=size.teacher_crops,
+                                   proposal_cache=cache if size.teacher_crops == "proposals" else None)
 
     def teacher():
         from wspct3d_tf.training.teacher_trainer import train_teacher
@@ -171,19 +181,38 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
         train_student(cfg, out / "student", teacher=teacher_path, data_root=data, cache_dir=cache,
                       steps=size.student_steps, evaluate=False)
 
+    def diagnose():
+        from wspct3d_tf.evaluation.diagnosis import diagnose as diagnose_signal
+        from wspct3d_tf.evaluation.diagnosis import format_summary
+
+        rep = diagnose_signal(KittiDataset(data, split=cfg.data.train_split), cache, cfg,
+                              student=out / "student" / "student.keras")
+        atomic_write_json(out / "diagnosis.json", rep)
+        stream.write(format_summary(rep, "signal diagnosis (train proposals; labels read for diagnosis only)"))
+
+    def oracle():
+        from wspct3d_tf.evaluation.diagnosis import write_oracle_cache
+        from wspct3d_tf.training.student_trainer import train_student
+
+        oracle_cache = write_oracle_cache(KittiDataset(data, split=cfg.data.train_split), cache,
+                                          out / "oracle_cache", cfg, stream=stream)
+        train_student(cfg, out / "oracle_student", teacher=None, data_root=data, cache_dir=oracle_cache,
+                      steps=size.student_steps, evaluate=False)
+
     def evaluate():
-        from wspct3d_tf.inference.ablation import (paper_rows, proposals_row, student_row, untrained_student,
-                                                   write_tables)
+        from wspct3d_tf.inference.ablation import (paper_rows, proposals_row, rotation_rows, student_row,
+                                                   untrained_student, write_tables)
         from wspct3d_tf.inference.detector import load_student
 
         val = KittiDataset(data, split=cfg.data.val_split)
         trained = load_student(out / "student" / "student.keras")
         name = f"variant {variant} student ({size.student_steps} steps)"
-        mode = cfg.distill.detect_rotation
-        rows = [student_row(f"{name}, rotation {mode}", trained, cfg, val, cache,
-                            results_dir=out / "results" / "data")]
-        rows += [student_row(f"{name}, rotation {m}" + (" (VS3D)" if m == "student" else ""), trained, cfg,
-                             val, cache, rotation=m) for m in ROTATION_ROWS if m != mode]
+        # First row: the configured yaw (default the paper's, the student's own), its results kept.
+        rows = rotation_rows(name, trained, cfg, val, cache, results_dir=out / "results" / "data")
+        if size.oracle and (out / "oracle_student" / "student.keras").is_file():
+            rows += rotation_rows(f"ORACLE teacher (labels): variant {variant} student ({size.student_steps} steps)",
+                                  load_student(out / "oracle_student" / "student.keras"), cfg, val, cache,
+                                  modes=(cfg.distill.detect_rotation, "snapped"))
         untrained = untrained_student(cfg)
         rows += [student_row(f"untrained student, rotation {m}", untrained, cfg, val, cache, rotation=m)
                  for m in ("student", "snapped")]
@@ -211,10 +240,13 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
                                               if len(det) else "student (none)")])
             save_picture(out / "pictures" / f"{fid}.png", pic)
 
-    order = [("synthetic", synthetic), ("crops", crops), ("teacher", teacher), ("prepare", prepare)]
+    order = [("synthetic", synthetic), ("prepare", prepare), ("crops", crops), ("teacher", teacher)]
     if cfg.student.proposals == "uvpm":
         order.append(("uvpm", uvpm))
-    order += [("student", student), ("evaluate", evaluate), ("pictures", pictures)]
+    order += [("student", student), ("diagnose", diagnose)]
+    if size.oracle:
+        order.append(("oracle", oracle))
+    order += [("evaluate", evaluate), ("pictures", pictures)]
     for name, fn in order:
         st.run(name, fn)
     total = time.perf_counter() - t0

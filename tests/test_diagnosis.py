@@ -1,0 +1,205 @@
+"""Signal diagnosis (issue 13): matching, statistics by hand, oracle teacher cache, CLI; fair baselines."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from distill_stubs import prepare_cache, tiny_teacher
+from wspct3d_tf.config import Config, load_config, save_config
+from wspct3d_tf.data.kitti import ObjectLabels
+from wspct3d_tf.evaluation import diagnosis as dg
+
+
+def _labels(types, xz, alpha):
+    m = len(types)
+    loc = np.zeros((m, 3))
+    loc[:, 0], loc[:, 2] = np.asarray(xz, float).T
+    return ObjectLabels(type=np.array(types, dtype="<U16"), truncated=np.zeros(m), occluded=np.zeros(m, np.int64),
+                        alpha=np.asarray(alpha, float), bbox=np.tile([0.0, 0.0, 10.0, 10.0], (m, 1)),
+                        dimensions=np.tile([1.5, 1.6, 4.0], (m, 1)), location=loc, rotation_y=np.zeros(m),
+                        score=np.zeros(m))
+
+
+def _boxes(xz):
+    b = np.zeros((len(xz), 7))
+    b[:, 0], b[:, 2] = np.asarray(xz, float).T
+    b[:, 3:6] = [1.45, 1.55, 4.0]
+    return b
+
+
+def test_nearest_label_counts_cars_and_vans_only():
+    labels = _labels(["Car", "Pedestrian", "Van"], [(0, 10), (5, 10), (10, 20)], [0.1, 0.2, 0.3])
+    d, j = dg.nearest_label(_boxes([(0, 11), (5, 10), (10, 23)]), labels)
+    np.testing.assert_allclose(d, [1.0, 5.0, 3.0])  # the pedestrian at 0 m does not count
+    np.testing.assert_array_equal(j, [0, 0, 2])
+    d, j = dg.nearest_label(_boxes([(0, 0)]), _labels(["Cyclist"], [(0, 0)], [0.0]))
+    assert np.isinf(d).all() and (j == -1).all()
+
+
+def test_angle_stats_hand_values():
+    err = dg.angle_error(np.radians([10, 170, -170, 45]), np.radians([0, 0, 170, 0]))
+    np.testing.assert_allclose(np.degrees(err), [10, 170, 20, 45], atol=1e-9)
+    s = dg.angle_stats(err)
+    assert s["n"] == 4 and s["median_deg"] == pytest.approx(32.5)
+    assert s["within_30deg"] == pytest.approx(0.5)
+    assert s["median_mod_pi_deg"] == pytest.approx(15.0)  # 10, 10, 20, 45 -> median 15
+
+
+def test_calibration_error_hand_value():
+    prob = np.array([0.05, 0.05, 0.95, 0.95])
+    pos = np.array([0.0, 0.0, 1.0, 0.0])
+    # bin 0: mean 0.05 vs 0 -> 0.05 x 1/2; bin 9: 0.95 vs 0.5 -> 0.45 x 1/2
+    assert dg.calibration_error(prob, pos) == pytest.approx(0.25)
+
+
+def test_summarise_hand_computed():
+    cfg = Config()
+    cfg.distill.num_positives, cfg.distill.num_negatives = 2, 2
+    recs = [
+        {"frame": "a", "n": 4, "distance": np.array([0.5, 1.5, 3.0, 9.0]), "alpha": np.array([0.0, 1.0, 2.0, 0.0]),
+         "cars": 2, "cars_found": 1, "teacher_score": np.array([0.9, 0.8, 0.75, 0.1]),
+         "teacher_viewpoint": np.array([0.0, 1.0 + math.radians(40), 0.0, 0.0])},
+        {"frame": "b", "n": 2, "distance": np.array([1.0, 10.0]), "alpha": np.array([3.0, 0.0]),
+         "cars": 1, "cars_found": 1, "teacher_score": np.array([0.5, 0.2]), "teacher_viewpoint": np.zeros(2)},
+    ]
+    rep = dg.summarise(recs, cfg)
+    p = rep["proposals"]
+    assert p["total"] == 6 and p["per_frame_mean"] == 3.0 and p["recall_2m"] == pytest.approx(2 / 3)
+    t = rep["teacher"]
+    assert t["high"] == 3 and t["precision_high"] == pytest.approx(2 / 3)  # 0.75 at 3 m is false
+    assert t["positives_scored_high"] == pytest.approx(2 / 3)  # positives 0.5, 1.5 (a), 1.0 (b)
+    v = t["viewpoint_true_positives"]
+    assert v["n"] == 2 and v["median_deg"] == pytest.approx(20.0) and v["within_30deg"] == pytest.approx(0.5)
+    bands = {b["band"]: b for b in t["bands"]}
+    assert bands["0.7-0.9"]["n"] == 2 and bands["0.7-0.9"]["precision"] == pytest.approx(0.5)
+    assert bands["0.4-0.7"]["n"] == 1 and bands["0.9-1.0"]["precision"] == 1.0
+    s = rep["sampling"]
+    # frame a: 2 of 3 positives fit 2 slots, 1 negative; frame b: 0 positives, 1 negative -> 4 of 8 slots used
+    assert s["positives_per_frame"] == 1.0 and s["negatives_per_frame"] == 1.0 and s["padded_share"] == 0.5
+    assert s["true_positives_per_frame"] == 1.0
+    assert "teacher s > 0.7" in dg.format_summary(rep)
+
+
+def _small_cfg(root) -> Config:
+    cfg = load_config("variant4")
+    cfg.data.root = str(root)
+    cfg.distill.max_anchors = 32
+    return cfg
+
+
+@pytest.fixture
+def prepared(synthetic_root, tmp_path):
+    cfg = _small_cfg(synthetic_root)
+    cache = tmp_path / "cache"
+    prepare_cache(synthetic_root, cache, cfg, modes=("train",))
+    return cfg, cache
+
+
+def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.training.pipeline import (load_proposals, load_teacher_targets, precompute_teacher_targets,
+                                              select_train_proposals)
+
+    cfg, cache = prepared
+    ds = KittiDataset(synthetic_root, split="train")
+    precompute_teacher_targets(tiny_teacher(cfg.teacher.crop_size), ds, cache, cfg, "upm", show_progress=False)
+    rep = dg.diagnose(ds, cache, cfg, "upm")
+    assert rep["oracle_teacher"] is False and rep["proposals"]["total"] > 0 and "teacher" in rep
+    with pytest.raises(ConfigError):
+        dg.write_oracle_cache(ds, cache, cache, cfg, "upm")
+    oracle = dg.write_oracle_cache(ds, cache, tmp_path / "oracle", cfg, "upm", stream=open("/dev/null", "w"))
+    assert dg.is_oracle_cache(oracle) and not dg.is_oracle_cache(cache)
+    n_near = 0
+    for fid in ds.frame_ids:  # the written files are what the training reader takes, with label values
+        props = select_train_proposals(load_proposals(oracle, "upm", "train", fid), cfg, "upm")
+        t = load_teacher_targets(oracle, "upm", fid, props)
+        d, j = dg.nearest_label(props.boxes, ds.labels(fid))
+        near = d <= dg.ORACLE_RADIUS_M
+        n_near += int(near.sum())
+        np.testing.assert_allclose(t["teacher_score"], np.where(near, 0.95, 0.05), atol=1e-6)
+        np.testing.assert_allclose(t["teacher_viewpoint"][near], ds.labels(fid).alpha[j[near]], atol=1e-5)
+    assert n_near > 0
+    orep = dg.diagnose(ds, oracle, cfg, "upm")
+    assert orep["oracle_teacher"] is True
+    assert orep["teacher"]["precision_high"] == 1.0  # within 1 m is within 2 m
+    assert orep["teacher"]["viewpoint_true_positives"]["median_deg"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_diagnose_cli_writes_json(synthetic_root, prepared, tmp_path, capsys):
+    from wspct3d_tf.cli.main import main
+
+    cfg, cache = prepared
+    save_config(cfg, tmp_path / "cfg.yaml")
+    out = tmp_path / "diag.json"
+    rc = main(["diagnose", "--data-root", str(synthetic_root), "--cache", str(cache), "--config",
+               str(tmp_path / "cfg.yaml"), "--module", "upm", "--out", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert rep["frames"] == 3 and "teacher" not in rep  # no teacher outputs cached yet
+    assert "proposals" in capsys.readouterr().out
+    rc = main(["diagnose", "--data-root", str(tmp_path / "nowhere"), "--cache", str(cache), "--config",
+               str(tmp_path / "cfg.yaml")])
+    assert rc == 2
+
+
+# --------------------------------------------------------------------------- fair baseline, row order
+
+def test_nms_rank_scores_keep_order_above_min_score():
+    from wspct3d_tf.inference.ablation import nms_rank_scores
+
+    s = nms_rank_scores(5)
+    np.testing.assert_allclose(s, [1.0, 0.775, 0.55, 0.325, 0.1])
+    assert nms_rank_scores(1).tolist() == [1.0] and len(nms_rank_scores(0)) == 0
+    assert (s >= Config().upm.min_score).all()
+
+
+def test_raw_proposals_ranked_by_cached_nms_order_not_density_score(synthetic_root, tmp_path):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.geometry.boxes import project_boxes_to_image
+    from wspct3d_tf.inference.ablation import ranked_proposal_detections
+    from wspct3d_tf.proposals.cache import FrameCache
+    from wspct3d_tf.proposals.types import Proposals
+
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = ds.frame_ids[0]
+    calib = ds.calib(fid)
+    boxes = _boxes([(-4.0, 15.0), (4.0, 15.0)]).astype(np.float32)
+    boxes[:, 1] = 1.7
+    img, _ = project_boxes_to_image(boxes, calib.P2, ds.image_shape(fid))
+    # Cached in NMS order: box 0 first, though its density score is the lower one.
+    props = Proposals(boxes=boxes, score=np.array([0.91, 1.0], np.float32), density=np.ones(2, np.float32),
+                      image_boxes=img.astype(np.float32), map_boxes=np.tile([0, 0, 0.5, 0.5], (2, 1)).astype(np.float32),
+                      bottom_centers_velo=np.zeros((2, 3), np.float32))
+    FrameCache(tmp_path).save_proposals("upm", "test", fid, props)
+    det = ranked_proposal_detections(ds, fid, Config(), tmp_path, "upm")
+    assert len(det) == 2
+    np.testing.assert_allclose(det.location[0, [0, 2]], [-4.0, 15.0], atol=1e-4)
+    np.testing.assert_allclose(det.score, [1.0, 0.1])
+
+
+def test_rotation_rows_paper_method_first(monkeypatch):
+    from wspct3d_tf.inference import ablation
+    from wspct3d_tf.inference.demo import DemoSize
+
+    calls = []
+
+    def fake_row(name, student, cfg, val, cache_dir, proposer=None, results_dir=None, rotation=None):
+        calls.append((name, rotation, results_dir))
+        return ablation.Row(name, {})
+
+    monkeypatch.setattr(ablation, "student_row", fake_row)
+    cfg = Config()
+    assert cfg.distill.detect_rotation == "student" and DemoSize().detect_rotation == "student"
+    rows = ablation.rotation_rows("v5", None, cfg, None, None, results_dir="R")
+    assert [c[1] for c in calls] == ["student", "snapped", "geometric", "proposal"]
+    assert "paper's method" in rows[0].name and all("(diagnostic)" in r.name for r in rows[1:])
+    assert [c[2] for c in calls] == ["R", None, None, None]  # result files are the first row's
+    calls.clear()
+    cfg.distill.detect_rotation = "snapped"
+    ablation.rotation_rows("v5", None, cfg, None, None, modes=("student", "snapped"))
+    assert [c[1] for c in calls] == ["snapped", "student"]
