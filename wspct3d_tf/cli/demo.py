@@ -1,6 +1,6 @@
 """`tools/demo.py`: the end-to-end demo on synthetic data (what `make demo` runs).
 
-    tools/demo.py --out runs/demo [--variant 5] [--frames N] [--quick]
+    tools/demo.py --out runs/demo [--variant 5] [--frames N] [--quick] [--oracle]
 
 Stages (synthetic data, teacher crops, teacher, prepare, UVPM, student, evaluation,
 pictures) are skipped when already done, so an interrupted demo resumes.
@@ -23,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="synthetic frames (default 48; 8 with --quick)")
     p.add_argument("--steps", type=int, help="student training steps")
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every stage")
+    p.add_argument("--oracle", action="store_true",
+                   help="also train an ORACLE student (labels in place of the teacher; an upper bound, labelled)")
     p.add_argument("--seed", type=int, default=0)
     return p
 
@@ -37,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
         size = dataclasses.replace(size, frames=args.frames)
     if args.steps:
         size = dataclasses.replace(size, student_steps=args.steps)
+    if args.oracle:
+        size = dataclasses.replace(size, oracle=True)
     try:
         run_demo(args.out, variant=args.variant, size=size, seed=args.seed)
     except WSPCT3DError as e:
