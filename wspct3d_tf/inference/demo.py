@@ -51,9 +51,12 @@ class DemoSize:
     """How big the demo is (frames, training lengths, crop sizes)."""
 
     frames: int = 48             # synthetic frames (half train, half val; 24 val frames: R11 steps finer than 1/11)
+    # Teacher: ~2,250 proposal-like crops from the 24 train frames (~190 centred ones before, whose
+    # teacher gave a near-constant viewpoint on proposals), 8 epochs at 1e-4 (1e-3 on the small set
+    # learned no viewpoint); measured trade-off in docs/results.md (issue 13).
     teacher_epochs: int = 8
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
-    teacher_lr: float = 1e-3            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
+    teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     uvpm_epochs: int = 3
     student_steps: int = 200          # measured: 60 steps on 24 frames gave an unstable margin over raw UPM
