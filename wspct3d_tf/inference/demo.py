@@ -52,9 +52,11 @@ class DemoSize:
 
     frames: int = 48             # synthetic frames (half train, half val; 24 val frames: R11 steps finer than 1/11)
     # Teacher: ~2,250 proposal-like crops from the 24 train frames (~190 centred ones before, whose
-    # teacher gave a near-constant viewpoint on proposals), 8 epochs at 1e-4 (1e-3 on the small set
-    # learned no viewpoint); measured trade-off in docs/results.md (issue 13).
-    teacher_epochs: int = 8
+    # teacher gave a near-constant viewpoint on proposals), 1e-4 (1e-3 on the small set learned no
+    # viewpoint). Measured (docs/results.md, issue 13): precision above 0.7 / viewpoint median on
+    # the train proposals 92% / 13 deg after 1 epoch, 87% / 10 deg after 2; 5 epochs (~4-6 min on
+    # 2 idle cores) keep the demo near its 15 min.
+    teacher_epochs: int = 5
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
