@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from distill_stubs import prepare_cache, tiny_teacher
+from distill_stubs import prepare_cache, tiny_student, tiny_teacher
 from wspct3d_tf.config import Config, load_config, save_config
 from wspct3d_tf.data.kitti import ObjectLabels
 from wspct3d_tf.evaluation import diagnosis as dg
@@ -108,8 +108,12 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     cfg, cache = prepared
     ds = KittiDataset(synthetic_root, split="train")
     precompute_teacher_targets(tiny_teacher(cfg.teacher.crop_size), ds, cache, cfg, "upm", show_progress=False)
-    rep = dg.diagnose(ds, cache, cfg, "upm")
+    rep = dg.diagnose(ds, cache, cfg, "upm", student=tiny_student((64, 512, 5)))
     assert rep["oracle_teacher"] is False and rep["proposals"]["total"] > 0 and "teacher" in rep
+    n_pos = round(rep["proposals"]["positive_share"] * rep["proposals"]["total"])
+    assert rep["student"]["rotation_positives"]["n"] == n_pos > 0  # the student ran on every proposal
+    assert 0.0 <= rep["student"]["calibration_error"] <= 1.0
+    assert "student yaw" in dg.format_summary(rep)
     with pytest.raises(ConfigError):
         dg.write_oracle_cache(ds, cache, cache, cfg, "upm")
     oracle = dg.write_oracle_cache(ds, cache, tmp_path / "oracle", cfg, "upm", stream=open("/dev/null", "w"))
