@@ -23,7 +23,9 @@ scene folder using its `label_2` boxes as *image-level crop labels*: they stand 
 for the Pascal3D+/ImageNet crops VS3D trained its teacher on. This is the teacher's
 own supervision (class, full, viewpoint of 2D crops), allowed for the teacher; it
 is never a 3D-box training signal for the student, whose code paths never read
-`label_2`.
+`label_2`. Its default style (`ProposalCropConfig`) cuts crops shaped and placed like the
+proposals the teacher will score (jittered car-shaped boxes, partial cars, hard negatives,
+optionally the frames' own unsupervised proposal boxes), labelled by 2D-box overlap alone.
 """
 
 from __future__ import annotations
