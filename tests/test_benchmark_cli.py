@@ -28,8 +28,13 @@ def test_unknown_stage_is_rejected():
 
 
 def test_peak_memory_is_read():
+    import os
+
     peak = vm_hwm_mb()
-    assert peak is None or peak > 10  # this Python + numpy process holds > 10 MiB
+    if os.path.exists("/proc/self/status"):  # Linux: VmHWM is there to read
+        assert peak is not None and peak > 10  # this Python + numpy process holds > 10 MiB
+    else:
+        assert peak is None
 
 
 def test_benchmark_cli_real_frames_json(kitti_sample, tmp_path, capsys):

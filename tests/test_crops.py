@@ -18,7 +18,7 @@ from wspct3d_tf.geometry.boxes import alpha_from_rotation, corners_3d, wrap_angl
 
 
 def make_folder(root, n=4, size=12, rng=None):
-    """n tiny crops: even = car (azimuth k * 0.5 - 1), odd = background."""
+    """n tiny crops: even = car (azimuth k * 0.5 - 1), odd = background; cars 0, 4, 8 whole, 2, 6 partial."""
     rng = rng or np.random.default_rng(0)
     root.mkdir(parents=True, exist_ok=True)
     files, cls, full, az = [], [], [], []
@@ -29,7 +29,7 @@ def make_folder(root, n=4, size=12, rng=None):
         files.append(name)
         car = k % 2 == 0
         cls.append(int(car))
-        full.append(int(car))
+        full.append(int(car and k % 4 == 0))  # full != class: whole / partial told apart from car / background
         az.append(k * 0.5 - 1.0 if car else np.nan)
     write_crop_index(root, files, cls, full, az)
     return root
@@ -41,7 +41,7 @@ def test_load_index_roundtrip(tmp_path):
     idx = load_crop_index(make_folder(tmp_path / "c"))
     assert len(idx) == 4
     np.testing.assert_array_equal(idx.cls, [1, 0, 1, 0])
-    np.testing.assert_array_equal(idx.full, [1, 0, 1, 0])
+    np.testing.assert_array_equal(idx.full, [1, 0, 0, 0])
     np.testing.assert_allclose(idx.azimuth[[0, 2]], [-1.0, 0.0], atol=1e-6)
     assert np.isnan(idx.azimuth[[1, 3]]).all()
 
@@ -133,6 +133,7 @@ def test_pipeline_targets_shapes_and_masking(tmp_path):
     x, y = next(iter(ds))
     assert x.shape == (4, 16, 16, 3) and x.dtype == tf.float32
     np.testing.assert_array_equal(y["class_prob"].numpy(), np.eye(2)[[1, 0, 1, 0]])
+    np.testing.assert_array_equal(y["full_prob"].numpy(), np.eye(2)[[1, 0, 0, 0]])  # car 2 is partial
     vp = y["viewpoint_prob"].numpy()
     np.testing.assert_allclose(vp[[0, 2]].sum(1), 1.0, atol=1e-5)
     np.testing.assert_array_equal(vp[[1, 3]], 0.0)  # background: no viewpoint loss

@@ -542,4 +542,8 @@ def test_benchmark_function_runs_on_a_few_frames():
     assert len(gts) == len(dts) == 8 and sum(len(g) for g in gts) > 0
     out = benchmark_evaluation(num_frames=8, seed=3)
     assert out["frames"] == 8 and out["wall_s"] > 0 and out["peak_rss_mb"] > 0
-    assert 0.0 <= out["ap_moderate_3d_R40_0.5"] <= 100.0
+    from wspct3d_tf.evaluation.kitti_eval import evaluate
+
+    want = evaluate(gts, dts, iou_thresholds=(0.5,), metrics=("R40",), kinds=("3d",))["Car"]["0.5"]["R40"]["3d"]
+    assert out["ap_moderate_3d_R40_0.5"] == pytest.approx(want[1])  # the moderate entry, not easy / hard
+    assert 0.0 < want[1] < 100.0 and want[1] != want[0]

@@ -23,11 +23,12 @@ SIZE = (1.45, 1.55, 4.00)  # UPM's car cube, so an aligned box can fit the synth
 IMAGE = (375, 1242)
 
 
-def _scan(cars) -> np.ndarray:
+def _scan(cars, road=PLANE) -> np.ndarray:
     """Ray-cast one ray per XYZ-map cell centre against the road and box-shaped cars.
 
     Args:
         cars: [M, 7] camera-frame boxes.
+        road: [4] road plane (a, b, c, d), camera frame (default: flat, y = 1.73).
 
     Returns:
         [N, 4] velodyne points (reflectance 0.5).
@@ -39,7 +40,11 @@ def _scan(cars) -> np.ndarray:
     el, az = np.meshgrid(el, az, indexing="ij")
     d_velo = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
     d = np.stack([-d_velo[:, 1], -d_velo[:, 2], d_velo[:, 0]], -1)  # camera-frame directions [R, 3]
-    t = np.where(d[:, 1] > 1e-6, 1.73 / np.maximum(d[:, 1], 1e-6), np.inf)  # road hit
+    ra, rb, rc, rd = road
+    denom = ra * d[:, 0] + rb * d[:, 1] + rc * d[:, 2]  # ray t d meets a x + b y + c z + d = 0 at -d / denom
+    with np.errstate(divide="ignore"):
+        t_road = -rd / denom
+    t = np.where(np.isfinite(t_road) & (t_road > 0), t_road, np.inf)  # road hit
     for box in np.asarray(cars, np.float64).reshape(-1, 7):
         c, s = np.cos(box[Box3D.RY]), np.sin(box[Box3D.RY])
         o = -box[Box3D.CENTER]  # ray origin (0) in box-centred coordinates
@@ -101,6 +106,64 @@ def test_anchor_score_high_behind_a_car_face_and_low_on_empty_road(scene):
     assert (s > 0.9).sum() < 400  # only around the car
     outside = c[:, 2] < 2.0  # below the map's lowest elevation: never probed
     assert np.all(s[outside] == 0)
+
+
+def test_anchor_score_values_behind_a_flat_wall():
+    """Score values by hand (DESIGN.md 4.1, VS3D anchor_filter.filt / filt_shift).
+
+    A flat wall faces the sensor at camera z = 10 m. An anchor at (0, road, z) is probed
+    at lifts 0.2, 0.4, 0.6 m above the road; the ray through the probe point p meets the
+    wall at range |p| * 10 / p_z, so r_map is known in closed form and the score is
+    max over lifts of exp(-(r_map + 1.5 - |p|)^2 / (2 * 0.5^2)).
+    """
+    wall_z = 10.0
+    wall = np.array([0.0, 1.73, wall_z + 0.5, 6.0, 1.0, 10.0, 0.0])  # h 6, w 1 (along z), l 10 (along x)
+    xyz = build_xyz_map(_scan(wall[None]), MAP)
+    cfg = UPMConfig(grid_step=0.5)  # z on a 0.5 m grid: anchors at 11.0, 11.5, 12.0, 12.5
+    anchors = UPM(cfg, MAP).score_anchors(xyz, PLANE, CALIB)
+    zs = np.array([11.0, 11.5, 12.0, 12.5])
+    idx = [int(np.nonzero((np.abs(anchors.centers[:, 0]) < 1e-6) & (np.abs(anchors.centers[:, 2] - z) < 1e-6))[0][0])
+           for z in zs]
+    np.testing.assert_allclose(anchors.centers[idx, 1], 1.73)  # on the road plane
+
+    def by_hand(z):
+        e_per_lift = []
+        for lift in (0.2, 0.4, 0.6):
+            p = np.array([0.0, 1.73 - lift, z])  # camera y points down: "up" is -y
+            r_anchor = np.linalg.norm(p)
+            r_map = r_anchor * wall_z / z  # the ray's hit on the plane z = 10
+            e_per_lift.append(r_map + 1.5 - r_anchor)
+        e = np.array(e_per_lift)
+        return np.exp(-(e ** 2) / (2 * 0.5 ** 2)).max(), e[1]
+
+    want, e_mid = map(np.array, zip(*(by_hand(z) for z in zs)))
+    # these anchors lie about 0.5 m in front of, 0, 0.5 and 1 m behind the ideal spot
+    np.testing.assert_allclose(e_mid, [0.5, 0.0, -0.5, -1.0], atol=0.05)
+    np.testing.assert_allclose(anchors.scores[idx], want, atol=5e-4)
+    assert want[1] > 0.99 and 0.55 < want[2] < 0.7 and 0.1 < want[3] < 0.2  # ~1, exp(-1/2), exp(-2)
+
+
+def test_point_alignment_on_a_tilted_road_puts_the_bottom_on_the_plane():
+    # road y = 1.73 + 0.05 (x - 3) + 0.04 (z - 15): a x + b y + c z + d = 0 with (0.05, -1, 0.04, 0.98)
+    tilted = np.array([0.05, -1.0, 0.04, 0.98])
+    from wspct3d_tf.proposals.plane import plane_height_at
+
+    def road_y(x, z):
+        return 1.73 + 0.05 * (x - 3.0) + 0.04 * (z - 15.0)
+
+    car = _car(3.0, 15.0, np.pi / 2)  # bottom centre on the tilted road (y = 1.73 there)
+    xyz = build_xyz_map(_scan(car[None], road=tilted), MAP)
+    upm = UPM(UPMConfig(), MAP)
+    frame = upm.frame_map(xyz, CALIB)
+    box = car.copy()
+    box[Box3D.X] += 0.4
+    box[Box3D.Z] += 0.8
+    box[Box3D.Y] = road_y(box[Box3D.X], box[Box3D.Z])  # an anchor sits on the road where it starts
+    out = upm.point_align(frame, box[None], tilted)[0]
+    assert np.hypot(out[0] - car[0], out[2] - car[2]) < 0.15
+    assert out[Box3D.Y] == pytest.approx(road_y(out[Box3D.X], out[Box3D.Z]), abs=1e-9)
+    assert plane_height_at(tilted, out[Box3D.X], out[Box3D.Z]) == pytest.approx(out[Box3D.Y], abs=1e-9)
+    assert abs(out[Box3D.Y] - box[Box3D.Y]) > 0.03  # it moved down the slope with the box
 
 
 def test_density_counts_the_car_not_the_road(scene):
@@ -222,6 +285,44 @@ def test_propose_training_mode_no_nms_and_max_anchors(scene):
 
     upm.propose(xyz, PLANE, CALIB, IMAGE, training=True, rotation_provider=provider)
     assert calls and calls[0] > 0
+
+
+@pytest.mark.parametrize("training, thr", [(True, 0.9), (False, 0.8)])
+def test_propose_score_threshold_is_exclusive(scene, monkeypatch, training, thr):
+    """Anchors need score > 0.9 (training) / > 0.8 (test); a score exactly on it is dropped."""
+    from wspct3d_tf.proposals.upm import AnchorSet
+
+    car, xyz, upm, _ = scene
+    real = upm.score_anchors(xyz, PLANE, CALIB)
+    near = real.scores > 0.5  # the anchors around the car, which survive alignment
+
+    def forced(value):
+        scores = np.where(near, np.float32(value), np.float32(0)).astype(np.float32)
+        monkeypatch.setattr(upm, "score_anchors", lambda *a, **k: AnchorSet(real.centers, scores))
+        return upm.propose(xyz, PLANE, CALIB, IMAGE, training=training)
+
+    assert len(forced(thr)) == 0
+    above = forced(np.nextafter(np.float32(thr), np.float32(1)))
+    assert len(above) > 0 and np.all(above.score > np.float32(thr))
+
+
+def test_propose_density_threshold_is_inclusive(scene, monkeypatch):
+    """Boxes need D_c >= delta; exactly delta passes, one float step below does not."""
+    from wspct3d_tf.proposals import upm as upm_mod
+
+    car, xyz, upm, _ = scene
+    real = upm_mod.density_and_fit
+    delta = UPMConfig().density_threshold
+
+    def run(value):
+        def fake(*args, **kwargs):
+            dens, fit = real(*args, **kwargs)
+            return np.full(dens.shape, value, np.float64), fit
+        monkeypatch.setattr(upm_mod, "density_and_fit", fake)
+        return upm.propose(xyz, PLANE, CALIB, IMAGE, training=True)
+
+    assert len(run(delta)) > 0
+    assert len(run(np.nextafter(delta, 0))) == 0
 
 
 def test_empty_scene_gives_empty_proposals():
@@ -347,8 +448,10 @@ def test_benchmark_upm_reports_every_stage(kitti_sample):
     r = benchmark_upm(ds, ["000003"], Config(), repeats=1, clock="cpu")
     for k in ("xyz_map_ms", "plane_ms", "score_ms", "rotation_ms", "align_ms", "density_ms", "nms_ms",
               "score_align_ms", "upm_test_ms", "upm_train_ms"):
-        assert r[k] >= 0.0
-    assert r["score_align_ms"] <= r["upm_test_ms"] + 1e-6
+        assert r[k] > 0.0, k  # every stage does work; process_time has ns resolution
+    stages = sum(r[f"{k}_ms"] for k in ("score", "rotation", "align", "density", "nms"))
+    assert 0.5 * r["upm_test_ms"] <= stages <= r["upm_test_ms"] + 1e-6  # the laps cover the call
+    assert r["score_align_ms"] == pytest.approx(r["score_ms"] + r["rotation_ms"] + r["align_ms"])
     assert r["points"] > 100_000 and r["proposals"] >= 1
     with pytest.raises(ValueError):
         benchmark_upm(ds, ["000003"], Config(), clock="gpu")
