@@ -5,7 +5,7 @@
 
 Trains the tiny stand-in student with DistillationModel and plain SGD for a fixed
 number of steps on one synthetic batch of two identical frames, then saves the
-student's weights and the optimizer step count.
+student's weights (final "w*", initial "init*") and the optimizer step count.
 """
 
 from __future__ import annotations
@@ -58,10 +58,11 @@ def main(mode: str, out: str) -> None:
         keras.utils.set_random_seed(0)
         model = DistillationModel.from_cfg(tiny_student(), cfg)
         model.compile(optimizer=keras.optimizers.SGD(0.1), jit_compile=False)
+    initial = {f"init{i}": w.copy() for i, w in enumerate(model.student.get_weights())}
     hist = model.fit(ds, steps_per_epoch=STEPS, epochs=1, verbose=0, shuffle=False)
     weights = {f"w{i}": w for i, w in enumerate(model.student.get_weights())}
     np.savez(out, iterations=int(model.optimizer.iterations.numpy()), replicas=strategy.num_replicas_in_sync,
-             loss=np.asarray(hist.history["loss"]), **weights)
+             loss=np.asarray(hist.history["loss"]), **weights, **initial)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import keras
 import numpy as np
 import pytest
@@ -56,8 +58,30 @@ def test_detect_kitti_sample_results_pictures_and_evaluate(kitti_sample, student
         assert pic.shape[1] == 1242 and pic.shape[0] > 375  # camera overlay above the BEV
     split = tmp_path / "ids.txt"
     split.write_text("\n".join(FRAMES) + "\n")
-    assert evaluate_cli.main(["--label-dir", str(kitti_sample / "training" / "label_2"), "--result-dir", str(out),
-                              "--split", str(split), "--metric", "R11", "--kinds", "bbox"]) == 0
+    label_dir = kitti_sample / "training" / "label_2"
+
+    def evaluate(result_dir, name):
+        js = tmp_path / f"{name}.json"
+        assert evaluate_cli.main(["--label-dir", str(label_dir), "--result-dir", str(result_dir), "--split",
+                                  str(split), "--metric", "R11", "--kinds", "bbox", "--iou", "0.5",
+                                  "--json", str(js)]) == 0
+        return json.loads(js.read_text())["ap"]["Car"]["0.5"]["R11"]["bbox"]
+
+    ap = evaluate(out, "student")  # the tiny student's detections: some number per difficulty
+    assert len(ap) == 3 and all(0.0 <= v <= 100.0 for v in ap)
+    # known values: the labels' own cars as detections are all true positives, but the devkit samples
+    # precision at one recall slot per true positive (getThresholds), so 1 (easy) or 2 (moderate, hard)
+    # cars fill only slot 0 of R11's 11: AP = 100 / 11 exactly; no detections give 0
+    perfect = tmp_path / "perfect"
+    perfect.mkdir()
+    for f in FRAMES:
+        cars = [line.split() for line in (label_dir / f"{f}.txt").read_text().splitlines()
+                if line.split()[0] == "Car"]
+        (perfect / f"{f}.txt").write_text("".join(" ".join(c) + " 1.0\n" for c in cars))
+    assert evaluate(perfect, "perfect") == pytest.approx([100 / 11] * 3)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert evaluate(empty, "empty") == [0.0, 0.0, 0.0]
 
 
 @pytest.mark.large

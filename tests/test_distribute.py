@@ -62,12 +62,13 @@ def _assert_same_training(a, b):
     assert int(a["iterations"]) == int(b["iterations"]) == 2
     keys = sorted(k for k in a if k.startswith("w"))
     assert keys and keys == sorted(k for k in b if k.startswith("w"))
-    moved = False
     for k in keys:
         np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5)
-    for k in keys:
-        moved |= not np.allclose(a[k], 0)
-    assert moved
+    # training moved every kernel (conv, mask conv, class and rotation dense) away from its start
+    kernels = [k for k in keys if a[k].ndim >= 2]
+    assert len(kernels) == 4
+    for k in kernels:
+        assert np.abs(a[k] - a[f"init{k[1:]}"]).max() > 1e-4, k
 
 
 def test_mirrored_two_cpus_matches_single_device(single, tmp_path):

@@ -256,7 +256,10 @@ def test_disk_full_while_writing_results_leaves_nothing_half_written(kitti_sampl
     rc = detect_cli.main(["--model", str(student_file), "--proposals", "upm", "--data-root", str(root),
                           "--quiet", "--out", str(out)])
     assert rc == 2 and "No space left" in capsys.readouterr().err
-    assert len(read_labels(out / "000070.txt")) >= 0  # complete and parseable
+    text = (out / "000070.txt").read_text()  # complete and parseable: whole lines of 16 fields
+    assert text == "" or text.endswith("\n")
+    assert len(read_labels(out / "000070.txt")) == len(text.splitlines())
+    assert all(len(line.split()) == 16 for line in text.splitlines())
     assert (out / "000071.txt").read_text().startswith("Car -1 -1 0 0 0 10 10")  # untouched
     assert sorted(p.name for p in out.iterdir()) == ["000070.txt", "000071.txt"]  # no temporary left over
 

@@ -178,7 +178,7 @@ def _crop_folder(root, n=12, size=CROP, seed=0):
         write_image(root / f"{k}.png", img)
         files.append(f"{k}.png")
         cls.append(int(car))
-        full.append(int(car))
+        full.append(int(car and k % 4 == 0))  # full != class: cars 2, 6, 10 are partial
         az.append(0.3 * k - 1.5 if car else np.nan)
     write_crop_index(root, files, cls, full, az)
     return root
@@ -217,7 +217,20 @@ def test_train_interrupt_and_resume(tmp_path):
         assert any((out / "logs").rglob("*"))
     model = load_teacher(out / "teacher.keras")
     assert set(model(np.zeros((2, CROP, CROP, 3), np.float32))) == set(OUTPUT_KEYS)
-    assert 0.0 <= res["metrics"]["class_accuracy"] <= 1.0
+    # the reported accuracy is the saved teacher's on the val crops, recomputed here
+    from wspct3d_tf.data.crops import load_crop_index
+    from wspct3d_tf.data.kitti import read_image
+
+    idx = load_crop_index(crops)
+    images = np.stack([read_image(p).astype(np.float32) for p in idx.paths])
+    b = cfg.batch_size  # the VS3D teacher normalises with batch statistics: batch as the evaluation does
+    pred = np.concatenate([np.asarray(model(images[i:i + b], training=False)["class_prob"]).argmax(1)
+                           for i in range(0, len(images), b)])
+    assert res["metrics"]["class_accuracy"] == pytest.approx(float((pred == idx.cls).mean()))
+    car = idx.cls == 1
+    full = np.concatenate([np.asarray(model(images[i:i + b], training=False)["full_prob"]).argmax(1)
+                           for i in range(0, len(images), b)])
+    assert res["metrics"]["full_accuracy"] == pytest.approx(float((full[car] == idx.full[car]).mean()))
 
 
 def test_bad_crops_fail_before_training(tmp_path):
@@ -266,6 +279,8 @@ def test_make_strategy():
 
     assert make_strategy("default") is tf.distribute.get_strategy()
     mirrored = make_strategy("mirrored")
-    assert isinstance(mirrored, tf.distribute.MirroredStrategy) and mirrored.num_replicas_in_sync >= 1
+    assert isinstance(mirrored, tf.distribute.MirroredStrategy)
+    devices = tf.config.list_logical_devices("GPU") or tf.config.list_logical_devices("CPU")[:1]
+    assert mirrored.num_replicas_in_sync == len(devices)
     with pytest.raises(ConfigError, match="unknown strategy"):
         make_strategy("tpu")

@@ -326,7 +326,9 @@ def test_proposer_returns_proposals_structure(synthetic_root):
 
 
 class _FakeTeacher:
-    """Stands in for models.teacher.TeacherRotation: first proposal a confident car."""
+    """Stands in for models.teacher.TeacherRotation: the first proposal is a confident whole car
+    (class 0.9, full 0.75: score min = 0.75), the second a confident car but a partial one
+    (class 0.95, full 0.3: score 0.3), the rest unsure; class != full, so the score must be the min."""
 
     def __call__(self, image, image_boxes, boxes=None):
         return np.zeros(len(image_boxes), np.float32)
@@ -334,10 +336,10 @@ class _FakeTeacher:
     def predict(self, image, image_boxes):
         p = len(image_boxes)
         car = np.full(p, 0.5, np.float32)
-        car[:1] = 0.9
-        prob = np.stack([1 - car, car], 1)
-        return {"class_prob": prob, "full_prob": prob, "viewpoint_prob": np.full((p, 16), 1 / 16, np.float32),
-                "viewpoint": np.full(p, 0.25, np.float32)}
+        whole = np.full(p, 0.6, np.float32)
+        car[:2], whole[:2] = [0.9, 0.95][:p], [0.75, 0.3][:p]
+        return {"class_prob": np.stack([1 - car, car], 1), "full_prob": np.stack([1 - whole, whole], 1),
+                "viewpoint_prob": np.full((p, 16), 1 / 16, np.float32), "viewpoint": np.full(p, 0.25, np.float32)}
 
 
 def test_prepare_frame_teacher_mode(synthetic_root):
@@ -352,9 +354,9 @@ def test_prepare_frame_teacher_mode(synthetic_root):
         ex = prepare_frame(ds, fid, cfg, teacher=_FakeTeacher())
         if int(ex["num_targets"]) > 0:
             break
-    assert int(ex["num_targets"]) == 1  # only the proposal the teacher scores > 0.7
+    assert int(ex["num_targets"]) == 1  # only the proposal whose min(class, full) is > 0.7
     assert ex["t_mask"].tolist() == [1.0] + [0.0] * (cfg.uvpm.max_targets - 1)
-    assert ex["t_score"][0] == pytest.approx(rectify_score(0.9), rel=1e-6)
+    assert ex["t_score"][0] == pytest.approx(rectify_score(0.75), rel=1e-6)  # the min, not class 0.9
     c = ex["t_center"][0]
     ry = local_to_rotation_y(0.25, c[0], c[2])
     np.testing.assert_allclose(ex["t_rotation_bins"][0], soft_bin_target(ry), rtol=1e-5, atol=1e-6)
