@@ -64,7 +64,7 @@ def test_detect_kitti_sample_results_pictures_and_evaluate(kitti_sample, student
         js = tmp_path / f"{name}.json"
         assert evaluate_cli.main(["--label-dir", str(label_dir), "--result-dir", str(result_dir), "--split",
                                   str(split), "--metric", "R11", "--kinds", "bbox", "--iou", "0.5",
-                                  "--json", str(js)]) == 0
+                                  "--trained-classes", "Car", "--json", str(js)]) == 0  # also with no detections
         return json.loads(js.read_text())["ap"]["Car"]["0.5"]["R11"]["bbox"]
 
     ap = evaluate(out, "student")  # the tiny student's detections: some number per difficulty
@@ -81,6 +81,8 @@ def test_detect_kitti_sample_results_pictures_and_evaluate(kitti_sample, student
     assert evaluate(perfect, "perfect") == pytest.approx([100 / 11] * 3)
     empty = tmp_path / "empty"
     empty.mkdir()
+    for f in FRAMES:  # result files without detections (a folder without files is an error)
+        (empty / f"{f}.txt").write_text("")
     assert evaluate(empty, "empty") == [0.0, 0.0, 0.0]
 
 
