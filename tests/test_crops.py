@@ -18,7 +18,7 @@ from wspct3d_tf.geometry.boxes import alpha_from_rotation, corners_3d, wrap_angl
 
 
 def make_folder(root, n=4, size=12, rng=None):
-    """n tiny crops: even = car (azimuth k * 0.5 - 1), odd = background."""
+    """n tiny crops: even = car (azimuth k * 0.5 - 1), odd = background; cars 0, 4, 8 whole, 2, 6 partial."""
     rng = rng or np.random.default_rng(0)
     root.mkdir(parents=True, exist_ok=True)
     files, cls, full, az = [], [], [], []
@@ -29,7 +29,7 @@ def make_folder(root, n=4, size=12, rng=None):
         files.append(name)
         car = k % 2 == 0
         cls.append(int(car))
-        full.append(int(car))
+        full.append(int(car and k % 4 == 0))  # full != class: whole / partial told apart from car / background
         az.append(k * 0.5 - 1.0 if car else np.nan)
     write_crop_index(root, files, cls, full, az)
     return root
@@ -41,7 +41,7 @@ def test_load_index_roundtrip(tmp_path):
     idx = load_crop_index(make_folder(tmp_path / "c"))
     assert len(idx) == 4
     np.testing.assert_array_equal(idx.cls, [1, 0, 1, 0])
-    np.testing.assert_array_equal(idx.full, [1, 0, 1, 0])
+    np.testing.assert_array_equal(idx.full, [1, 0, 0, 0])
     np.testing.assert_allclose(idx.azimuth[[0, 2]], [-1.0, 0.0], atol=1e-6)
     assert np.isnan(idx.azimuth[[1, 3]]).all()
 
@@ -133,6 +133,7 @@ def test_pipeline_targets_shapes_and_masking(tmp_path):
     x, y = next(iter(ds))
     assert x.shape == (4, 16, 16, 3) and x.dtype == tf.float32
     np.testing.assert_array_equal(y["class_prob"].numpy(), np.eye(2)[[1, 0, 1, 0]])
+    np.testing.assert_array_equal(y["full_prob"].numpy(), np.eye(2)[[1, 0, 0, 0]])  # car 2 is partial
     vp = y["viewpoint_prob"].numpy()
     np.testing.assert_allclose(vp[[0, 2]].sum(1), 1.0, atol=1e-5)
     np.testing.assert_array_equal(vp[[1, 3]], 0.0)  # background: no viewpoint loss
@@ -237,3 +238,67 @@ def test_crop_frame_proposals_on_real_kitti(kitti_sample, kitti_sample_ids):
     np.testing.assert_allclose(crops[0], numpy_crop(image.astype(np.float64), boxes[0], 8), atol=1e-2)
     np.testing.assert_allclose(crops[1][0, 0], image[0, 0], atol=1e-3)  # corners land on the image corners
     np.testing.assert_allclose(crops[1][-1, -1], image[-1, -1], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- proposal-like crops (issue 13)
+
+def test_label_crop_boxes_rules():
+    from wspct3d_tf.data.crops import ProposalCropConfig, label_crop_boxes
+
+    car = np.array([[100.0, 100.0, 200.0, 160.0]])
+    van = np.array([[400.0, 100.0, 500.0, 170.0]])
+    boxes = np.array([
+        [100, 100, 200, 160],   # the car: whole
+        [150, 100, 250, 160],   # half off: IoU 1/3 -> part of a car
+        [600, 100, 700, 160],   # far from everything: background
+        [50, 40, 350, 250],     # holds the whole car but IoU < 0.25: ambiguous, dropped
+        [400, 100, 500, 170],   # the van: ignored, dropped
+        [180, 100, 280, 160],   # IoU 20/180 and 20 % of the car inside: background (boxes offset off a car)
+    ], np.float64)
+    keep, cls, full, az = label_crop_boxes(boxes, car, [0.7], van, ProposalCropConfig())
+    np.testing.assert_array_equal(keep, [True, True, True, False, False, True])
+    np.testing.assert_array_equal(cls[keep], [1, 1, 0, 0])
+    np.testing.assert_array_equal(full[keep], [1, 0, 0, 0])
+    np.testing.assert_allclose(az[[0, 1]], [0.7, 0.7], atol=1e-6)
+    assert np.isnan(az[[2, 5]]).all()
+
+
+def test_proposal_like_boxes_are_car_shaped_and_jittered():
+    from wspct3d_tf.data.crops import ProposalCropConfig, proposal_like_boxes
+
+    cfg = ProposalCropConfig(jitter_per_car=400, offset_per_car=0, partial_per_car=0, context_per_frame=0)
+    car = np.array([[900.0, 400.0, 1000.0, 450.0]])  # 50 px high, far from the image edges
+    b = proposal_like_boxes(car, (2000, 2000), np.random.default_rng(0), cfg)
+    assert len(b) == 400
+    h = b[:, 3] - b[:, 1]
+    aspect = (b[:, 2] - b[:, 0]) / h
+    h0, w0, l0 = cfg.car_size
+    assert (h >= 0.8 * 50 - 1e-6).all() and (h <= 1.3 * 50 + 1e-6).all()
+    assert aspect.min() >= w0 / h0 - 1e-6 and aspect.max() <= (l0 + w0) / h0 * cfg.perspective + 1e-6
+    assert aspect.max() > 2.5 and aspect.min() < 1.3  # side views and end views both occur
+    offset = np.abs((b[:, 0] + b[:, 2]) / 2 - 950.0)
+    car_width = 50 * w0 / h0
+    assert offset.max() <= car_width + 1e-6 and offset.max() > 0.8 * car_width
+    assert np.abs(b[:, 3] - 450.0).max() <= cfg.max_vertical_shift * 50 + 1e-6
+
+
+def test_proposal_crops_use_cached_proposals(synthetic_root, tmp_path):
+    from distill_stubs import prepare_cache
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.data.crops import ProposalCropConfig, generate_crops_from_scenes
+
+    cfg = load_config("variant4")
+    cfg.distill.max_anchors = 32
+    cache = tmp_path / "cache"
+    prepare_cache(synthetic_root, cache, cfg, modes=("train",))
+    pc = ProposalCropConfig(jitter_per_car=1, offset_per_car=0, partial_per_car=0, context_per_frame=0,
+                            proposal_negatives_per_frame=4)
+    plain = generate_crops_from_scenes(synthetic_root, tmp_path / "a", split="train", crop_size=16,
+                                       show_progress=False, proposal_cfg=pc)
+    with_props = generate_crops_from_scenes(synthetic_root, tmp_path / "b", split="train", crop_size=16,
+                                            show_progress=False, proposal_cfg=pc, proposal_cache=cache)
+    assert len(with_props) > len(plain) and (with_props.cls == 0).sum() > (plain.cls == 0).sum()
+    assert np.isfinite(with_props.azimuth[with_props.cls == 1]).all()
+    with pytest.raises(MissingDataError):
+        generate_crops_from_scenes(synthetic_root, tmp_path / "c", split="train", crop_size=16,
+                                   show_progress=False, proposal_cache=tmp_path / "empty")
