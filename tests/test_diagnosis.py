@@ -102,8 +102,7 @@ def prepared(synthetic_root, tmp_path):
 def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.errors import ConfigError
-    from wspct3d_tf.training.pipeline import (load_proposals, load_teacher_targets, precompute_teacher_targets,
-                                              select_train_proposals)
+    from wspct3d_tf.training.pipeline import frame_train_proposals, load_teacher_targets, precompute_teacher_targets
 
     cfg, cache = prepared
     ds = KittiDataset(synthetic_root, split="train")
@@ -120,7 +119,7 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     assert dg.is_oracle_cache(oracle) and not dg.is_oracle_cache(cache)
     n_near = 0
     for fid in ds.frame_ids:  # the written files are what the training reader takes, with label values
-        props = select_train_proposals(load_proposals(oracle, "upm", "train", fid), cfg, "upm")
+        props = frame_train_proposals(oracle, cfg, "upm", fid)
         t = load_teacher_targets(oracle, "upm", fid, props)
         d, j = dg.nearest_label(props.boxes, ds.labels(fid))
         near = d <= dg.ORACLE_RADIUS_M

@@ -116,17 +116,19 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
                   teacher_cache: Path | None = None, student_detector=None) -> list[dict]:
     """Per frame: proposals matched to the labels, the teacher's (cached) and the student's outputs.
 
-    Training mode takes the distillation's own selection (`select_train_proposals`), so
-    the teacher rows line up with the cached teacher outputs.
+    Training mode takes the distillation's own training anchors (`frame_train_proposals`:
+    VS3D's every anchor > 0.9, or the selected proposals), so the teacher rows line up with
+    the cached teacher outputs.
     """
-    from wspct3d_tf.training.pipeline import (load_proposals, load_teacher_targets, select_train_proposals,
+    from wspct3d_tf.training.pipeline import (frame_train_proposals, load_proposals, load_teacher_targets,
                                               teacher_targets_path)
 
     recs = []
     for fid in dataset.frame_ids:
-        props = load_proposals(cache, module, mode, fid)
         if mode == "train":
-            props = select_train_proposals(props, cfg, module)
+            props = frame_train_proposals(cache, cfg, module, fid)
+        else:
+            props = load_proposals(cache, module, mode, fid)
         labels = dataset.labels(fid)
         dist, idx = nearest_label(props.boxes, labels)
         alpha = np.where(idx >= 0, np.asarray(labels.alpha, np.float64)[np.maximum(idx, 0)], np.nan) \
@@ -254,6 +256,10 @@ def diagnose(dataset, cache: str | Path, cfg: Config, module: str | None = None,
         from wspct3d_tf.inference.detector import Detector
 
         det = Detector(student, cfg, cache_dir=cache)
+    from wspct3d_tf.training.pipeline import ensure_train_anchors, uses_all_anchors
+
+    if mode == "train" and uses_all_anchors(cfg, module):
+        ensure_train_anchors(dataset, cache, cfg)  # derived from the cached maps; no labels
     recs = frame_records(dataset, Path(cache), cfg, module, mode,
                          None if teacher_cache is None else Path(teacher_cache), det)
     rep = summarise(recs, cfg)
@@ -292,8 +298,9 @@ def write_oracle_cache(dataset, source_cache: str | Path, oracle_cache: str | Pa
         the oracle cache folder.
     """
     from wspct3d_tf.errors import ConfigError
-    from wspct3d_tf.training.pipeline import (load_proposals, load_teacher_targets, select_train_proposals,
-                                              teacher_targets_path)
+    from wspct3d_tf.geometry.angles import local_to_rotation_y
+    from wspct3d_tf.training.pipeline import (aligned_target_boxes, ensure_train_anchors, frame_train_proposals,
+                                              load_teacher_targets, teacher_targets_path, uses_all_anchors)
 
     src, dst = Path(source_cache).resolve(), Path(oracle_cache)
     if dst.resolve() == src:
@@ -303,15 +310,24 @@ def write_oracle_cache(dataset, source_cache: str | Path, oracle_cache: str | Pa
     dst.mkdir(parents=True, exist_ok=True)
     atomic_write_text(dst / ORACLE_MARKER, ORACLE_WARNING + "\n")
     teacher_dir = teacher_targets_path(dst, module, "x").parent.name
+    all_anchors = uses_all_anchors(cfg, module)
+    if all_anchors:
+        ensure_train_anchors(dataset, src, cfg)
     for sub in src.iterdir():
         if sub.is_dir() and not sub.name.startswith("teacher_") and not (dst / sub.name).exists():
             os.symlink(sub, dst / sub.name, target_is_directory=True)
     for fid in dataset.frame_ids:
-        props = select_train_proposals(load_proposals(src, module, "train", fid), cfg, module)
+        props = frame_train_proposals(src, cfg, module, fid)
         score, view = oracle_targets(props.boxes, dataset.labels(fid))
+        extra = {}
+        if all_anchors:  # the mask target as the teacher path builds it, at the label's heading
+            centers = np.asarray(props.boxes, np.float64).reshape(-1, 7)[:, :3]
+            ry = local_to_rotation_y(view.astype(np.float64), centers[:, 0], centers[:, 2])
+            extra["target_boxes"] = (aligned_target_boxes(dataset, src, cfg, fid, centers, ry) if len(props)
+                                     else np.zeros((0, 7))).astype(np.float32)
         path = teacher_targets_path(dst, module, fid)
         atomic_save_npz(path, teacher_score=score, teacher_viewpoint=view,
-                        image_boxes=props.image_boxes.astype(np.float32))
+                        image_boxes=props.image_boxes.astype(np.float32), **extra)
         load_teacher_targets(dst, module, fid, props)  # the reader accepts what was written
     log.warning("oracle teacher cache written to %s (%s)", dst / teacher_dir, ORACLE_WARNING)
     return dst

@@ -247,8 +247,6 @@ def _teacher_on_anchors(provider, teacher_score, dataset: KittiDataset, cache: P
     """VS3D's two looks of the teacher at unaligned anchors, and the aligned mask-target boxes."""
     from wspct3d_tf.geometry.angles import local_to_rotation_y
     from wspct3d_tf.geometry.boxes import project_boxes_to_image
-    from wspct3d_tf.proposals.plane import ground_plane
-    from wspct3d_tf.proposals.upm import UPM
 
     image, calib = dataset.image(frame_id), dataset.calib(frame_id)
     centers = props.boxes[:, :3].astype(np.float64)
@@ -259,12 +257,22 @@ def _teacher_on_anchors(provider, teacher_score, dataset: KittiDataset, cache: P
         second = np.where(ok[:, None], car_img, props.image_boxes).astype(np.float32)
         out = provider.predict(image, second)
         ry = local_to_rotation_y(out["viewpoint"].astype(np.float64), centers[:, 0], centers[:, 2])
+    aligned = aligned_target_boxes(dataset, cache, cfg, frame_id, centers, ry)
+    return (np.asarray(teacher_score(out), np.float32), out["viewpoint"].astype(np.float32),
+            aligned.astype(np.float32))
+
+
+def aligned_target_boxes(dataset: KittiDataset, cache: Path, cfg: Config, frame_id: str, centers: np.ndarray,
+                         rotation_y: np.ndarray) -> np.ndarray:
+    """The mask-target boxes of "all" anchors: the car box at `rotation_y`, point-aligned (VS3D)."""
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.upm import UPM
+
+    calib = dataset.calib(frame_id)
     upm = UPM(cfg.upm, cfg.xyz_map)
     xyz = load_xyz_map(cache, frame_id, cfg)
     plane = ground_plane(dataset, frame_id, cfg.plane, cache=FrameCache(cache), calib=calib)
-    aligned = upm.point_align(upm.frame_map(xyz, calib), anchor_boxes(centers, cfg.upm.box_size, ry), plane)
-    return (np.asarray(teacher_score(out), np.float32), out["viewpoint"].astype(np.float32),
-            aligned.astype(np.float32))
+    return upm.point_align(upm.frame_map(xyz, calib), anchor_boxes(centers, cfg.upm.box_size, rotation_y), plane)
 
 
 def _teacher_file_matches(path: Path, props: Proposals) -> bool:
