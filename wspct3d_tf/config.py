@@ -307,6 +307,18 @@ class SyntheticConfig:
 
 
 @dataclasses.dataclass
+class PerformanceConfig:
+    # Speed options of the student's training (training/precision.py, training/train_cache.py; ours).
+    precision: str = "float32"            # "float32" | "mixed_float16" (loss-scaled Adam) | "mixed_bfloat16"
+    jit_compile: bool = False             # XLA for the whole train step
+    steps_per_execution: int = 1          # optimizer steps per compiled call
+    train_cache: str = "memory"           # input pipeline: "memory" (frames loaded once, held in RAM) |
+    # ^ "tfrecord" (streamed from TRAIN_CACHE shards, for sets larger than memory) | "files" (per-frame npz reads)
+    read_parallelism: int = 4             # TFRecord shards read at once / parallel map calls
+    prefetch_batches: int = 4             # batches prepared ahead of the train step
+
+
+@dataclasses.dataclass
 class Config:
     name: str = "base"
     seed: int = 0                         # every run's randomness comes from here
@@ -320,6 +332,7 @@ class Config:
     distill: DistillConfig = dataclasses.field(default_factory=DistillConfig)
     eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
     synthetic: SyntheticConfig = dataclasses.field(default_factory=SyntheticConfig)
+    performance: PerformanceConfig = dataclasses.field(default_factory=PerformanceConfig)
 
     def validate(self, source: str = "<config>") -> "Config":
         """Cross-field checks that types alone cannot express."""
@@ -342,6 +355,16 @@ class Config:
         unknown_ch = set(self.xyz_map.channels) - {"x", "y", "z", "range", "reflectance", "height"}
         if unknown_ch:
             raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
+        p = self.performance
+        if p.precision not in ("float32", "mixed_float16", "mixed_bfloat16"):
+            raise ConfigError(f"{source}: performance.precision must be float32, mixed_float16 or "
+                              f"mixed_bfloat16, got {p.precision!r}")
+        if p.train_cache not in ("memory", "tfrecord", "files"):
+            raise ConfigError(f"{source}: performance.train_cache must be memory, tfrecord or files, "
+                              f"got {p.train_cache!r}")
+        if p.steps_per_execution < 1 or p.read_parallelism < 1 or p.prefetch_batches < 1:
+            raise ConfigError(f"{source}: performance.steps_per_execution, read_parallelism and "
+                              "prefetch_batches must be >= 1")
         return self
 
 

@@ -20,6 +20,11 @@ inputs, `evaluation.benchmark.synthetic_annotations`):
     evaluation     evaluation.kitti_eval.evaluate on `frames` synthetic annotated frames
     end_to_end     inference.end_to_end.EndToEndDetector.detect (points -> boxes in one graph,
                    UPM proposals, the config's student with random weights)
+    train_step     (no frames needed) the full distillation train step per variant, ms and
+                   steps / s on synthetic frames of different proposal counts, with the
+                   config's `performance` options (benchmarks.train_bench.time_train_step)
+    input_pipeline (no frames needed) batches / s of the train input pipeline alone, model
+                   replaced by a no-op ("memory" and "tfrecord" on synthetic frames)
 """
 
 from __future__ import annotations
@@ -33,7 +38,9 @@ import numpy as np
 from wspct3d_tf.config import Config
 from wspct3d_tf.utils.memory import reset_peak_memory, vm_hwm_mb
 
-STAGES = ("xyz_map", "plane", "upm", "uvpm", "teacher_crops", "student", "nms", "evaluation", "end_to_end")
+FRAME_STAGES = ("xyz_map", "plane", "upm", "uvpm", "teacher_crops", "student", "nms", "evaluation", "end_to_end")
+TRAIN_STAGES = ("train_step", "input_pipeline")  # synthetic, sized by the config alone
+STAGES = FRAME_STAGES + TRAIN_STAGES
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # KITTI (H, W) when a frame has no image
 
 
@@ -306,7 +313,8 @@ class _Bench:
 
 
 def run_benchmark(dataset, frame_ids, cfg: Config, stages=STAGES, repeats: int = 3,
-                  eval_frames: int = 3769, log=print) -> list[StageResult]:
+                  eval_frames: int = 3769, log=print, variants=None,
+                  input_modes=("memory", "tfrecord")) -> list[StageResult]:
     """Time each stage (module doc) and return its results, in the order given.
 
     Args:
@@ -317,15 +325,25 @@ def run_benchmark(dataset, frame_ids, cfg: Config, stages=STAGES, repeats: int =
         repeats: timed calls per frame (evaluation: timed calls in total).
         eval_frames: synthetic annotated frames for the evaluation stage (KITTI val: 3769).
         log: called with each stage's table line as it finishes (None: quiet).
+        variants: train_step: the variants to time (default: the config's).
+        input_modes: input_pipeline: the pipelines to time.
     """
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stages {unknown}; known: {', '.join(STAGES)}")
+    results = []
+    for name in [s for s in stages if s in TRAIN_STAGES]:
+        for r in train_stage_results(name, cfg, repeats, variants or [cfg.student.variant], input_modes):
+            results.append(r)
+            if log is not None:
+                log(r.line())
+    stages = [s for s in stages if s not in TRAIN_STAGES]
+    if not stages:
+        return results
     bench = _Bench(load_frames(dataset, frame_ids), cfg, repeats, eval_frames)
     runners = {"xyz_map": bench.xyz_map, "plane": bench.plane, "upm": bench.upm_stage, "uvpm": bench.uvpm,
                "teacher_crops": bench.teacher_crops, "student": bench.student, "nms": bench.nms,
                "evaluation": bench.evaluation, "end_to_end": bench.end_to_end}
-    results = []
     for name in stages:
         reset_peak_memory()
         desc, times, extra = runners[name]()
@@ -333,3 +351,34 @@ def run_benchmark(dataset, frame_ids, cfg: Config, stages=STAGES, repeats: int =
         if log is not None:
             log(results[-1].line())
     return results
+
+
+def train_stage_results(name: str, cfg: Config, repeats: int, variants, input_modes) -> list[StageResult]:
+    """StageResults of the train_step (one per variant) or input_pipeline (one per mode) stage."""
+    import copy
+
+    from wspct3d_tf.benchmarks import train_bench as tb
+    from wspct3d_tf.models.factory import variant_student_config
+
+    out = []
+    if name == "train_step":
+        for v in variants:
+            c = copy.deepcopy(cfg)
+            s = c.student
+            c.student = variant_student_config(v, **{f: getattr(s, f) for f in (
+                "crop_size", "mask_size", "sa_grid", "sa_channels", "fc_units", "vs3d_crop_size")})
+            reset_peak_memory()
+            r = tb.time_train_step(c, calls=max(1, repeats))
+            p = c.performance
+            out.append(StageResult(
+                f"train_step v{v}", f"crop {s.crop_size}, {r.proposals} props, {p.precision}"
+                f"{', XLA' if p.jit_compile else ''}", r.step_ms, vm_hwm_mb(),
+                {key: val for key, val in r.as_dict().items() if key != "step_ms"}))
+    else:
+        for mode in input_modes:
+            reset_peak_memory()
+            r = tb.time_input_pipeline(copy.deepcopy(cfg), mode, repeats=max(1, repeats))
+            # times_ms: ms per batch of each repeat, so median_ms is the time a batch takes
+            out.append(StageResult(f"input_{mode}", f"{r['source']}, {r['max_anchors']} anchors",
+                                   [1e3 / x for x in r["all_batches_per_s"]], vm_hwm_mb(), r))
+    return out

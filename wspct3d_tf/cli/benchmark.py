@@ -1,7 +1,14 @@
 """`tools/benchmark.py`: per-stage medians, p90 and peak memory over real or synthetic frames.
 
-    tools/benchmark.py [--stages xyz_map plane upm uvpm teacher_crops student nms evaluation]
+    tools/benchmark.py [--stages xyz_map plane upm uvpm teacher_crops student nms evaluation
+                                 end_to_end train_step input_pipeline]
         [--data-root D | --synthetic] [--frames N] [--repeats R] [--json OUT]
+        [--variants 0 1 2 3 4 5] [--input-modes memory tfrecord] [--set performance.precision=...]
+    tools/benchmark.py --suite gpu [--quick] [--json OUT] [--md OUT]
+
+train_step and input_pipeline need no frames (synthetic, sized by the config: --set
+student.crop_size=32 ...). `--suite gpu` is the prepared GPU check (benchmarks/gpu_suite.py,
+8 minutes on one GPU; --quick: tiny sizes, runs on a CPU in a few minutes).
 
 Default data: ../shared/kitti_sample next to the repository when present (real frames,
 ~120k points), else a freshly generated synthetic set. Run it niced on a shared machine.
@@ -42,6 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. student.crop_size=64 (repeatable)")
     p.add_argument("--json", default=None, help="write the results here (atomic)")
+    p.add_argument("--variants", type=int, nargs="+", default=None,
+                   help="train_step: variants to time (default: the config's)")
+    p.add_argument("--input-modes", nargs="+", default=["memory", "tfrecord"], choices=["memory", "tfrecord"],
+                   help="input_pipeline: pipelines to time")
+    p.add_argument("--suite", choices=["gpu"], default=None, help="run the prepared GPU check instead of --stages")
+    p.add_argument("--quick", action="store_true", help="--suite: tiny sizes (CPU smoke run)")
+    p.add_argument("--budget-s", type=float, default=450.0, help="--suite: start no row after this many s")
+    p.add_argument("--md", default=None, help="--suite: write the markdown table here (atomic)")
     return p
 
 
@@ -66,10 +81,16 @@ def main(argv: list[str] | None = None) -> int:
     from wspct3d_tf.benchmarks.stages import format_table, run_benchmark, synthetic_dataset
     from wspct3d_tf.data.dataset import KittiDataset
 
+    if args.suite:
+        return run_suite(args)
     try:
         cfg = load_config(args.config, dict(parse_override(o) for o in args.overrides))
         tmp = None
-        if args.synthetic or (args.data_root is None and not (KITTI_SAMPLE / "training" / "velodyne").is_dir()):
+        from wspct3d_tf.benchmarks.stages import TRAIN_STAGES
+
+        if all(s in TRAIN_STAGES for s in args.stages):
+            ds, ids, source = None, [], "synthetic train frames (no scans needed)"
+        elif args.synthetic or (args.data_root is None and not (KITTI_SAMPLE / "training" / "velodyne").is_dir()):
             tmp = tempfile.TemporaryDirectory(prefix="wspct3d-bench-")
             ds = synthetic_dataset(tmp.name, args.frames, cfg.seed)
             source = f"synthetic ({args.frames} generated frames)"
@@ -77,12 +98,14 @@ def main(argv: list[str] | None = None) -> int:
             root = Path(args.data_root) if args.data_root else KITTI_SAMPLE
             ds = KittiDataset(root, split=args.split)
             source = str(root)
-        ids = ds.frame_ids[:args.frames]
+        if ds is not None:
+            ids = ds.frame_ids[:args.frames]
         info = machine()
         print(f"data: {source}, {len(ids)} frames; repeats {args.repeats}; "
               f"{info['cpu']} x{info['nproc']}, TF {info['tensorflow']}, GPUs {info['gpus']}")
         print(format_table([]))  # header; each stage's line prints as it finishes
-        results = run_benchmark(ds, ids, cfg, args.stages, args.repeats, args.eval_frames)
+        results = run_benchmark(ds, ids, cfg, args.stages, args.repeats, args.eval_frames,
+                                variants=args.variants, input_modes=args.input_modes)
         if args.json:
             from wspct3d_tf.utils.io import atomic_write_text
 
@@ -96,6 +119,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"benchmark: error: {e}", file=sys.stderr)
         return 1
     return 0
+
+
+def run_suite(args) -> int:
+    """`--suite gpu`: every row of benchmarks.gpu_suite, JSON + markdown."""
+    from wspct3d_tf.benchmarks.gpu_suite import markdown_table, run_gpu_suite
+    from wspct3d_tf.utils.io import atomic_write_text
+
+    info = machine()
+    print(f"suite gpu{' (quick sizes)' if args.quick else ''}: {info['cpu']} x{info['nproc']}, "
+          f"TF {info['tensorflow']}, GPUs {info['gpus']}")
+    print("| stage | row | figure | peak GPU MiB |\n|---|---|---|---|")
+    result = run_gpu_suite(quick=args.quick, budget_s=args.budget_s)
+    result["machine"] = info
+    if args.json:
+        atomic_write_text(args.json, json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    if args.md:
+        atomic_write_text(args.md, markdown_table(result) + "\n")
+        print(f"wrote {args.md}")
+    return 0 if not any("error" in r for r in result["rows"]) else 1
 
 
 if __name__ == "__main__":

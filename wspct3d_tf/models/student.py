@@ -96,15 +96,18 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
         cls = keras.layers.Dense(units, activation="relu", name=f"{prefix}class_fc{k}")(cls)
     rotation_logits = keras.layers.Dense(rotation_bins, name=f"{prefix}rotation_logits")(rot)  # [N, n]
     class_logits = keras.layers.Dense(2, name=f"{prefix}class_logits")(cls)  # [N, 2]
-    rotation_prob = keras.layers.Softmax(name="rotation_prob")(rotation_logits)
+    # Outputs in float32 whatever the dtype policy (training/precision.py): softmax and the
+    # losses on them stay accurate under mixed precision.
+    f32 = "float32"
+    rotation_prob = keras.layers.Softmax(name="rotation_prob", dtype=f32)(rotation_logits)
     return {
-        "class_prob": SoftmaxChannel(1, name="class_prob")(class_logits),  # [N]
+        "class_prob": SoftmaxChannel(1, name="class_prob", dtype=f32)(class_logits),  # [N]
         "rotation_prob": rotation_prob,  # [N, n]
-        "rotation": CircularMean(rotation_bins, name="rotation")(rotation_prob),  # [N]
-        "mask_prob": SoftmaxChannel(1, name="mask_prob")(mask_logits),  # [N, m, m]
-        "class_logits": keras.layers.Identity(name="class_logits_out")(class_logits),
-        "rotation_logits": keras.layers.Identity(name="rotation_logits_out")(rotation_logits),
-        "mask_logits": keras.layers.Identity(name="mask_logits_out")(mask_logits),
+        "rotation": CircularMean(rotation_bins, name="rotation", dtype=f32)(rotation_prob),  # [N]
+        "mask_prob": SoftmaxChannel(1, name="mask_prob", dtype=f32)(mask_logits),  # [N, m, m]
+        "class_logits": keras.layers.Identity(name="class_logits_out", dtype=f32)(class_logits),
+        "rotation_logits": keras.layers.Identity(name="rotation_logits_out", dtype=f32)(rotation_logits),
+        "mask_logits": keras.layers.Identity(name="mask_logits_out", dtype=f32)(mask_logits),
     }
 
 

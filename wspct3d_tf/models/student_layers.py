@@ -22,6 +22,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.angles import bin_centers
+from wspct3d_tf.models.fast_conv import FastConv2D
 
 _PACKAGE = "wspct3d"
 
@@ -224,7 +225,7 @@ class Conv2DBlock(keras.layers.Layer):
         self.activation = activation
 
     def build(self, input_shape):
-        self.conv = keras.layers.Conv2D(
+        self.conv = FastConv2D(  # Conv2D, cheaper CPU gradients (models/fast_conv.py)
             self.filters, self.kernel_size, strides=self.strides, padding="same",
             dilation_rate=self.dilation_rate, use_bias=self.norm == "none",
             kernel_initializer="he_normal", name=f"{self.name}_conv")
@@ -364,13 +365,13 @@ class _Bottleneck(keras.layers.Layer):
             raise ValueError(f"{type(self).__name__} {n}: input channels {input_shape[-1]} != filters[2] {f3}; "
                              f"use ConvBlock to change the width")
         bn = lambda part: keras.layers.BatchNormalization(epsilon=self.bn_epsilon, name=f"{n}_{part}")  # noqa: E731
-        self.conv1 = keras.layers.Conv2D(f1, 1, strides=self.strides, kernel_initializer="he_normal",
-                                         name=f"{n}_conv1")
+        conv_cls = FastConv2D  # Conv2D's maths and weights, cheaper CPU gradients (models/fast_conv.py)
+        self.conv1 = conv_cls(f1, 1, strides=self.strides, kernel_initializer="he_normal", name=f"{n}_conv1")
         self.bn1 = bn("bn1")
-        self.conv2 = keras.layers.Conv2D(f2, self.kernel_size, padding="same", kernel_initializer="he_normal",
-                                         name=f"{n}_conv2")
+        self.conv2 = conv_cls(f2, self.kernel_size, padding="same", kernel_initializer="he_normal",
+                              name=f"{n}_conv2")
         self.bn2 = bn("bn2")
-        self.conv3 = keras.layers.Conv2D(f3, 1, kernel_initializer="he_normal", name=f"{n}_conv3")
+        self.conv3 = conv_cls(f3, 1, kernel_initializer="he_normal", name=f"{n}_conv3")
         self.bn3 = bn("bn3")
         shape = input_shape
         for conv, norm in ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3)):
@@ -378,8 +379,8 @@ class _Bottleneck(keras.layers.Layer):
             shape = conv.compute_output_shape(shape)
             norm.build(shape)
         if self.projection:
-            self.shortcut_conv = keras.layers.Conv2D(f3, 1, strides=self.strides, kernel_initializer="he_normal",
-                                                     name=f"{n}_shortcut_conv")
+            self.shortcut_conv = conv_cls(f3, 1, strides=self.strides, kernel_initializer="he_normal",
+                                          name=f"{n}_shortcut_conv")
             self.shortcut_bn = bn("shortcut_bn")
             self.shortcut_conv.build(input_shape)
             self.shortcut_bn.build(shape)

@@ -266,6 +266,7 @@ class DistillationModel(keras.Model):
             terms = self.compute_losses(data, training=True)
             # Gradients are summed over replicas: scale so that they average.
             scaled = _scale_for_replicas(terms["loss"])
+            scaled = self.optimizer.scale_loss(scaled)  # loss scale of mixed_float16 (else unchanged)
         variables = self.student.trainable_variables
         grads = tape.gradient(scaled, variables)
         self.optimizer.apply_gradients(zip(grads, variables))

@@ -28,8 +28,9 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import CheckpointError
 from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, make_eval_callback
 from wspct3d_tf.training.distill_model import DistillationModel
-from wspct3d_tf.training.pipeline import cache_dir_for, make_train_dataset, precompute_teacher_targets
-from wspct3d_tf.training.schedule import make_optimizer
+from wspct3d_tf.training.pipeline import cache_dir_for, precompute_teacher_targets
+from wspct3d_tf.training.precision import compile_distillation, student_policy
+from wspct3d_tf.training.train_cache import make_cached_train_dataset
 
 log = logging.getLogger(__name__)
 
@@ -156,14 +157,15 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
         precompute_teacher_targets(teacher_model, dataset, cache, cfg, module, show_progress=verbose > 0)
     if online and teacher_model is None:
         raise CheckpointError("distill.teacher_mode 'online' needs a teacher model")
-    ds = make_train_dataset(cfg, dataset, cache, module)
+    ds = make_cached_train_dataset(cfg, dataset, cache, module)  # performance.train_cache
 
     strat = resolve_strategy(strategy)
     with strat.scope():
         if student is None:
-            student = student_builder() if student_builder is not None else build_student_model(cfg)
+            with student_policy(cfg.performance.precision):  # dtype policy before the student is built
+                student = student_builder() if student_builder is not None else build_student_model(cfg)
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
-        model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+        compile_distillation(model, cfg)  # optimizer (loss-scaled if mixed_float16), XLA, steps/execution
 
     if not is_chief(strat):  # other workers write their own copies, never over the chief's files
         out = out / f"worker_{strat.cluster_resolver.task_id}"
