@@ -28,14 +28,21 @@ TRAIN_VARIANTS = (4, 5)
 PRECISION_ROWS = (("float32", False), ("mixed_float16", False), ("float32", True), ("mixed_float16", True))
 
 
-def paper_config(variant: int, quick: bool = False) -> Config:
-    """The variant's config at the paper's training sizes, or tiny ones when `quick`."""
+def paper_config(variant: int, quick: bool = False, small_map: bool = True) -> Config:
+    """The variant's config at the paper's training sizes, or tiny ones when `quick`.
+
+    `small_map` (quick only) also shrinks the XYZ map to 16 x 128 (not for rows that
+    build maps from scans, whose geometry the map config fixes).
+    """
     cfg = load_config(f"variant{int(variant)}")
     if quick:
         s, d, u = cfg.student, cfg.distill, cfg.upm
         s.crop_size, s.sa_grid, s.mask_size, s.vs3d_crop_size = 32, 8, 8, 32
+        s.sa_channels, s.fc_units, s.map_filters = 16, 16, [8, 8]
         d.max_anchors, d.num_positives, d.num_negatives = 16, 4, 4
         u.max_proposals = 16
+        if small_map:
+            cfg.xyz_map.height, cfg.xyz_map.width = 16, 128
     return cfg
 
 
@@ -48,7 +55,8 @@ def _gpu_name() -> str | None:
     return tf.config.experimental.get_device_details(gpus[0]).get("device_name", gpus[0].name)
 
 
-def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3, log=print) -> dict:
+def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3, log=print,
+                  forward_variants=tuple(range(6)), train_variants=TRAIN_VARIANTS) -> dict:
     """Run every row (module docstring); returns {"device", "quick", "rows": [...], "seconds"}."""
     from wspct3d_tf.benchmarks import train_bench as tb
 
@@ -69,11 +77,11 @@ def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3,
         if log is not None:
             log(format_row(rows[-1]))
 
-    for v in range(6):
+    for v in forward_variants:
         cfg = paper_config(v, quick)
         run("forward", f"variant {v}", lambda cfg=cfg: tb.time_forward(cfg, cfg.upm.max_proposals,
                                                                       calls=2 if quick else 10))
-    for v in TRAIN_VARIANTS:
+    for v in train_variants:
         for precision, xla in PRECISION_ROWS:
             cfg = paper_config(v, quick)
             cfg.performance.precision, cfg.performance.jit_compile = precision, xla
@@ -84,7 +92,7 @@ def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3,
         run("input_pipeline", mode, lambda cfg=cfg, mode=mode: tb.time_input_pipeline(
             cfg, mode, frames=8 if quick else 64, batches=50 if quick else 1000))
     with tempfile.TemporaryDirectory(prefix="wspct3d-suite-") as tmp:
-        cfg = paper_config(5, quick)
+        cfg = paper_config(5, quick, small_map=False)
         cfg.student.proposals = "upm"  # no UVPM weights here: UPM proposals, variant 5's student
         run("detect", "tools/detect.py path", lambda: time_detect(cfg, Path(tmp), frames))
         run("saved_model", "end-to-end SavedModel", lambda: time_saved_model(cfg, Path(tmp), frames))

@@ -365,8 +365,9 @@ def train_stage_results(name: str, cfg: Config, repeats: int, variants, input_mo
         for v in variants:
             c = copy.deepcopy(cfg)
             s = c.student
-            c.student = variant_student_config(v, **{f: getattr(s, f) for f in (
-                "crop_size", "mask_size", "sa_grid", "sa_channels", "fc_units", "vs3d_crop_size")})
+            arch = ("variant", "proposals", "backbone", "num_sa_blocks")  # what the variant fixes
+            c.student = variant_student_config(v, **{f.name: getattr(s, f.name) for f in dataclasses.fields(s)
+                                                     if f.name not in arch})
             reset_peak_memory()
             r = tb.time_train_step(c, calls=max(1, repeats))
             p = c.performance

@@ -95,9 +95,10 @@ class TrainStepResult:
 
 def time_train_step(cfg: Config, calls: int = 5, warmup: int = 1, frames: int = 4) -> TrainStepResult:
     """Time `calls` calls of the compiled train function (each `steps_per_execution` steps)."""
-    from wspct3d_tf.training.precision import compile_distillation, student_policy
+    from wspct3d_tf.training.precision import compile_distillation, resolve_for_xla, student_policy
     from wspct3d_tf.training.student_trainer import build_student_model
 
+    resolve_for_xla(cfg)
     with student_policy(cfg.performance.precision):
         student = build_student_model(cfg)
     model = TracedDistillationModel.from_cfg(student, cfg)
@@ -183,9 +184,10 @@ def time_input_pipeline(cfg: Config, mode: str = "memory", frames: int = 32, bat
 
 def time_forward(cfg: Config, proposals: int, calls: int = 5) -> dict:
     """ms of one student forward (inference) on `proposals` proposals of one frame."""
-    from wspct3d_tf.training.precision import student_policy
+    from wspct3d_tf.training.precision import resolve_for_xla, student_policy
     from wspct3d_tf.training.student_trainer import build_student_model
 
+    resolve_for_xla(cfg)
     with student_policy(cfg.performance.precision):
         student = build_student_model(cfg)
     ex = synthetic_train_example(cfg, 0)

@@ -494,3 +494,33 @@ class CircularMean(keras.layers.Layer):
         config = super().get_config()
         config.update(num_bins=self.num_bins)
         return config
+
+
+def nearest_crop(features, boxes, box_indices, crop_size: int, extrapolation_value: float = 0.0):
+    """`tf.image.crop_and_resize(..., method="nearest")` with gathers (XLA has no CropAndResize).
+
+    Same sample positions as `_gather_crop`, rounded half away from zero like TF's kernel;
+    samples outside the map get `extrapolation_value`. [B, H, W, C], [N, 4], [N] -> [N, s, s, C].
+    """
+    features = ops.cast(features, "float32")
+    boxes = ops.cast(boxes, "float32")
+    h, w, c = (int(d) for d in features.shape[1:])
+    flat = ops.reshape(features, (-1, c))  # [B * H * W, C]
+    steps = ops.arange(crop_size, dtype="float32")  # [s]
+
+    def axis_coords(lo, hi, n):  # [N], [N] -> [N, s]
+        if crop_size == 1:
+            return ops.expand_dims(0.5 * (lo + hi) * (n - 1), 1)
+        return lo[:, None] * (n - 1) + steps[None, :] * ((hi - lo) * (n - 1) / (crop_size - 1))[:, None]
+
+    ys = axis_coords(boxes[:, 0], boxes[:, 2], h)  # [N, s]
+    xs = axis_coords(boxes[:, 1], boxes[:, 3], w)  # [N, s]
+    rnd = lambda v: ops.sign(v) * ops.floor(ops.abs(v) + 0.5)  # noqa: E731 (roundf: half away from zero)
+    yi = ops.cast(ops.clip(rnd(ys), 0, h - 1), "int32")
+    xi = ops.cast(ops.clip(rnd(xs), 0, w - 1), "int32")
+    base = ops.cast(box_indices, "int32")[:, None, None] * (h * w)  # [N, 1, 1]
+    out = ops.take(flat, base + yi[:, :, None] * w + xi[:, None, :], axis=0)  # [N, s, s, C]
+    inside = ops.logical_and(
+        ops.logical_and(ys >= 0, ys <= h - 1)[:, :, None],
+        ops.logical_and(xs >= 0, xs <= w - 1)[:, None, :])  # [N, s, s]
+    return ops.where(inside[..., None], out, ops.cast(extrapolation_value, "float32"))

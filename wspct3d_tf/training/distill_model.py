@@ -33,6 +33,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
+from wspct3d_tf.models.student_layers import nearest_crop
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
@@ -219,7 +220,7 @@ class DistillationModel(keras.Model):
         # Mask target: the cells' 3D points inside the box turned to the teacher's rotation.
         m = out["mask_prob"].shape[-1]
         xyz = ops.take(xyz_map, self.xyz_channels, axis=-1)  # [B, H, W, 3] velodyne
-        cells = tf.image.crop_and_resize(xyz, map_boxes, box_indices, [m, m], method="nearest")  # [N, m, m, 3]
+        cells = nearest_crop(xyz, map_boxes, box_indices, m)  # [N, m, m, 3] (crop_and_resize nearest; XLA-able)
         tr = ops.take(ops.cast(data["velo_to_rect"], "float32"), box_indices, axis=0)  # [N, 4, 4]
         pts = ops.reshape(cells, (-1, m * m, 3))  # [N, K, 3]
         pts_rect = ops.einsum("nij,nkj->nki", tr[:, :3, :3], pts) + ops.expand_dims(tr[:, :3, 3], 1)

@@ -48,6 +48,14 @@ def student_policy(precision: str):
         keras.config.set_dtype_policy(previous)
 
 
+def resolve_for_xla(cfg: Config) -> Config:
+    """With `jit_compile`, the student's crops use the "gather" RoIAlign (same maths; XLA has no
+    CropAndResize kernel). Call before the student is built; returns `cfg` (changed in place)."""
+    if cfg.performance.jit_compile:
+        cfg.student.crop_impl = "gather"
+    return cfg
+
+
 def make_training_optimizer(cfg: Config):
     """Adam on the VS3D schedule (training.schedule), loss-scaled under mixed_float16."""
     from wspct3d_tf.training.schedule import make_optimizer

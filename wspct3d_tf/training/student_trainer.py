@@ -29,7 +29,7 @@ from wspct3d_tf.errors import CheckpointError
 from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, make_eval_callback
 from wspct3d_tf.training.distill_model import DistillationModel
 from wspct3d_tf.training.pipeline import cache_dir_for, precompute_teacher_targets
-from wspct3d_tf.training.precision import compile_distillation, student_policy
+from wspct3d_tf.training.precision import compile_distillation, resolve_for_xla, student_policy
 from wspct3d_tf.training.train_cache import make_cached_train_dataset
 
 log = logging.getLogger(__name__)
@@ -162,6 +162,7 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
     strat = resolve_strategy(strategy)
     with strat.scope():
         if student is None:
+            resolve_for_xla(cfg)  # XLA: "gather" crops (no CropAndResize kernel in XLA)
             with student_policy(cfg.performance.precision):  # dtype policy before the student is built
                 student = student_builder() if student_builder is not None else build_student_model(cfg)
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
