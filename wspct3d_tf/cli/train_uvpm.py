@@ -1,8 +1,10 @@
 """`tools/train_uvpm.py --data-root D [--split train] [--teacher T.keras] [--epochs E] [--cache-dir C] --out DIR`.
 
 Self-trains UVPM (WSPCT3D's voting proposal module) from UPM pseudo targets, without
-labels: teacher-scored UPM proposals with `--teacher`, else UPM proposals with high
-density D_c (stand-alone). Writes DIR/uvpm.keras, DIR/checkpoints/ (every epoch),
+labels: teacher-scored UPM proposals with `--teacher` (the recommended source: measured
+right far more often, issue 14), else UPM proposals with high density D_c (stand-alone).
+Writes DIR/uvpm.keras, DIR/uvpm.calibration.json (objectness threshold from the training
+frames), DIR/checkpoints/ (every epoch),
 DIR/backup/ (an interrupted run resumes), DIR/config.yaml, DIR/history.json.
 With `--write-proposals SPLIT[,SPLIT]` it then caches UVPM train/test proposals of
 those splits for the distillation trainer. Thin wrapper over
@@ -14,15 +16,18 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
+
+PROG = prog("train-uvpm")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d train-uvpm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True, help="KITTI object folder (label_2 is not read)")
     p.add_argument("--split", default="train", help="ImageSets split to train on (default: train)")
     p.add_argument("--teacher", help="saved teacher .keras: teacher-scored pseudo targets (needs image_2)")
-    p.add_argument("--epochs", type=int, help="epochs (default: uvpm.epochs)")
+    p.add_argument("--epochs", type=positive_int, help="epochs (default: uvpm.epochs)")
     p.add_argument("--cache-dir", help="per-frame UVPM example cache (default OUT/cache)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--max-frames", type=int, help="only the first N frames of the split")
@@ -38,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_tool(PROG, lambda: run(args), resumable=True)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         from wspct3d_tf.config import load_config, parse_override
         from wspct3d_tf.data.dataset import KittiDataset
@@ -54,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trained UVPM on {res['frames']} frames "
               f"({sum(res['targets_per_frame']) / max(res['frames'], 1):.1f} pseudo targets/frame), "
               f"final loss {loss[-1]:.4f}")
-        print(f"wrote {res['model_path']}")
+        print(f"wrote {res['model_path']} (objectness threshold "
+              f"{res['calibration']['objectness_threshold']:.4f}, calibrated on the training frames)")
+        if not args.teacher:
+            print("note: stand-alone pseudo targets (no --teacher) are right less often than teacher-scored ones",
+                  file=sys.stderr)
         if args.write_proposals:
             from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
             from wspct3d_tf.proposals.uvpm_module import cache_uvpm_proposals, make_uvpm_proposer
@@ -66,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                 n = cache_uvpm_proposals(ds, cfg, cache, proposer, overwrite=True)
                 print(f"cached {n} UVPM proposal files of split {split.strip()} under {cache.root}")
     except WSPCT3DError as e:
-        print(f"wspct3d train-uvpm: error: {e}", file=sys.stderr)
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
     return 0
 
