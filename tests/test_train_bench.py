@@ -22,7 +22,7 @@ def test_train_stages_cli_json(tmp_path):
     stages = {s["stage"]: s for s in json.loads(out.read_text())["stages"]}
     assert set(stages) == {"train_step v3", "input_memory", "input_tfrecord"}
     step = stages["train_step v3"]
-    assert step["traces"] == 1 and step["steps_per_s"] > 0 and step["proposals"] == 8
+    assert step["retraces"] == 0 and step["traces"] >= 1 and step["steps_per_s"] > 0 and step["proposals"] == 8
     for mode in ("memory", "tfrecord"):
         assert stages[f"input_{mode}"]["batches_per_s"] > 0
         assert stages[f"input_{mode}"]["max_anchors"] == 16
@@ -38,7 +38,7 @@ def test_gpu_suite_quick_runs_every_kind_of_row(tmp_path):
     train = [r for r in res["rows"] if r["kind"] == "train_step"]
     assert {(r["precision"], r["jit_compile"]) for r in train} == {
         ("float32", False), ("mixed_float16", False), ("float32", True), ("mixed_float16", True)}
-    assert all(r["traces"] == 1 for r in train)
+    assert all(r["retraces"] == 0 for r in train)
     assert res["device"] == "CPU" and all(r["gpu_peak_mb"] is None for r in res["rows"])
     table = markdown_table(res)
     assert table.count("\n| ") == len(res["rows"]) + 1  # header + one line per row

@@ -166,7 +166,7 @@ def format_row(row: dict) -> str:
     if "skipped" in row or "error" in row:
         fig = row.get("skipped") or row.get("error")
     elif row["kind"] == "train_step":
-        fig = f"{row['steps_per_s']:.2f} steps/s ({row['median_step_ms']:.0f} ms; traces {row['traces']})"
+        fig = f"{row['steps_per_s']:.2f} steps/s ({row['median_step_ms']:.0f} ms; retraces {row['retraces']})"
     elif row["kind"] == "input_pipeline":
         fig = f"{row['batches_per_s']:.0f} batches/s"
     elif row["kind"] in ("detect", "saved_model"):

@@ -78,7 +78,8 @@ class TrainStepResult:
     steps_per_execution: int
     step_ms: list
     first_call_s: float
-    traces: int
+    traces: int      # train_step traces at the first call
+    retraces: int    # traces during the timed calls: must be 0 (fixed shapes)
     gpu_peak_mb: float | None
 
     @property
@@ -111,6 +112,7 @@ def time_train_step(cfg: Config, calls: int = 5, warmup: int = 1, frames: int = 
     for _ in range(max(1, warmup)):
         float(fn(it)["loss"])
     first = time.perf_counter() - t
+    traced = model.train_step_traces  # Keras' step loop may trace the body more than once, all at the first call
     spe = cfg.performance.steps_per_execution
     times = []
     for _ in range(calls):
@@ -120,7 +122,8 @@ def time_train_step(cfg: Config, calls: int = 5, warmup: int = 1, frames: int = 
     p = cfg.performance
     return TrainStepResult(cfg.student.variant, cfg.student.crop_size,
                            cfg.distill.num_positives + cfg.distill.num_negatives, p.precision,
-                           bool(p.jit_compile), spe, times, first, model.train_step_traces, gpu_memory_peak_mb())
+                           bool(p.jit_compile), spe, times, first, traced, model.train_step_traces - traced,
+                           gpu_memory_peak_mb())
 
 
 def drain_batches_per_s(ds: tf.data.Dataset, batches: int, repeats: int = 3) -> list[float]:
