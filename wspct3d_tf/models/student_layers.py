@@ -22,6 +22,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.angles import bin_centers
+from wspct3d_tf.models.fast_conv import FastConv2D
 
 _PACKAGE = "wspct3d"
 
@@ -224,7 +225,7 @@ class Conv2DBlock(keras.layers.Layer):
         self.activation = activation
 
     def build(self, input_shape):
-        self.conv = keras.layers.Conv2D(
+        self.conv = FastConv2D(  # Conv2D, cheaper CPU gradients (models/fast_conv.py)
             self.filters, self.kernel_size, strides=self.strides, padding="same",
             dilation_rate=self.dilation_rate, use_bias=self.norm == "none",
             kernel_initializer="he_normal", name=f"{self.name}_conv")
@@ -364,13 +365,13 @@ class _Bottleneck(keras.layers.Layer):
             raise ValueError(f"{type(self).__name__} {n}: input channels {input_shape[-1]} != filters[2] {f3}; "
                              f"use ConvBlock to change the width")
         bn = lambda part: keras.layers.BatchNormalization(epsilon=self.bn_epsilon, name=f"{n}_{part}")  # noqa: E731
-        self.conv1 = keras.layers.Conv2D(f1, 1, strides=self.strides, kernel_initializer="he_normal",
-                                         name=f"{n}_conv1")
+        conv_cls = FastConv2D  # Conv2D's maths and weights, cheaper CPU gradients (models/fast_conv.py)
+        self.conv1 = conv_cls(f1, 1, strides=self.strides, kernel_initializer="he_normal", name=f"{n}_conv1")
         self.bn1 = bn("bn1")
-        self.conv2 = keras.layers.Conv2D(f2, self.kernel_size, padding="same", kernel_initializer="he_normal",
-                                         name=f"{n}_conv2")
+        self.conv2 = conv_cls(f2, self.kernel_size, padding="same", kernel_initializer="he_normal",
+                              name=f"{n}_conv2")
         self.bn2 = bn("bn2")
-        self.conv3 = keras.layers.Conv2D(f3, 1, kernel_initializer="he_normal", name=f"{n}_conv3")
+        self.conv3 = conv_cls(f3, 1, kernel_initializer="he_normal", name=f"{n}_conv3")
         self.bn3 = bn("bn3")
         shape = input_shape
         for conv, norm in ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3)):
@@ -378,8 +379,8 @@ class _Bottleneck(keras.layers.Layer):
             shape = conv.compute_output_shape(shape)
             norm.build(shape)
         if self.projection:
-            self.shortcut_conv = keras.layers.Conv2D(f3, 1, strides=self.strides, kernel_initializer="he_normal",
-                                                     name=f"{n}_shortcut_conv")
+            self.shortcut_conv = conv_cls(f3, 1, strides=self.strides, kernel_initializer="he_normal",
+                                          name=f"{n}_shortcut_conv")
             self.shortcut_bn = bn("shortcut_bn")
             self.shortcut_conv.build(input_shape)
             self.shortcut_bn.build(shape)
@@ -493,3 +494,33 @@ class CircularMean(keras.layers.Layer):
         config = super().get_config()
         config.update(num_bins=self.num_bins)
         return config
+
+
+def nearest_crop(features, boxes, box_indices, crop_size: int, extrapolation_value: float = 0.0):
+    """`tf.image.crop_and_resize(..., method="nearest")` with gathers (XLA has no CropAndResize).
+
+    Same sample positions as `_gather_crop`, rounded half away from zero like TF's kernel;
+    samples outside the map get `extrapolation_value`. [B, H, W, C], [N, 4], [N] -> [N, s, s, C].
+    """
+    features = ops.cast(features, "float32")
+    boxes = ops.cast(boxes, "float32")
+    h, w, c = (int(d) for d in features.shape[1:])
+    flat = ops.reshape(features, (-1, c))  # [B * H * W, C]
+    steps = ops.arange(crop_size, dtype="float32")  # [s]
+
+    def axis_coords(lo, hi, n):  # [N], [N] -> [N, s]
+        if crop_size == 1:
+            return ops.expand_dims(0.5 * (lo + hi) * (n - 1), 1)
+        return lo[:, None] * (n - 1) + steps[None, :] * ((hi - lo) * (n - 1) / (crop_size - 1))[:, None]
+
+    ys = axis_coords(boxes[:, 0], boxes[:, 2], h)  # [N, s]
+    xs = axis_coords(boxes[:, 1], boxes[:, 3], w)  # [N, s]
+    rnd = lambda v: ops.sign(v) * ops.floor(ops.abs(v) + 0.5)  # noqa: E731 (roundf: half away from zero)
+    yi = ops.cast(ops.clip(rnd(ys), 0, h - 1), "int32")
+    xi = ops.cast(ops.clip(rnd(xs), 0, w - 1), "int32")
+    base = ops.cast(box_indices, "int32")[:, None, None] * (h * w)  # [N, 1, 1]
+    out = ops.take(flat, base + yi[:, :, None] * w + xi[:, None, :], axis=0)  # [N, s, s, C]
+    inside = ops.logical_and(
+        ops.logical_and(ys >= 0, ys <= h - 1)[:, :, None],
+        ops.logical_and(xs >= 0, xs <= w - 1)[:, None, :])  # [N, s, s]
+    return ops.where(inside[..., None], out, ops.cast(extrapolation_value, "float32"))

@@ -41,6 +41,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
+from wspct3d_tf.models.student_layers import nearest_crop
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
@@ -117,7 +118,7 @@ def mask_target(xyz_map, xyz_channels, map_boxes, box_indices, velo_to_rect, box
     """
     m = int(mask_size)
     xyz = ops.take(ops.cast(xyz_map, "float32"), xyz_channels, axis=-1)  # [B, H, W, 3] velodyne
-    cells = tf.image.crop_and_resize(xyz, map_boxes, box_indices, [m, m], method="nearest")  # [N, m, m, 3]
+    cells = nearest_crop(xyz, map_boxes, box_indices, m)  # [N, m, m, 3] (crop_and_resize nearest; XLA-able)
     tr = ops.take(ops.cast(velo_to_rect, "float32"), box_indices, axis=0)  # [N, 4, 4]
     pts = ops.reshape(cells, (-1, m * m, 3))  # [N, K, 3]
     pts_rect = ops.einsum("nij,nkj->nki", tr[:, :3, :3], pts) + ops.expand_dims(tr[:, :3, 3], 1)
@@ -323,6 +324,7 @@ class DistillationModel(keras.Model):
             terms = self.compute_losses(data, training=True)
             # Gradients are summed over replicas: scale so that they average.
             scaled = _scale_for_replicas(terms["loss"])
+            scaled = self.optimizer.scale_loss(scaled)  # loss scale of mixed_float16 (else unchanged)
         variables = self.student.trainable_variables
         grads = tape.gradient(scaled, variables)
         self.optimizer.apply_gradients(zip(grads, variables))

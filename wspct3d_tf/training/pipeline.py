@@ -369,6 +369,16 @@ def check_train_cache(dataset: KittiDataset, cache: Path, cfg: Config, module: s
                                "(run tools/prepare_data.py and precompute the teacher outputs)")
 
 
+def train_frame_ids(dataset: KittiDataset, cache: Path, cfg: Config, module: str) -> list[str]:
+    """The frames that have at least one training anchor (a frame without any is left out)."""
+    ids = [fid for fid in dataset.frame_ids if len(frame_train_proposals(cache, cfg, module, fid))]
+    if not ids:
+        raise MissingDataError(f"no training frame under {cache} has any training anchor")
+    if len(ids) < len(dataset):
+        log.info("%d of %d training frames have no anchor and are left out", len(dataset) - len(ids), len(dataset))
+    return ids
+
+
 def make_train_dataset(cfg: Config, dataset: KittiDataset, cache: str | Path, module: str | None = None,
                        teacher_mode: str | None = None, repeat: bool = True) -> tf.data.Dataset:
     """Endless, shuffled, batched per-frame examples for `DistillationModel.fit`.
@@ -393,11 +403,7 @@ def make_train_dataset(cfg: Config, dataset: KittiDataset, cache: str | Path, mo
     check_train_cache(dataset, cache, cfg, module, teacher_mode)
     sig = example_signature(cfg, teacher_mode)
     keys = list(sig)
-    ids = [fid for fid in dataset.frame_ids if len(frame_train_proposals(cache, cfg, module, fid))]
-    if not ids:
-        raise MissingDataError(f"no training frame under {cache} has any training anchor")
-    if len(ids) < len(dataset):
-        log.info("%d of %d training frames have no anchor and are left out", len(dataset) - len(ids), len(dataset))
+    ids = train_frame_ids(dataset, cache, cfg, module)
 
     def load(index):
         ex = frame_example(dataset, cache, ids[int(index)], cfg, module, teacher_mode)
