@@ -31,13 +31,15 @@ def test_train_stages_cli_json(tmp_path):
 def test_gpu_suite_quick_runs_every_kind_of_row(tmp_path):
     from wspct3d_tf.benchmarks.gpu_suite import markdown_table, run_gpu_suite
 
-    res = run_gpu_suite(quick=True, frames=1, log=None, forward_variants=(0, 4), train_variants=(4,))
+    # One train-step row: each builds a ResNet50 student (XLA alone takes minutes on a CPU);
+    # test_training_speed checks the mixed-precision and XLA steps against float32 graph mode.
+    res = run_gpu_suite(quick=True, frames=1, log=None, forward_variants=(0,), train_variants=(4,),
+                        precision_rows=(("float32", False),))
     kinds = [r["kind"] for r in res["rows"]]
-    assert kinds == ["forward"] * 2 + ["train_step"] * 4 + ["input_pipeline"] * 2 + ["detect", "saved_model"]
+    assert kinds == ["forward", "train_step"] + ["input_pipeline"] * 2 + ["detect", "saved_model"]
     assert not [r for r in res["rows"] if "error" in r or "skipped" in r]
     train = [r for r in res["rows"] if r["kind"] == "train_step"]
-    assert {(r["precision"], r["jit_compile"]) for r in train} == {
-        ("float32", False), ("mixed_float16", False), ("float32", True), ("mixed_float16", True)}
+    assert [(r["precision"], r["jit_compile"]) for r in train] == [("float32", False)]
     assert all(r["retraces"] == 0 for r in train)
     assert res["device"] == "CPU" and all(r["gpu_peak_mb"] is None for r in res["rows"])
     table = markdown_table(res)

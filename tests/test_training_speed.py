@@ -223,6 +223,7 @@ def test_cached_train_dataset_modes_agree(tmp_path, synthetic_root):
 
     ds, cache = _fake_cache(tmp_path, synthetic_root, [0.95, 0.99, 0.91, 0.93])
     cfg = Config()
+    cfg.distill.train_anchors = "proposals"  # the fake cache holds proposals, not maps with anchors
     cfg.distill.max_anchors = 6
     cfg.distill.batch_frames = 1
     precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)

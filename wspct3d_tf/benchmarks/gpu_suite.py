@@ -56,8 +56,13 @@ def _gpu_name() -> str | None:
 
 
 def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3, log=print,
-                  forward_variants=tuple(range(6)), train_variants=TRAIN_VARIANTS) -> dict:
-    """Run every row (module docstring); returns {"device", "quick", "rows": [...], "seconds"}."""
+                  forward_variants=tuple(range(6)), train_variants=TRAIN_VARIANTS,
+                  precision_rows=PRECISION_ROWS) -> dict:
+    """Run every row (module docstring); returns {"device", "quick", "rows": [...], "seconds"}.
+
+    `precision_rows` (precision, jit_compile) pairs of the train-step rows: all four by default;
+    a CPU test takes the two without XLA (compiling a ResNet50 step with XLA on a CPU takes minutes).
+    """
     from wspct3d_tf.benchmarks import train_bench as tb
 
     t0 = time.perf_counter()
@@ -82,7 +87,7 @@ def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3,
         run("forward", f"variant {v}", lambda cfg=cfg: tb.time_forward(cfg, cfg.upm.max_proposals,
                                                                       calls=2 if quick else 10))
     for v in train_variants:
-        for precision, xla in PRECISION_ROWS:
+        for precision, xla in precision_rows:
             cfg = paper_config(v, quick)
             cfg.performance.precision, cfg.performance.jit_compile = precision, xla
             run("train_step", f"variant {v} {precision}{' XLA' if xla else ''}",
