@@ -147,7 +147,7 @@ def test_diagnose_cli_writes_json(synthetic_root, prepared, tmp_path, capsys):
     assert "proposals" in capsys.readouterr().out
     rc = main(["diagnose", "--data-root", str(tmp_path / "nowhere"), "--cache", str(cache), "--config",
                str(tmp_path / "cfg.yaml")])
-    assert rc == 2
+    assert rc == 1  # bad input (the tools' exit policy, cli/common.py)
 
 
 # --------------------------------------------------------------------------- fair baseline, row order

@@ -717,6 +717,7 @@ BAD_INPUT = {  # each tool given input that does not exist
     "export": ["--checkpoint", "MISSING", "--out", "OUT"],
     "benchmark": ["--data-root", "MISSING", "--stages", "xyz_map"],
     "demo": ["--out", "FILE/demo"],
+    "diagnose": ["--data-root", "MISSING", "--cache", "MISSING"],
 }
 
 

@@ -12,6 +12,7 @@ from distill_stubs import prepare_cache, tiny_student, tiny_teacher
 from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.data import dataset as dataset_mod
 from wspct3d_tf.data import kitti as kitti_mod
+from wspct3d_tf.evaluation import kitti_eval as kitti_eval_mod  # imported before any patch: it binds read_labels
 
 
 @pytest.fixture
@@ -26,6 +27,7 @@ def unlabelled_root(synthetic_root, tmp_path, monkeypatch):
     monkeypatch.setattr(kitti_mod, "read_labels", forbidden)
     monkeypatch.setattr(dataset_mod, "read_labels", forbidden)
     monkeypatch.setattr(dataset_mod.KittiDataset, "labels", forbidden)
+    monkeypatch.setattr(kitti_eval_mod, "read_labels", forbidden)  # the evaluator's own binding too
     return root
 
 

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from pathlib import Path
 
-from wspct3d_tf.errors import WSPCT3DError
+from wspct3d_tf.cli.common import prog, run_tool
+
+PROG = prog("diagnose")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wspct3d diagnose", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--run", help="a run folder with config.yaml (e.g. a demo folder): data root, cache, "
                                  "student/student.keras are taken from it")
     p.add_argument("--data-root", help="labelled KITTI-format root (default: the run's config)")
@@ -73,22 +74,22 @@ def resolve(args):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        from wspct3d_tf.evaluation.diagnosis import diagnose, format_summary, write_oracle_cache
-        from wspct3d_tf.utils.io import atomic_write_json
+    return run_tool(PROG, lambda: run(args))
 
-        cfg, ds, cache, student, out = resolve(args)
-        if args.write_oracle_cache:
-            dst = write_oracle_cache(ds, cache, args.write_oracle_cache, cfg, args.module)
-            print(f"ORACLE teacher cache written: {dst} (train with --cache-dir {dst}; label the results 'oracle')")
-            return 0
-        rep = diagnose(ds, cache, cfg, args.module, args.mode, args.teacher_cache, student)
-        title = "signal diagnosis" + (" [ORACLE teacher]" if rep["oracle_teacher"] else "")
-        print(format_summary(rep, title), end="")
-        if out is not None:
-            atomic_write_json(out, rep)
-            print(f"report: {out}")
-    except WSPCT3DError as e:
-        print(f"wspct3d diagnose: error: {e}", file=sys.stderr)
-        return 2
+
+def run(args) -> int:
+    from wspct3d_tf.evaluation.diagnosis import diagnose, format_summary, write_oracle_cache
+    from wspct3d_tf.utils.io import atomic_write_json
+
+    cfg, ds, cache, student, out = resolve(args)
+    if args.write_oracle_cache:
+        dst = write_oracle_cache(ds, cache, args.write_oracle_cache, cfg, args.module)
+        print(f"ORACLE teacher cache written: {dst} (train with --cache-dir {dst}; label the results 'oracle')")
+        return 0
+    rep = diagnose(ds, cache, cfg, args.module, args.mode, args.teacher_cache, student)
+    title = "signal diagnosis" + (" [ORACLE teacher]" if rep["oracle_teacher"] else "")
+    print(format_summary(rep, title), end="")
+    if out is not None:
+        atomic_write_json(out, rep)
+        print(f"report: {out}")
     return 0
