@@ -33,7 +33,7 @@ def test_gpu_suite_quick_runs_every_kind_of_row(tmp_path):
 
     # One train-step row: each builds a ResNet50 student (XLA alone takes minutes on a CPU);
     # test_training_speed checks the mixed-precision and XLA steps against float32 graph mode.
-    res = run_gpu_suite(quick=True, frames=1, log=None, forward_variants=(0,), train_variants=(4,),
+    res = run_gpu_suite(quick=True, budget_s=1e9, frames=1, log=None, forward_variants=(0,), train_variants=(4,),
                         precision_rows=(("float32", False),))
     kinds = [r["kind"] for r in res["rows"]]
     assert kinds == ["forward", "train_step"] + ["input_pipeline"] * 2 + ["detect", "saved_model"]
