@@ -213,6 +213,11 @@ def _fmt(v, pct=False, deg=False):
 
 def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
     """A short screen table of the report."""
+
+    def _yaw_line(label: str, v: dict, what: str) -> str:
+        return (f"  {label} median {_fmt(v['median_deg'], deg=True)}, {_fmt(v['within_30deg'], pct=True)} within 30, "
+                f"mod pi {_fmt(v['median_mod_pi_deg'], deg=True)} ({what}n {v['n']})")
+
     p = rep["proposals"]
     lines = [f"{title} ({rep['frames']} frames; a positive = within {rep['positive_radius_m']:g} m of a "
              f"labelled {' or '.join(rep['positive_types'])})",
@@ -224,9 +229,7 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
         v = t["viewpoint_true_positives"]
         lines.append(f"  teacher s > 0.7  {t['high']} proposals, precision {_fmt(t['precision_high'], pct=True)}, "
                      f"{_fmt(t['positives_scored_high'], pct=True)} of positives above")
-        lines.append(f"  teacher yaw (TP) median {_fmt(v['median_deg'], deg=True)}, "
-                     f"{_fmt(v['within_30deg'], pct=True)} within 30, mod pi {_fmt(v['median_mod_pi_deg'], deg=True)}"
-                     f" (n {v['n']})")
+        lines.append(_yaw_line("teacher yaw (TP)", v, ""))
         lines.append("  teacher bands    " + ", ".join(f"{b['band']}: {b['n']} ({_fmt(b['precision'], pct=True)})"
                                                    for b in t["bands"]))
         s = rep["sampling"]
@@ -236,8 +239,7 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
     st = rep.get("student")
     if st:
         v = st["rotation_positives"]
-        lines.append(f"  student yaw      median {_fmt(v['median_deg'], deg=True)}, {_fmt(v['within_30deg'], pct=True)} "
-                     f"within 30, mod pi {_fmt(v['median_mod_pi_deg'], deg=True)} (positives, n {v['n']})")
+        lines.append(_yaw_line("student yaw     ", v, "positives, "))
         lines.append(f"  student score    precision at 0.5 {_fmt(st['precision_at_0.5'], pct=True)}, "
                      f"calibration error {_fmt(st['calibration_error'], pct=True)}")
     return "\n".join(lines) + "\n"
