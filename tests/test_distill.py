@@ -10,7 +10,7 @@ import tensorflow as tf
 from distill_stubs import batch_dataset, synthetic_batch, tiny_student, tiny_teacher
 from wspct3d_tf.config import Config
 from wspct3d_tf.training import losses
-from wspct3d_tf.training.distill_model import DistillationModel, sample_proposals
+from wspct3d_tf.training.distill_model import DistillationModel, hash_uniform, sample_proposals
 from wspct3d_tf.training.schedule import make_optimizer
 
 
@@ -45,6 +45,21 @@ def test_sampling_is_seeded():
     c = sample_proposals(score, valid, tf.constant([0, 8]), 5, 5)[0].numpy()
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_sampling_is_uniform_and_the_same_under_xla():
+    # An XLA run must draw what a graph-mode run draws (TF's stateless RNG kernels do not).
+    score = np.random.default_rng(1).uniform(size=(2, 60)).astype(np.float32)
+    valid = np.ones_like(score)
+    seed = tf.constant([3, 2048], tf.int32)
+    draw = lambda: sample_proposals(score, valid, seed, 6, 6)  # noqa: E731
+    graph, xla = tf.function(draw)(), tf.function(draw, jit_compile=True)()
+    np.testing.assert_array_equal(graph[0].numpy(), xla[0].numpy())
+    u = hash_uniform(tf.constant([400, 250]), tf.constant([0, 1])).numpy()
+    assert u.min() >= 0.0 and u.max() < 1.0
+    counts = np.histogram(u, bins=10, range=(0, 1))[0]
+    assert np.abs(counts - 10000).max() < 400  # ~4 sigma for 100 000 uniform draws
+    assert abs(np.corrcoef(u[:, 0], u[:, 1])[0, 1]) < 0.2  # neighbouring counters independent
 
 
 def test_loss_terms_match_manual_computation(rng):

@@ -31,10 +31,11 @@ def test_train_stages_cli_json(tmp_path):
 def test_gpu_suite_quick_runs_every_kind_of_row(tmp_path):
     from wspct3d_tf.benchmarks.gpu_suite import markdown_table, run_gpu_suite
 
-    # One train-step row: each builds a ResNet50 student (XLA alone takes minutes on a CPU);
-    # test_training_speed checks the mixed-precision and XLA steps against float32 graph mode.
-    res = run_gpu_suite(quick=True, budget_s=1e9, frames=1, log=None, forward_variants=(0,), train_variants=(4,),
-                        precision_rows=(("float32", False),))
+    # Variant 0's small student in every row (the ResNet50 ones take minutes on a CPU; the rows'
+    # code is the same for every variant); test_training_speed checks the mixed-precision and
+    # XLA steps against float32 graph mode.
+    res = run_gpu_suite(quick=True, budget_s=1e9, frames=1, log=None, forward_variants=(0,), train_variants=(0,),
+                        precision_rows=(("float32", False),), detect_variant=0)
     kinds = [r["kind"] for r in res["rows"]]
     assert kinds == ["forward", "train_step"] + ["input_pipeline"] * 2 + ["detect", "saved_model"]
     assert not [r for r in res["rows"] if "error" in r or "skipped" in r]

@@ -57,11 +57,12 @@ def _gpu_name() -> str | None:
 
 def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3, log=print,
                   forward_variants=tuple(range(6)), train_variants=TRAIN_VARIANTS,
-                  precision_rows=PRECISION_ROWS) -> dict:
+                  precision_rows=PRECISION_ROWS, detect_variant: int = 5) -> dict:
     """Run every row (module docstring); returns {"device", "quick", "rows": [...], "seconds"}.
 
     `precision_rows` (precision, jit_compile) pairs of the train-step rows: all four by default;
     a CPU test takes the two without XLA (compiling a ResNet50 step with XLA on a CPU takes minutes).
+    `detect_variant`: the student of the detect / SavedModel rows (variant 5's by default).
     """
     from wspct3d_tf.benchmarks import train_bench as tb
 
@@ -97,8 +98,8 @@ def run_gpu_suite(quick: bool = False, budget_s: float = 450.0, frames: int = 3,
         run("input_pipeline", mode, lambda cfg=cfg, mode=mode: tb.time_input_pipeline(
             cfg, mode, frames=8 if quick else 64, batches=50 if quick else 1000))
     with tempfile.TemporaryDirectory(prefix="wspct3d-suite-") as tmp:
-        cfg = paper_config(5, quick, small_map=False)
-        cfg.student.proposals = "upm"  # no UVPM weights here: UPM proposals, variant 5's student
+        cfg = paper_config(detect_variant, quick, small_map=False)
+        cfg.student.proposals = "upm"  # no UVPM weights here: UPM proposals, the variant's student
         run("detect", "tools/detect.py path", lambda: time_detect(cfg, Path(tmp), frames))
         run("saved_model", "end-to-end SavedModel", lambda: time_saved_model(cfg, Path(tmp), frames))
     return {"device": _gpu_name() or "CPU", "quick": quick, "rows": rows,

@@ -6,8 +6,9 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
    precomputed once because the teacher is frozen; the default) or computed here from
    `teacher_crops` (online mode).
 2. Sampling per frame (VS3D): up to 64 positives (teacher > 0.7) and 64 negatives
-   (teacher < 0.4), drawn uniformly with `tf.random.stateless_uniform`, seeded by
-   (config seed, `optimizer.iterations`, replica id): reproducible and resumable.
+   (teacher < 0.4), drawn uniformly by a counter hash (`hash_uniform`) seeded by
+   (config seed, `optimizer.iterations`, replica id): reproducible, resumable, and the
+   same draw with and without XLA (TF's stateless RNG kernels differ under XLA).
 3. The student's batch has a fixed size (B x 128, no retracing) but holds drawn
    anchors only: the n drawn anchors of the whole batch, repeated in order to fill
    the slots (`fill_slots`). Padding and undrawn slots never reach BatchNorm statistics;
@@ -47,6 +48,30 @@ from wspct3d_tf.training import losses
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
 
 
+_MASK32 = 0xFFFFFFFF
+
+
+def _mix32(x):
+    """One integer hash round on int64 values in [0, 2^32) (multipliers < 2^31: no overflow)."""
+    x = tf.bitwise.bitwise_xor(x, tf.bitwise.right_shift(x, 16))
+    x = tf.bitwise.bitwise_and(x * 0x7FEB352D, _MASK32)
+    x = tf.bitwise.bitwise_xor(x, tf.bitwise.right_shift(x, 15))
+    x = tf.bitwise.bitwise_and(x * 0x6C8E9CF5, _MASK32)
+    return tf.bitwise.bitwise_xor(x, tf.bitwise.right_shift(x, 16))
+
+
+def hash_uniform(shape, seed):
+    """Uniform [0, 1) values from a hash of (element counter, seed): plain integer ops, so
+    graph mode, eager and XLA give the same bits (TF's stateless RNG does not under XLA)."""
+    seed = tf.cast(tf.bitwise.bitwise_and(tf.cast(seed, "int64"), _MASK32), "int64")
+    count = tf.reduce_prod(shape)
+    x = tf.range(tf.cast(count, "int64"), dtype="int64")
+    x = _mix32(tf.bitwise.bitwise_xor(x, _mix32(seed[0] + 0x3C6EF372)))
+    x = _mix32(tf.bitwise.bitwise_xor(x, _mix32(seed[1] + 0x1B873593)))
+    u = tf.cast(tf.bitwise.right_shift(x, 8), "float32") * (1.0 / (1 << 24))  # 24 bits: exact
+    return tf.reshape(u, shape)
+
+
 def sample_proposals(score, valid, seed, num_positives: int = 64, num_negatives: int = 64,
                      positive_threshold: float = 0.7, negative_threshold: float = 0.4):
     """Draw up to `num_positives` positives and `num_negatives` negatives per frame.
@@ -63,7 +88,7 @@ def sample_proposals(score, valid, seed, num_positives: int = 64, num_negatives:
     """
     score = ops.cast(score, "float32")
     real = ops.cast(valid, "bool")
-    u = tf.random.stateless_uniform(ops.shape(score), seed=seed)  # [B, A] in [0, 1)
+    u = hash_uniform(ops.shape(score), seed)  # [B, A] in [0, 1)
     a = score.shape[1]
     picks, flags = [], []
     for mask, k in ((real & (score > positive_threshold), num_positives),
