@@ -54,14 +54,15 @@ class DemoSize:
     # Teacher: ~2,250 proposal-like crops from the 24 train frames (~190 centred ones before, whose
     # teacher gave a near-constant viewpoint on proposals), 1e-4 (1e-3 on the small set learned no
     # viewpoint). Measured (docs/results.md, issue 13): precision above 0.7 / viewpoint median on
-    # the train proposals 92% / 13 deg after 1 epoch, 87% / 10 deg after 2; 5 epochs (~4-6 min on
-    # 2 idle cores) keep the demo near its 15 min.
-    teacher_epochs: int = 5
+    # the train proposals 92% / 13 deg after 1 epoch, 87% / 10 deg after 2, 89% / 10 deg after 5;
+    # an epoch takes 145-180 s on 2 idle cores, so 2 epochs keep the demo near its 15 min.
+    teacher_epochs: int = 2
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     uvpm_epochs: int = 3
     student_steps: int = 200          # measured: 60 steps on 24 frames gave an unstable margin over raw UPM
+    student_lr: float = 1e-4          # Adam (VS3D 1e-4 over 160k steps)
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -85,7 +86,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
         "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
-        "teacher.learning_rate": size.teacher_lr,
+        "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it
