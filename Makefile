@@ -7,6 +7,8 @@ PY := $(VENV)/bin/python
 TF_EXTRA ?= cpu
 STAMP := $(VENV)/.installed-$(TF_EXTRA)
 DEMO_DIR ?= runs/demo
+# pytest-xdist workers for `make test` (one per CI core; each test file stays in one worker)
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test test-fast benchmark clean
 
@@ -22,10 +24,10 @@ demo: $(STAMP)
 	$(PY) tools/demo.py --out $(DEMO_DIR)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider --durations=15 tests
+	$(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile --durations=15 tests
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -m "not large" tests
+	$(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile -m "not large" tests
 
 benchmark: $(STAMP)
 	$(PY) tools/benchmark.py --synthetic

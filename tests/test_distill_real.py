@@ -20,7 +20,7 @@ from wspct3d_tf.models.teacher import build_teacher
 from wspct3d_tf.training.distill_model import DistillationModel
 from wspct3d_tf.training.schedule import make_optimizer
 
-MAP_SHAPE = (64, 512, 5)
+MAP_SHAPE = (32, 256, 5)  # half the paper's map each way: the ResNet50 step costs a quarter
 CROP = 32  # the VS3D teacher's smallest input (five 2x2 pools)
 LR = 1e-3
 # Head kernels each loss term reaches; Adam's first step moves every weight with a non-zero
@@ -30,8 +30,8 @@ MOVED = {"class_logits/kernel": "class", "rotation_logits/kernel": "rotation", "
 BACKBONE = ("map_stage1_conv1/map_stage1_conv1_conv/kernel",)  # the map branch gets gradient too
 
 
-def _cfg():
-    cfg = load_config("variant4", {"student.crop_size": 32, "student.mask_size": 16, "student.sa_grid": 8,
+def _cfg(variant: int = 4):
+    cfg = load_config(f"variant{variant}", {"student.crop_size": 32, "student.mask_size": 16, "student.sa_grid": 8,
                                    "teacher.crop_size": CROP, "teacher.architecture": "vs3d"})
     d = cfg.distill
     d.num_positives = d.num_negatives = 4
@@ -126,17 +126,21 @@ def test_one_step_real_student_and_vs3d_teacher_cached_and_online(models):
     _assert_teacher_frozen(teacher, teacher_init)
 
 
-@pytest.mark.large  # ~24M student weights checkpointed and backed up: disk-bound, ~1 min CPU per mode
+@pytest.mark.large
 @pytest.mark.parametrize("mode", ["cached", "online"])
 def test_train_student_runs_with_the_real_models(models, synthetic_root, tmp_path, mode):
-    from wspct3d_tf.training.student_trainer import train_student
+    from wspct3d_tf.training.student_trainer import build_student_model, train_student
 
-    student, init, teacher, teacher_init = models
-    student.set_weights(init)
-    cfg = _cfg()
+    _, _, teacher, teacher_init = models
+    # VS3D's own student (variant 0) on the prepared 64 x 512 maps: the trainer's code is the same
+    # for every variant, and the ResNet50 students' ~24M weights made each checkpoint and backup
+    # a disk-bound minute; the one-step test above covers the ResNet50 + SA student.
+    cfg = _cfg(variant=0)
+    keras.utils.set_random_seed(0)
+    student = build_student_model(cfg)
     cfg.data.root = str(synthetic_root)
     cfg.distill.teacher_mode = mode
-    cfg.distill.steps_per_epoch = 2  # one epoch: one checkpoint and one backup of the ~24M-weight student
+    cfg.distill.steps_per_epoch = 2  # one epoch: one checkpoint and one backup
     cache = tmp_path / "cache"
     prepare_cache(synthetic_root, cache, cfg, modes=("train",))
     run = tmp_path / "run"
