@@ -30,8 +30,8 @@ MOVED = {"class_logits/kernel": "class", "rotation_logits/kernel": "rotation", "
 BACKBONE = ("map_stage1_conv1/map_stage1_conv1_conv/kernel",)  # the map branch gets gradient too
 
 
-def _cfg(variant: int = 4):
-    cfg = load_config(f"variant{variant}", {"student.crop_size": 32, "student.mask_size": 16, "student.sa_grid": 8,
+def _cfg():
+    cfg = load_config("variant4", {"student.crop_size": 32, "student.mask_size": 16, "student.sa_grid": 8,
                                    "teacher.crop_size": CROP, "teacher.architecture": "vs3d"})
     d = cfg.distill
     d.num_positives = d.num_negatives = 4
@@ -132,10 +132,9 @@ def test_train_student_runs_with_the_real_models(models, synthetic_root, tmp_pat
     from wspct3d_tf.training.student_trainer import build_student_model, train_student
 
     _, _, teacher, teacher_init = models
-    # VS3D's own student (variant 0) on the prepared 64 x 512 maps: the trainer's code is the same
-    # for every variant, and the ResNet50 students' ~24M weights made each checkpoint and backup
-    # a disk-bound minute; the one-step test above covers the ResNet50 + SA student.
-    cfg = _cfg(variant=0)
+    # The real StudentNet (variant 4, ResNet50 + SA, ~24M weights: each checkpoint and backup is a
+    # disk-bound part of this test) at the prepared maps' 64 x 512 size.
+    cfg = _cfg()
     keras.utils.set_random_seed(0)
     student = build_student_model(cfg)
     cfg.data.root = str(synthetic_root)
