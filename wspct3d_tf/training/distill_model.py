@@ -52,7 +52,8 @@ _MASK32 = 0xFFFFFFFF
 
 
 def _mix32(x):
-    """One integer hash round on int64 values in [0, 2^32) (multipliers < 2^31: no overflow)."""
+    """One integer hash round on int64 values, taken mod 2^32 first (multipliers < 2^31: no overflow)."""
+    x = tf.bitwise.bitwise_and(x, _MASK32)
     x = tf.bitwise.bitwise_xor(x, tf.bitwise.right_shift(x, 16))
     x = tf.bitwise.bitwise_and(x * 0x7FEB352D, _MASK32)
     x = tf.bitwise.bitwise_xor(x, tf.bitwise.right_shift(x, 15))
@@ -63,9 +64,8 @@ def _mix32(x):
 def hash_uniform(shape, seed):
     """Uniform [0, 1) values from a hash of (element counter, seed): plain integer ops, so
     graph mode, eager and XLA give the same bits (TF's stateless RNG does not under XLA)."""
-    seed = tf.cast(tf.bitwise.bitwise_and(tf.cast(seed, "int64"), _MASK32), "int64")
-    count = tf.reduce_prod(shape)
-    x = tf.range(tf.cast(count, "int64"), dtype="int64")
+    seed = tf.cast(seed, "int64")  # `seed + constant` may pass 2^32: `_mix32` reduces it
+    x = tf.range(tf.cast(tf.reduce_prod(shape), "int64"), dtype="int64")
     x = _mix32(tf.bitwise.bitwise_xor(x, _mix32(seed[0] + 0x3C6EF372)))
     x = _mix32(tf.bitwise.bitwise_xor(x, _mix32(seed[1] + 0x1B873593)))
     u = tf.cast(tf.bitwise.right_shift(x, 8), "float32") * (1.0 / (1 << 24))  # 24 bits: exact
