@@ -248,6 +248,28 @@ def test_sa_block_matches_its_definition_and_attends_globally(rng):
     assert np.all(diff > 1e-6)
 
 
+def test_sa_block_attention_equals_keras_mha_with_gradients(rng):
+    """The 2-D matmul attention (issue 15 speed) is MultiHeadAttention's, values and gradients."""
+    import tensorflow as tf
+
+    x = tf.constant(rng.normal(size=(3, 4, 4, 8)).astype(np.float32))
+    for heads in (1, 2):
+        block = SelfAttentionBlock(num_heads=heads, key_dim=5, dropout=0.0)
+        block(x)
+        h = tf.reshape(block.norm1(tf.reshape(x, (3, 16, 8))), (3, 16, 8))
+        weights = block.attention.trainable_weights
+        assert len(weights) == 8  # q, k, v, output kernels and biases: all used
+        got = []
+        for fn in (lambda t: block._self_attention(t, False), lambda t: block.attention(t, t)):
+            with tf.GradientTape() as tape:
+                tape.watch(h)
+                y = fn(h)
+                loss = tf.reduce_sum(y * tf.sin(3.0 * y))
+            got.append([y] + tape.gradient(loss, [h] + weights))
+        for a, b in zip(got[0], got[1]):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
 # --------------------------------------------------------------------------- heads
 
 def test_circular_mean_and_softmax_channel(rng, tmp_path):

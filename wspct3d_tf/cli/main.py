@@ -26,6 +26,7 @@ SUBCOMMANDS = {
     "benchmark": "benchmark",
     "demo": "demo",
     "diagnose": "diagnose",
+    "learning-curve": "learning_curve",
 }
 
 

@@ -65,3 +65,48 @@ def save_pr_curves(result: EvalResult, out_dir: str | Path) -> list[Path]:
                 write_image(p, img)
                 paths.append(p)
     return paths
+
+
+SERIES_COLORS = ((31, 119, 180), (214, 39, 40), (46, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207))
+
+
+def draw_line_chart(series: dict, title: str, xlabel: str, y_max: float | None = None) -> np.ndarray:
+    """{name: (x, y)} -> [H, W, 3] uint8 RGB line chart (y from 0; None values are gaps).
+
+    Used for learning curves (`evaluation.learning_curve`); one colour per series, a legend.
+    """
+    import cv2
+
+    h, w = _SIZE
+    top, left, bottom, right = _MARGIN
+    img = np.full((h, w, 3), 255, np.uint8)
+    pw, ph = w - left - right, h - top - bottom
+    xs = [float(v) for x, _ in series.values() for v in x]
+    ys = [float(v) for _, y in series.values() for v in y if v is not None]
+    x_max = max(xs) if xs and max(xs) > 0 else 1.0
+    y_top = float(y_max) if y_max is not None else (max(ys) * 1.1 if ys and max(ys) > 0 else 1.0)
+
+    def px(x, y):
+        return int(round(left + x / x_max * pw)), int(round(top + (1 - y / y_top) * ph))
+
+    for t in np.linspace(0, 1, 6):
+        cv2.line(img, px(t * x_max, 0), px(t * x_max, y_top), (225, 225, 225), 1)
+        cv2.line(img, px(0, t * y_top), px(x_max, t * y_top), (225, 225, 225), 1)
+        cv2.putText(img, f"{t * x_max:g}", (px(t * x_max, 0)[0] - 12, h - bottom + 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        cv2.putText(img, f"{t * y_top:.3g}", (6, px(0, t * y_top)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 0, 0), 1)
+    cv2.rectangle(img, px(0, y_top), px(x_max, 0), (0, 0, 0), 1)
+    for k, (name, (x, y)) in enumerate(series.items()):
+        color = SERIES_COLORS[k % len(SERIES_COLORS)]
+        pts = [px(float(a), min(float(b), y_top)) for a, b in zip(x, y) if b is not None]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
+        for p in pts:
+            cv2.circle(img, p, 3, color, -1, cv2.LINE_AA)
+        ly = top + 16 + 18 * k
+        cv2.line(img, (left + 10, ly), (left + 35, ly), color, 2)
+        cv2.putText(img, name, (left + 40, ly + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1)
+    cv2.putText(img, title, (left, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+    cv2.putText(img, xlabel, (left + pw // 2 - 20, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    return img

@@ -61,8 +61,14 @@ class DemoSize:
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     uvpm_epochs: int = 3
-    student_steps: int = 200          # measured: 60 steps on 24 frames gave an unstable margin over raw UPM
+    # Student: the heading needs steps (seed 0, docs/results.md issue 13: yaw median on the train
+    # proposals 43 deg after 200 steps of 64 + 64, 29 after 400; the paper's method passes raw UPM
+    # at 400, not at 200). 32 + 32 samples halve a CPU step (1.3 vs 2.6 s) and reached 31 deg /
+    # 32.97 / 47.61 / 40.55 AP3D@0.5 at 400 steps (64 + 64: 38.84 / 41.20 / 35.60), so the demo
+    # trains 400 steps of 32 + 32 (ours; VS3D samples 64 + 64 over 160k steps).
+    student_steps: int = 400
     student_lr: float = 1e-4          # Adam (VS3D 1e-4 over 160k steps)
+    student_samples: int = 32         # positives and as many negatives sampled a step (VS3D 64 + 64)
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -87,6 +93,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
+        "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it

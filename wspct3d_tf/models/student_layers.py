@@ -302,6 +302,8 @@ class SelfAttentionBlock(keras.layers.Layer):
         self.norm1 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm1")
         self.attention = keras.layers.MultiHeadAttention(
             num_heads=self.num_heads, key_dim=key_dim, dropout=self.dropout, name=f"{self.name}_attention")
+        # dropout on the attention weights, as MultiHeadAttention's own (see _self_attention)
+        self.attention_drop = keras.layers.Dropout(self.dropout, name=f"{self.name}_attention_drop")
         self.drop1 = keras.layers.Dropout(self.dropout, name=f"{self.name}_drop1")
         self.norm2 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm2")
         self.ffn1 = keras.layers.Conv1D(self.ffn_filters, 1, activation="relu", name=f"{self.name}_ffn1")
@@ -320,13 +322,45 @@ class SelfAttentionBlock(keras.layers.Layer):
         in_shape = ops.shape(inputs)
         x = ops.reshape(inputs, (-1, self._positions, self._channels))  # [B, S, C]
         h = self.norm1(x)
-        h = self.attention(h, h, training=training)  # [B, S, C]
+        h = self._self_attention(h, training)  # [B, S, C]
         x = x + self.drop1(h, training=training)
         h = self.norm2(x)
         h = self.ffn1(h)  # [B, S, ffn_filters]
         h = self.drop2(h, training=training)
         x = x + self.ffn2(h)  # [B, S, C]
         return ops.reshape(x, in_shape)
+
+    def _self_attention(self, h, training):
+        """`self.attention(h, h)` computed with 2-D matmuls on the same weights.
+
+        Why (measured, issue 15): Keras' EinsumDense projections lower to a BatchMatMul that
+        broadcasts the kernel over the batch; on TF's CPU kernels their gradients (a Sum of
+        B small matmuls) made the four SA blocks ~40 % of a demo-size train step. Same maths
+        as `MultiHeadAttention` (query scaled by 1/sqrt(key_dim), softmax, dropout on the
+        attention weights, output projection); its variables hold the weights, so
+        checkpoints are unchanged (tests/test_student_layers.py checks the parity).
+        """
+        att = self.attention
+        b, s = ops.shape(h)[0], self._positions
+        heads, dim = att.num_heads, att.key_dim
+
+        def project(dense, x, width):
+            kernel = ops.cast(ops.reshape(dense.kernel, (self._channels if width is None else width, -1)), x.dtype)
+            y = ops.matmul(ops.reshape(x, (-1, ops.shape(kernel)[0])), kernel)
+            return y + ops.cast(ops.reshape(dense.bias, (-1,)), x.dtype) if dense.bias is not None else y
+
+        def split(y):  # [B * S, N * D] -> [B, N, S, D]
+            return ops.transpose(ops.reshape(y, (b, s, heads, dim)), (0, 2, 1, 3))
+
+        q = split(project(att.query_dense, h, None)) * ops.cast(1.0 / math.sqrt(dim), h.dtype)
+        k = split(project(att.key_dense, h, None))
+        v = split(project(att.value_dense, h, None))
+        scores = ops.matmul(q, ops.transpose(k, (0, 1, 3, 2)))  # [B, N, S, S]
+        weights = ops.cast(ops.softmax(ops.cast(scores, "float32"), axis=-1), h.dtype)
+        weights = self.attention_drop(weights, training=training)
+        ctx = ops.transpose(ops.matmul(weights, v), (0, 2, 1, 3))  # [B, S, N, D]
+        out = project(att.output_dense, ops.reshape(ctx, (-1, heads * dim)), heads * dim)  # [B * S, C]
+        return ops.reshape(out, (b, s, self._channels))
 
     def compute_output_shape(self, input_shape):
         return tuple(input_shape)

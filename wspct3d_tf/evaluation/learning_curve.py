@@ -1,0 +1,177 @@
+"""Learning curves: a student's AP3D, rotation error and class precision every N steps (issue 13).
+
+    python tools/learning_curve.py --run D [--variants 0 4] [--signals teacher oracle]
+        [--steps 2000] [--every 200] [--out D/curves]
+
+D is a finished `tools/demo.py` folder (its synthetic data, caches and teacher are reused).
+For each (variant, signal) one student trains `steps` steps as `train_student` does, and
+after every `every` steps (and before the first) a point is measured:
+
+* AP3D@0.5 R11 Easy / Moderate / Hard on the val split with the paper's yaw (the student's
+  own rotation, VS3D);
+* on the training proposals (`evaluation.diagnosis`, labels read for diagnosis only): the
+  student's rotation median error on the positives (and modulo pi), its class precision
+  at 0.5.
+
+Signals: "teacher" (the demo's teacher; weak supervision) and "oracle" (labels in place of
+the teacher, `diagnosis.write_oracle_cache`; an upper bound of the student side, always
+named ORACLE). Points are appended to `OUT/v{V}_{signal}/curve.json` atomically as they are
+measured, so an interrupted curve resumes (training resumes from its backup, measured points
+are kept). `OUT/curves.md` (a table) and `OUT/curves_*.png` (one plot per measure) are
+written after each point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import keras
+
+from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
+
+CURVE_FILE = "curve.json"
+SIGNALS = ("teacher", "oracle")
+MEASURES = (  # key, plot title, y max (None: from the data)
+    ("ap3d_moderate", "AP3D@0.5 R11 Moderate (val, paper's yaw)", 100.0),
+    ("rotation_median_deg", "student yaw median error, deg (train positives)", 180.0),
+    ("precision_at_0.5", "student class precision at 0.5 (train proposals)", 1.0),
+)
+
+
+def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
+    """One point of the curve (see module docstring); labels are read for evaluation only."""
+    from wspct3d_tf.evaluation.diagnosis import diagnose
+    from wspct3d_tf.inference.ablation import PAPER_ROTATION, student_row
+
+    row = student_row(f"step {step}", student, cfg, val, cache, rotation=PAPER_ROTATION)
+    easy, moderate, hard = row.values["R11"]["AP3D@0.5"]
+    st = diagnose(train, cache, cfg, student=student).get("student", {})
+    rot = st.get("rotation_positives", {})
+    return {"step": int(step), "ap3d_easy": easy, "ap3d_moderate": moderate, "ap3d_hard": hard,
+            "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
+            "precision_at_0.5": st.get("precision_at_0.5"), "protocol": "R11, IoU 0.5, val"}
+
+
+def read_curve(path: Path) -> list[dict]:
+    return json.loads(path.read_text())["points"] if path.is_file() else []
+
+
+class CurvePointCallback(keras.callbacks.Callback):
+    """After every epoch (= `every` steps), measure a point unless the curve already has it."""
+
+    def __init__(self, measure, path: Path, steps_per_epoch: int, meta: dict, on_point=None):
+        super().__init__()
+        self.measure, self.path, self.spe = measure, Path(path), int(steps_per_epoch)
+        self.meta, self.on_point = dict(meta), on_point
+
+    def add_point(self, student, step: int) -> None:
+        points = read_curve(self.path)
+        if any(p["step"] == step for p in points):
+            return  # measured before an interruption
+        points.append(self.measure(student, step))
+        points.sort(key=lambda p: p["step"])
+        atomic_write_json(self.path, {**self.meta, "points": points})
+        if self.on_point is not None:
+            self.on_point()
+
+    def on_epoch_end(self, epoch: int, logs=None) -> None:
+        self.add_point(self.model.student, (epoch + 1) * self.spe)
+
+
+def format_curves(curves: dict) -> str:
+    """{name: points} -> one Markdown table (a row per step, a column group per curve)."""
+    names = list(curves)
+    steps = sorted({p["step"] for pts in curves.values() for p in pts})
+    head = "| step | " + " | ".join(f"{n}: AP3D@0.5 R11 E / M / H, yaw median (mod pi) deg, precision@0.5"
+                                     for n in names) + " |"
+    lines = [head, "| --- |" + " --- |" * len(names)]
+
+    def cell(p):
+        if p is None:
+            return "-"
+        f = lambda v, fmt: "-" if v is None else fmt.format(v)  # noqa: E731
+        ap = " / ".join(f(p[k], "{:.2f}") for k in ("ap3d_easy", "ap3d_moderate", "ap3d_hard"))
+        return (f"{ap}, {f(p['rotation_median_deg'], '{:.0f}')} ({f(p['rotation_mod_pi_deg'], '{:.0f}')}), "
+                f"{f(p['precision_at_0.5'], '{:.2f}')}")
+
+    for s in steps:
+        by = {n: next((p for p in curves[n] if p["step"] == s), None) for n in names}
+        lines.append(f"| {s} | " + " | ".join(cell(by[n]) for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_curve_outputs(out: Path, curves: dict) -> list[Path]:
+    """curves.md and one PNG per measure (headless, OpenCV)."""
+    from wspct3d_tf.data.kitti import write_image
+    from wspct3d_tf.evaluation.plots import draw_line_chart
+
+    atomic_write_text(out / "curves.md", format_curves(curves))
+    paths = []
+    for key, title, y_max in MEASURES:
+        series = {n: ([p["step"] for p in pts], [p[key] for p in pts]) for n, pts in curves.items()}
+        p = out / f"curves_{key.replace('.', '')}.png"
+        write_image(p, draw_line_chart(series, title, "student steps", y_max=y_max))
+        paths.append(p)
+    return paths
+
+
+def run_learning_curves(run_dir, variants=(0, 4), signals=SIGNALS, steps: int = 2000, every: int = 200,
+                        out_dir=None, seed: int = 0, stream=None) -> dict:
+    """Train and measure every (variant, signal) curve; returns {name: points}."""
+    import sys
+
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.evaluation.diagnosis import write_oracle_cache
+    from wspct3d_tf.inference.demo import DemoSize, demo_config
+    from wspct3d_tf.training.student_trainer import run_state, train_student
+
+    run, stream = Path(run_dir), stream or sys.stderr
+    out = Path(out_dir) if out_dir else run / "curves"
+    bad = [s for s in signals if s not in SIGNALS]
+    if bad or steps < 1 or every < 1 or steps % every:
+        raise ConfigError(f"learning curve: signals must be in {SIGNALS} (got {list(signals)}), steps a "
+                          f"multiple of every (got {steps}, {every})")
+    teacher = run / "teacher" / "teacher.keras"
+    if not teacher.is_file():
+        raise ConfigError(f"{run}: not a finished demo folder (no {teacher}); run tools/demo.py --out {run} first")
+    curves = {}
+    for variant in variants:
+        size = dataclasses.replace(DemoSize(), student_steps=steps)
+        cfg = demo_config(variant, size, run)
+        cfg.seed = seed
+        cfg.distill.steps_per_epoch = every
+        train, val = KittiDataset(run / "data", split=cfg.data.train_split), KittiDataset(run / "data", split=cfg.data.val_split)
+        cache = run / "cache"
+        for signal in signals:
+            name = f"variant {variant}, {'ORACLE teacher (labels)' if signal == 'oracle' else 'teacher'}"
+            folder = out / f"v{variant}_{signal}"
+            if signal == "oracle":
+                student_cache = write_oracle_cache(train, cache, out / "oracle_cache", cfg, stream=stream) \
+                    if not (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file() else out / "oracle_cache"
+            else:
+                student_cache = cache
+            path = folder / CURVE_FILE
+
+            def refresh():
+                curves_now = {**curves, name: read_curve(path)}
+                write_curve_outputs(out, curves_now)
+
+            cb = CurvePointCallback(lambda s, k: curve_point(s, cfg, train, val, cache, k), path, every,
+                                    {"name": name, "variant": variant, "signal": signal, "steps": steps,
+                                     "every": every, "oracle": signal == "oracle"}, on_point=refresh)
+            if not read_curve(path):  # step 0: the untrained student of this seed
+                from wspct3d_tf.inference.ablation import untrained_student
+
+                keras.utils.set_random_seed(seed)
+                cb.add_point(untrained_student(cfg), 0)
+            stream.write(f"[curve] {name}: {steps} steps, a point every {every}\n")
+            if run_state(folder / "run") != "finished":
+                train_student(cfg, folder / "run", teacher=teacher if signal == "teacher" else None,
+                              data_root=run / "data", cache_dir=student_cache, steps=steps, evaluate=False,
+                              extra_callbacks=[cb], verbose=1)
+            curves[name] = read_curve(path)
+            refresh()
+    return curves
