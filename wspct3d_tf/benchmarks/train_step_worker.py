@@ -51,11 +51,18 @@ def synthetic_train_example(cfg, seed: int = 0, real_anchors: int | None = None)
     return ex
 
 
-def demo_size_config(variant: int, out: Path):
-    """The demo's config (`inference.demo.DemoSize`): crop 32, mask 16, SA grid 8, 256 anchors."""
+def demo_size_config(variant: int, out: Path, samples: int = 64):
+    """The demo's config (`inference.demo.DemoSize`): crop 32, mask 16, SA grid 8, 256 anchors.
+
+    `samples` positives and as many negatives a step, pinned (64 + 64, VS3D's) so that a
+    baseline commit and this checkout time the same work whatever their demo defaults
+    (the demo samples 32 + 32 since 1972912).
+    """
     from wspct3d_tf.inference.demo import DemoSize, demo_config
 
-    return demo_config(variant, DemoSize(), out)
+    cfg = demo_config(variant, DemoSize(), out)
+    cfg.distill.num_positives = cfg.distill.num_negatives = int(samples)
+    return cfg
 
 
 def compile_model(model, cfg) -> str:
