@@ -718,6 +718,7 @@ BAD_INPUT = {  # each tool given input that does not exist
     "benchmark": ["--data-root", "MISSING", "--stages", "xyz_map"],
     "demo": ["--out", "FILE/demo"],
     "diagnose": ["--data-root", "MISSING", "--cache", "MISSING"],
+    "learning-curve": ["--run", "MISSING", "--steps", "2", "--every", "1"],
 }
 
 

@@ -61,6 +61,9 @@ def test_line_chart_draws_each_series_in_its_colour():
         n = int(np.all(img == np.array(color, np.uint8), axis=-1).sum())
         assert n >= at_least, (color, n)
     assert int(np.all(img == np.array(SERIES_COLORS[2], np.uint8), axis=-1).sum()) == 0
+    # fixed axes: x = 1 of x_max 2, y = 50 of 100 lands mid-plot (480 x 640, margins 40 / 60 / 50 / 20)
+    one = draw_line_chart({"a": ([1], [50.0])}, "t", "steps", y_max=100.0, x_max=2)
+    np.testing.assert_array_equal(one[40 + 390 // 2, 60 + 560 // 2], SERIES_COLORS[0])
 
 
 def test_rejects_bad_arguments(tmp_path):

@@ -102,8 +102,8 @@ def format_curves(curves: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_curve_outputs(out: Path, curves: dict) -> list[Path]:
-    """curves.md and one PNG per measure (headless, OpenCV)."""
+def write_curve_outputs(out: Path, curves: dict, steps: int | None = None) -> list[Path]:
+    """curves.md and one PNG per measure (headless, OpenCV); x axis up to `steps`."""
     from wspct3d_tf.data.kitti import write_image
     from wspct3d_tf.evaluation.plots import draw_line_chart
 
@@ -112,7 +112,7 @@ def write_curve_outputs(out: Path, curves: dict) -> list[Path]:
     for key, title, y_max in MEASURES:
         series = {n: ([p["step"] for p in pts], [p[key] for p in pts]) for n, pts in curves.items()}
         p = out / f"curves_{key.replace('.', '')}.png"
-        write_image(p, draw_line_chart(series, title, "student steps", y_max=y_max))
+        write_image(p, draw_line_chart(series, title, "student steps", y_max=y_max, x_max=steps))
         paths.append(p)
     return paths
 
@@ -157,7 +157,7 @@ def run_learning_curves(run_dir, variants=(0, 4), signals=SIGNALS, steps: int = 
 
             def refresh():
                 curves_now = {**curves, name: read_curve(path)}
-                write_curve_outputs(out, curves_now)
+                write_curve_outputs(out, curves_now, steps)
 
             cb = CurvePointCallback(lambda s, k: curve_point(s, cfg, train, val, cache, k), path, every,
                                     {"name": name, "variant": variant, "signal": signal, "steps": steps,

@@ -70,10 +70,13 @@ def save_pr_curves(result: EvalResult, out_dir: str | Path) -> list[Path]:
 SERIES_COLORS = ((31, 119, 180), (214, 39, 40), (46, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207))
 
 
-def draw_line_chart(series: dict, title: str, xlabel: str, y_max: float | None = None) -> np.ndarray:
-    """{name: (x, y)} -> [H, W, 3] uint8 RGB line chart (y from 0; None values are gaps).
+def draw_line_chart(series: dict, title: str, xlabel: str, y_max: float | None = None,
+                    x_max: float | None = None) -> np.ndarray:
+    """{name: (x, y)} -> [H, W, 3] uint8 RGB line chart (x and y from 0; None values are gaps).
 
     Used for learning curves (`evaluation.learning_curve`); one colour per series, a legend.
+    `x_max` / `y_max` fix the axes (default: from the data), so a curve still being measured
+    is drawn on its final scale.
     """
     import cv2
 
@@ -83,7 +86,7 @@ def draw_line_chart(series: dict, title: str, xlabel: str, y_max: float | None =
     pw, ph = w - left - right, h - top - bottom
     xs = [float(v) for x, _ in series.values() for v in x]
     ys = [float(v) for _, y in series.values() for v in y if v is not None]
-    x_max = max(xs) if xs and max(xs) > 0 else 1.0
+    x_max = float(x_max) if x_max else (max(xs) if xs and max(xs) > 0 else 1.0)
     y_top = float(y_max) if y_max is not None else (max(ys) * 1.1 if ys and max(ys) > 0 else 1.0)
 
     def px(x, y):

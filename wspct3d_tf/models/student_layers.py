@@ -302,8 +302,6 @@ class SelfAttentionBlock(keras.layers.Layer):
         self.norm1 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm1")
         self.attention = keras.layers.MultiHeadAttention(
             num_heads=self.num_heads, key_dim=key_dim, dropout=self.dropout, name=f"{self.name}_attention")
-        # dropout on the attention weights, as MultiHeadAttention's own (see _self_attention)
-        self.attention_drop = keras.layers.Dropout(self.dropout, name=f"{self.name}_attention_drop")
         self.drop1 = keras.layers.Dropout(self.dropout, name=f"{self.name}_drop1")
         self.norm2 = keras.layers.LayerNormalization(epsilon=self.epsilon, name=f"{self.name}_norm2")
         self.ffn1 = keras.layers.Conv1D(self.ffn_filters, 1, activation="relu", name=f"{self.name}_ffn1")
@@ -336,9 +334,10 @@ class SelfAttentionBlock(keras.layers.Layer):
         Why (measured, issue 15): Keras' EinsumDense projections lower to a BatchMatMul that
         broadcasts the kernel over the batch; on TF's CPU kernels their gradients (a Sum of
         B small matmuls) made the four SA blocks ~40 % of a demo-size train step. Same maths
-        as `MultiHeadAttention` (query scaled by 1/sqrt(key_dim), softmax, dropout on the
-        attention weights, output projection); its variables hold the weights, so
-        checkpoints are unchanged (tests/test_student_layers.py checks the parity).
+        as `MultiHeadAttention` (query scaled by 1/sqrt(key_dim), softmax, its own dropout
+        layer on the attention weights, output projection); its variables hold the weights and
+        the dropout's seed state, so checkpoints are unchanged (tests/test_student_layers.py
+        checks the parity).
         """
         att = self.attention
         b, s = ops.shape(h)[0], self._positions
@@ -357,7 +356,7 @@ class SelfAttentionBlock(keras.layers.Layer):
         v = split(project(att.value_dense, h, None))
         scores = ops.matmul(q, ops.transpose(k, (0, 1, 3, 2)))  # [B, N, S, S]
         weights = ops.cast(ops.softmax(ops.cast(scores, "float32"), axis=-1), h.dtype)
-        weights = self.attention_drop(weights, training=training)
+        weights = att._dropout_layer(weights, training=training)  # MHA's own dropout (and seed state)
         ctx = ops.transpose(ops.matmul(weights, v), (0, 2, 1, 3))  # [B, S, N, D]
         out = project(att.output_dense, ops.reshape(ctx, (-1, heads * dim)), heads * dim)  # [B * S, C]
         return ops.reshape(out, (b, s, self._channels))
