@@ -148,11 +148,9 @@ def run_learning_curves(run_dir, variants=(0, 4), signals=SIGNALS, steps: int = 
         for signal in signals:
             name = f"variant {variant}, {'ORACLE teacher (labels)' if signal == 'oracle' else 'teacher'}"
             folder = out / f"v{variant}_{signal}"
-            if signal == "oracle":
-                student_cache = write_oracle_cache(train, cache, out / "oracle_cache", cfg, stream=stream) \
-                    if not (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file() else out / "oracle_cache"
-            else:
-                student_cache = cache
+            # the oracle writer is idempotent and per proposal module (UPM for 0-4, UVPM for 5)
+            student_cache = write_oracle_cache(train, cache, out / "oracle_cache", cfg, stream=stream) \
+                if signal == "oracle" else cache
             path = folder / CURVE_FILE
 
             def refresh():

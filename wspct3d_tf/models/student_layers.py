@@ -343,22 +343,22 @@ class SelfAttentionBlock(keras.layers.Layer):
         b, s = ops.shape(h)[0], self._positions
         heads, dim = att.num_heads, att.key_dim
 
-        def project(dense, x, width):
-            kernel = ops.cast(ops.reshape(dense.kernel, (self._channels if width is None else width, -1)), x.dtype)
+        def project(dense, x, width):  # [..., in] -> [B * S, width]; EinsumDense kernels flattened to 2-D
+            kernel = ops.cast(ops.reshape(dense.kernel, (-1, width)), x.dtype)
             y = ops.matmul(ops.reshape(x, (-1, ops.shape(kernel)[0])), kernel)
             return y + ops.cast(ops.reshape(dense.bias, (-1,)), x.dtype) if dense.bias is not None else y
 
         def split(y):  # [B * S, N * D] -> [B, N, S, D]
             return ops.transpose(ops.reshape(y, (b, s, heads, dim)), (0, 2, 1, 3))
 
-        q = split(project(att.query_dense, h, None)) * ops.cast(1.0 / math.sqrt(dim), h.dtype)
-        k = split(project(att.key_dense, h, None))
-        v = split(project(att.value_dense, h, None))
+        q = split(project(att.query_dense, h, heads * dim)) * ops.cast(1.0 / math.sqrt(dim), h.dtype)
+        k = split(project(att.key_dense, h, heads * dim))
+        v = split(project(att.value_dense, h, heads * dim))
         scores = ops.matmul(q, ops.transpose(k, (0, 1, 3, 2)))  # [B, N, S, S]
         weights = ops.cast(ops.softmax(ops.cast(scores, "float32"), axis=-1), h.dtype)
         weights = att._dropout_layer(weights, training=training)  # MHA's own dropout (and seed state)
         ctx = ops.transpose(ops.matmul(weights, v), (0, 2, 1, 3))  # [B, S, N, D]
-        out = project(att.output_dense, ops.reshape(ctx, (-1, heads * dim)), heads * dim)  # [B * S, C]
+        out = project(att.output_dense, ctx, self._channels)  # [B * S, C]
         return ops.reshape(out, (b, s, self._channels))
 
     def compute_output_shape(self, input_shape):
