@@ -427,6 +427,54 @@ def test_uvpm_boxes_are_rotated_and_aligned():
     assert np.hypot(props_head.boxes[0, 0], props_head.boxes[0, 2] - 15.0) < 0.35
 
 
+
+def test_uvpm_face_retry_replaces_weak_boxes_only_when_the_quarter_turn_is_better():
+    """`retry_faces`: boxes with fit < face_retry_fit are aligned again from yaw + pi/2 and
+    replaced when that box passes the checks and has the larger D_c x fit (or the first
+    failed); boxes that fit are left alone. Alignment is the identity here and the fit is
+    |cos(yaw)| (a car along x), so every outcome is known by hand."""
+    from wspct3d_tf.proposals.uvpm_module import UVPMProposer
+
+    class IdentityAlign:
+        def point_align(self, frame, boxes, plane):
+            return boxes
+
+        def rotation_align(self, frame, boxes):
+            return boxes
+
+    p = UVPMProposer.__new__(UVPMProposer)
+    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()
+    failing_yaw = 2.5  # a retried box at this yaw fails the checks
+
+    def checks(frame, boxes, calib, image_shape):
+        yaw = boxes[:, 6]
+        return (np.full(len(boxes), 0.5), np.abs(np.cos(yaw)), np.abs(yaw - failing_yaw) > 1e-6,
+                np.tile(yaw[:, None], (1, 4)))
+
+    p._checks = checks
+    # 0: across (fit 0) -> along; 1: fits, untouched; 2: pi/4 -> 3pi/4 is no better;
+    # 3: its retry fails the checks; 4: across and failed the checks -> the passing retry
+    yaws = np.array([np.pi / 2, 0.0, np.pi / 4, failing_yaw - np.pi / 2, np.pi / 2])
+    boxes = np.zeros((5, 7))
+    boxes[:, 6] = yaws
+    dens, fit, ok, img = checks(None, boxes, None, None)
+    ok[4] = False
+    out, (d2, f2, ok2, img2) = p.retry_faces(None, boxes, (dens, fit, ok, img), None, None, None)
+    expect = yaws.copy()
+    expect[[0, 4]] = -np.pi  # pi/2 + pi/2 wrapped to [-pi, pi)
+    np.testing.assert_allclose(out[:, 6], expect, atol=1e-12)
+    np.testing.assert_allclose(f2, np.abs(np.cos(expect)), atol=1e-12)
+    assert ok2.all()
+    np.testing.assert_allclose(img2[:, 0], expect, atol=1e-12)  # the image boxes follow the kept box
+    np.testing.assert_allclose(boxes[:, 6], yaws)  # the input is not modified
+    p.cfg.face_retry_fit = 0.5  # pi/4 (fit 0.71) is no longer weak; pi/2 still is
+    out, _ = p.retry_faces(None, boxes, (dens, fit, ok, img), None, None, None)
+    np.testing.assert_allclose(out[:, 6], expect, atol=1e-12)
+    p.cfg.face_retry_fit = 0.0  # nothing is weak
+    out, _ = p.retry_faces(None, boxes, (dens, fit, ok, img), None, None, None)
+    np.testing.assert_allclose(out[:, 6], yaws, atol=1e-12)
+
+
 def _fit(cfg, calib, xyz_map, box):
     from wspct3d_tf.proposals.alignment import density_and_fit
     from wspct3d_tf.proposals.upm import UPM

@@ -16,7 +16,12 @@ Pipeline for one frame (DESIGN.md 4.2):
    measured better than the network's rotation head, issue 14; "head" keeps the head's
    circular mean; a rotation provider (teacher) overrides both), then UPM's point
    alignment, merge of boxes aligned onto the same spot, rotation alignment; D_c, face
-   fit, the D_c < delta and wholeness checks, as in `UPM.propose`.
+   fit, the D_c < delta and wholeness checks, as in `UPM.propose`. A box whose face fit is
+   below `uvpm.face_retry_fit` is aligned again from a quarter turn on and replaced when
+   that one passes the checks with a better D_c x fit (ours, `retry_faces`): the votes of
+   one car share one centre and so one geometric yaw, and the rotation alignment searches
+   only +-0.12 rad, so a wrong initial face was final (issue 14: recall at 20 proposals
+   0.888 -> 0.903 on 40 training frames, where 0.8 was picked; see docs/results.md).
 5. Score (label-free, `proposal_score`) = (objectness x D_c x face fit x vote support)^(1/4),
    vote support = 1 - exp(-votes / 4), votes = candidates merged onto the box: the network's
    evidence that it is a car, UPM's evidence that the box is well aligned, and how many
@@ -134,6 +139,43 @@ class UVPMProposer:
         boxes, scores = boxes[sel], scores[sel]
         return self.upm.rotation_align(frame, boxes), scores, votes.astype(np.float64)
 
+    def _checks(self, frame, boxes: np.ndarray, calib, image_shape):
+        """UPM's box checks: D_c [P], face fit [P], ok [P] (D_c >= delta, whole, in the
+        image) and the projected image boxes [P, 4]."""
+        from wspct3d_tf.proposals.alignment import density_and_fit, wholeness_ratio
+
+        ucfg = self.upm.cfg
+        dens, fit = density_and_fit(frame, boxes, ucfg.patch_size, ucfg.ground_margin, ucfg.face_tolerance)
+        ok = dens >= ucfg.density_threshold
+        ratio = wholeness_ratio(frame, boxes[ok], ucfg.align_patch_size, ucfg.ground_margin,
+                                ucfg.wholeness_epsilon)
+        ok[np.nonzero(ok)[0][ratio > ucfg.wholeness_ratio]] = False
+        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
+        return dens, fit, ok & valid, img_boxes
+
+    def retry_faces(self, frame, boxes: np.ndarray, checked, plane, calib, image_shape):
+        """Boxes with face fit < `face_retry_fit` re-aligned from yaw + pi/2 (module doc, step 4).
+
+        A retried box replaces the first one where it passes the checks and either has the
+        larger D_c x fit or the first one failed them.
+
+        Returns:
+            boxes [P, 7] and (D_c, fit, ok, image boxes) as `_checks`, for the kept boxes.
+        """
+        dens, fit, ok, img = (np.array(a, copy=True) for a in checked)
+        boxes = boxes.copy()
+        weak = np.nonzero(fit < self.cfg.face_retry_fit)[0]
+        if len(weak) == 0:
+            return boxes, (dens, fit, ok, img)
+        alt = boxes[weak].copy()
+        alt[:, Box3D.RY] = (alt[:, Box3D.RY] + np.pi / 2 + np.pi) % (2 * np.pi) - np.pi
+        alt = self.upm.rotation_align(frame, self.upm.point_align(frame, alt, plane))
+        d2, f2, ok2, img2 = self._checks(frame, alt, calib, image_shape)
+        better = ok2 & ((d2 * f2 > dens[weak] * fit[weak]) | ~ok[weak])
+        w = weak[better]
+        boxes[w], dens[w], fit[w], ok[w], img[w] = alt[better], d2[better], f2[better], True, img2[better]
+        return boxes, (dens, fit, ok, img)
+
     def initial_boxes(self, frame, centers: np.ndarray, rotation_prob: np.ndarray, image, image_shape,
                       calib, rotation_provider=None) -> np.ndarray:
         """[P, 7] car boxes at the voted bottom centres with their initial yaw (step 4)."""
@@ -173,7 +215,6 @@ class UVPMProposer:
         Returns:
             `Proposals` (possibly empty), best first; `score` as in the module doc (step 5).
         """
-        from wspct3d_tf.proposals.alignment import density_and_fit, wholeness_ratio
         from wspct3d_tf.proposals.plane import plane_height_at
         from wspct3d_tf.proposals.upm import nms_2d
         from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
@@ -198,13 +239,10 @@ class UVPMProposer:
         frame = self.upm.frame_map(xyz_map, calib)
         boxes = self.initial_boxes(frame, centers, rot_prob, image, image_shape, calib, rotation_provider)
         boxes, obj, votes = self._align(frame, boxes, obj, plane)
-        dens, fit = density_and_fit(frame, boxes, ucfg.patch_size, ucfg.ground_margin, ucfg.face_tolerance)
-        ok = dens >= ucfg.density_threshold
-        ratio = wholeness_ratio(frame, boxes[ok], ucfg.align_patch_size, ucfg.ground_margin,
-                                ucfg.wholeness_epsilon)
-        ok[np.nonzero(ok)[0][ratio > ucfg.wholeness_ratio]] = False
-        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
-        ok &= valid
+        checked = self._checks(frame, boxes, calib, image_shape)
+        if self.cfg.face_retry_fit > 0:
+            boxes, checked = self.retry_faces(frame, boxes, checked, plane, calib, image_shape)
+        dens, fit, ok, img_boxes = checked
         score = proposal_score(obj, dens, fit, votes, self.cfg.vote_scale)
         boxes, score, dens, img_boxes = boxes[ok], score[ok], dens[ok], img_boxes[ok]
         if not training and len(boxes):
