@@ -443,7 +443,7 @@ def test_uvpm_face_retry_replaces_weak_boxes_only_when_the_quarter_turn_is_bette
             return boxes
 
     p = UVPMProposer.__new__(UVPMProposer)
-    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()
+    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()  # the default is 0 (off)
     failing_yaw = 2.5  # a retried box at this yaw fails the checks
 
     def checks(frame, boxes, calib, image_shape):

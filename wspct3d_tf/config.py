@@ -135,8 +135,8 @@ class UVPMConfig:
     vote_scale: float = 4.0               # score's vote support 1 - exp(-votes / 4) (ours, issue 14)
     rotation_source: str = "geometric"    # initial yaw of the voted centres before rotate-and-align: "geometric"
     # ^ (UPM's GeometricRotation, measured better, issue 14) or "head" (the network's rotation bins)
-    face_retry_fit: float = 0.8           # boxes with face fit below this are re-aligned a quarter turn on, the
-    # ^ better (D_c x fit) kept (ours, issue 14: picked on training frames; 0 = off)
+    face_retry_fit: float = 0.0           # > 0: boxes with face fit below it are re-aligned a quarter turn on,
+    # ^ the better (D_c x fit) kept (ours, issue 14; off: +-2 cars on three frame sets, docs/results.md)
     positive_distance: float = 1.0        # m; seeds within this of a pseudo target centre vote for it
     near_distance: float = 1.0            # m; cluster within -> objectness positive (VoteNet 0.3 indoors)
     far_distance: float = 2.0             # m; cluster beyond -> negative, between: ignored (VoteNet 0.6)

@@ -16,12 +16,13 @@ Pipeline for one frame (DESIGN.md 4.2):
    measured better than the network's rotation head, issue 14; "head" keeps the head's
    circular mean; a rotation provider (teacher) overrides both), then UPM's point
    alignment, merge of boxes aligned onto the same spot, rotation alignment; D_c, face
-   fit, the D_c < delta and wholeness checks, as in `UPM.propose`. A box whose face fit is
-   below `uvpm.face_retry_fit` is aligned again from a quarter turn on and replaced when
-   that one passes the checks with a better D_c x fit (ours, `retry_faces`): the votes of
-   one car share one centre and so one geometric yaw, and the rotation alignment searches
-   only +-0.12 rad, so a wrong initial face was final (issue 14: recall at 20 proposals
-   0.888 -> 0.903 on 40 training frames, where 0.8 was picked; see docs/results.md).
+   fit, the D_c < delta and wholeness checks, as in `UPM.propose`. Optional (ours, off by
+   default, `retry_faces`): a box whose face fit is below `uvpm.face_retry_fit` is aligned
+   again from a quarter turn on and replaced when that one passes the checks with a better
+   D_c x fit, since the votes of one car share one centre and so one geometric yaw, and
+   the rotation alignment searches only +-0.12 rad. At 0.8 it moved recall at 20
+   proposals by +2, +2 and -2 cars on three synthetic frame sets (issue 14,
+   docs/results.md), so it is not the default.
 5. Score (label-free, `proposal_score`) = (objectness x D_c x face fit x vote support)^(1/4),
    vote support = 1 - exp(-votes / 4), votes = candidates merged onto the box: the network's
    evidence that it is a car, UPM's evidence that the box is well aligned, and how many
