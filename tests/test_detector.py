@@ -254,3 +254,29 @@ def test_detector_snapped_around_the_proposal_keeps_its_box(synthetic_root):
     cfg.distill.snap_reference = "nearest"
     with pytest.raises(ValueError):
         Detector(student, cfg, rotation="snapped")
+
+
+@pytest.mark.parametrize("anchors", ["all", "proposals"])
+def test_shared_predictions_run_the_student_once_and_change_nothing(synthetic_root, anchors):
+    """Detectors of one student that differ only in the yaw source share its outputs per frame
+    (ablation.rotation_rows): the same detections as unshared, one student pass per frame."""
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    cfg.distill.detect_anchors = anchors
+    cfg.upm.min_score = 0.0  # a random tiny student's scores may all sit below 0.05
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = ds.frame_ids[0]
+    keras.utils.set_random_seed(0)
+    student = tiny_student((64, 512, 5))
+    shared, calls = {}, []
+    for mode in ("student", "snapped", "geometric"):
+        alone = Detector(student, cfg, rotation=mode).detect_frame(ds, fid)
+        det = Detector(student, cfg, rotation=mode, predictions=shared)
+        predict = det.predict
+        det.predict = lambda *a, _p=predict: calls.append(1) or _p(*a)
+        together = det.detect_frame(ds, fid)
+        assert len(alone) == len(together) > 0
+        np.testing.assert_allclose(together.location, alone.location, atol=1e-6)
+        np.testing.assert_allclose(together.rotation_y, alone.rotation_y, atol=1e-6)
+        np.testing.assert_allclose(together.score, alone.score, atol=1e-6)
+    assert len(calls) == 1 and list(shared) == [(anchors, fid)]

@@ -113,11 +113,13 @@ def evaluate_labels(dataset: KittiDataset, detections: dict, cfg: Config) -> dic
 
 
 def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
-                results_dir: Path | None = None, rotation: str | None = None) -> Row:
-    """Detect with a student on the val frames, evaluate, make a row (rotation: see Detector)."""
+                results_dir: Path | None = None, rotation: str | None = None,
+                predictions: dict | None = None) -> Row:
+    """Detect with a student on the val frames, evaluate, make a row (rotation, predictions: see Detector)."""
     from wspct3d_tf.inference.detector import Detector
 
-    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir, rotation=rotation)
+    det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir, rotation=rotation,
+                   predictions=predictions)
     dets = det.detect(val, out_dir=results_dir, show_progress=True)
     return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
@@ -136,10 +138,11 @@ def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir:
     modes = list(modes or (PAPER_ROTATION,) + DIAGNOSTIC_ROTATIONS)
     modes = [first] + [m for m in modes if m != first]
     rows = []
+    shared: dict = {}  # the student runs once per frame (and anchor mode) for all the yaw rows
     for k, m in enumerate(modes):
         tag = "paper's method, VS3D" if m == PAPER_ROTATION else "diagnostic"
         rows.append(student_row(f"{name}, rotation {m} ({tag})", student, cfg, val, cache_dir, proposer,
-                                results_dir=results_dir if k == 0 else None, rotation=m))
+                                results_dir=results_dir if k == 0 else None, rotation=m, predictions=shared))
     return rows
 
 

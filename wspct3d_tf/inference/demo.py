@@ -228,9 +228,9 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
             rows += rotation_rows(f"ORACLE teacher (labels): variant {variant} student ({size.student_steps} steps)",
                                   load_student(out / "oracle_student" / "student.keras"), cfg, val, cache,
                                   modes=(cfg.distill.detect_rotation, "snapped"))
-        untrained = untrained_student(cfg)
-        rows += [student_row(f"untrained student, rotation {m}", untrained, cfg, val, cache, rotation=m)
-                 for m in ("student", "snapped")]
+        untrained, shared = untrained_student(cfg), {}
+        rows += [student_row(f"untrained student, rotation {m}", untrained, cfg, val, cache, rotation=m,
+                             predictions=shared) for m in ("student", "snapped")]
         rows.append(proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
                                   cfg.student.proposals))
         if cfg.student.proposals != "upm":

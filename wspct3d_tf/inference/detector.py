@@ -175,10 +175,13 @@ class Detector:
             geometric yaw, then re-alignment; the student only scores) or "proposal" (keep
             the proposal's own yaw and alignment; a diagnostic that separates the
             student's scoring from its rotation head).
+        predictions: a dict to share the student's outputs per frame with other Detectors of
+            the same student, config and cache (only the yaw source may differ); None = no sharing.
     """
 
     def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
-                 realign: bool = True, chunk: int | None = None, rotation: str | None = None):
+                 realign: bool = True, chunk: int | None = None, rotation: str | None = None,
+                 predictions: dict | None = None):
         rotation = cfg.distill.detect_rotation if rotation is None else rotation
         if rotation not in ROTATION_MODES:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
@@ -205,6 +208,9 @@ class Detector:
         self.chunk = int(chunk or cfg.upm.max_proposals)
         self._upm = None
         self._forward = tf.function(self._student_call, reduce_retracing=True)
+        # {(anchor mode, frame id): (prob, rot)} shared by Detectors of one student that differ
+        # only in the yaw source (ablation.rotation_rows): the student's outputs do not depend on it
+        self.predictions = predictions
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -302,7 +308,7 @@ class Detector:
         props = self.test_anchors(xyz, plane, calib, image_shape)
         if not len(props):
             return (ObjectLabels.empty(), props) if return_proposals else ObjectLabels.empty()
-        prob, rot = self.predict(xyz, props)
+        prob, rot = self._shared_predict(frame_id, xyz, props)
         boxes = np.asarray(props.boxes, np.float64).copy()  # car cube at the anchor
         ry = local_to_rotation_y(np.asarray(rot, np.float64), boxes[:, Box3D.X], boxes[:, Box3D.Z])
         if self.rotation in ("geometric", "snapped"):
@@ -330,6 +336,15 @@ class Detector:
         out = self.student({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
                             "bottom_centers": bottom_centers}, training=False)
         return out["class_prob"], out["rotation"]
+
+    def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals):
+        """`predict`, through the shared `predictions` dict when there is one."""
+        if self.predictions is None:
+            return self.predict(xyz_map, proposals)
+        key = (self.anchors, frame_id)
+        if key not in self.predictions:
+            self.predictions[key] = self.predict(xyz_map, proposals)
+        return self.predictions[key]
 
     def predict(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and local rotation [P], in padded chunks."""
@@ -371,7 +386,7 @@ class Detector:
         image_shape = dataset.image_shape(frame_id)
         xyz = self.xyz_map(dataset, frame_id)
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
-        prob, rot = self.predict(xyz, self.student_view(props, calib))
+        prob, rot = self._shared_predict(frame_id, xyz, self.student_view(props, calib))
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
         b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
         if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student
