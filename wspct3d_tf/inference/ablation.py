@@ -6,7 +6,7 @@ of the tables next to the paper's. Two reference rows are always added so users 
 what distillation buys: the *untrained* student (same architecture, random weights)
 and the *raw proposals* (cached test proposals as detections, ranked by the best
 label-free score we have: the order of the proposal module's own NMS, UPM votes x D_c x
-face fit, UVPM objectness x D_c; not the density score, which is ~1 for hundreds of
+face fit, UVPM its score from objectness, D_c, face fit and votes; not the density score, which is ~1 for hundreds of
 anchors a frame).
 
 Student rows come first with the paper's yaw (the student's own rotation, VS3D), then
@@ -150,7 +150,7 @@ def nms_rank_scores(count: int) -> np.ndarray:
     """Scores [count] that keep the cached NMS order: 1 for the first, down to 0.1 for the last.
 
     Test proposals are cached in the order of their module's own NMS (UPM: votes x D_c x
-    face fit; UVPM: objectness x D_c), the best label-free ranking we have; the values stay
+    face fit; UVPM: its score (objectness x D_c x fit x vote support)^(1/4)), the best label-free ranking we have; the values stay
     above the detector's `min_score` (0.05) so that no proposal is dropped for its rank.
     """
     if count <= 1:
@@ -176,7 +176,7 @@ def ranked_proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config
 def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:
     """Raw cached test proposals as detections, ranked by their module's own NMS order (label-free)."""
     dets = {fid: ranked_proposal_detections(val, fid, cfg, cache_dir, module) for fid in val.frame_ids}
-    rank = "votes x D_c x fit" if module == "upm" else "objectness x D_c"
+    rank = "votes x D_c x fit" if module == "upm" else "objectness, D_c, fit and votes"
     return Row(f"{name} (ranked by {rank})", row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
 
