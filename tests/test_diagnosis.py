@@ -191,8 +191,12 @@ def test_rotation_rows_paper_method_first(monkeypatch):
 
     calls = []
 
-    def fake_row(name, student, cfg, val, cache_dir, proposer=None, results_dir=None, rotation=None):
+    shared = []
+
+    def fake_row(name, student, cfg, val, cache_dir, proposer=None, results_dir=None, rotation=None,
+                 predictions=None):
         calls.append((name, rotation, results_dir))
+        shared.append(predictions)
         return ablation.Row(name, {})
 
     monkeypatch.setattr(ablation, "student_row", fake_row)
@@ -202,6 +206,7 @@ def test_rotation_rows_paper_method_first(monkeypatch):
     assert [c[1] for c in calls] == ["student", "snapped", "geometric", "proposal"]
     assert "paper's method" in rows[0].name and all("(diagnostic)" in r.name for r in rows[1:])
     assert [c[2] for c in calls] == ["R", None, None, None]  # result files are the first row's
+    assert isinstance(shared[0], dict) and all(p is shared[0] for p in shared)  # one student pass a frame
     calls.clear()
     cfg.distill.detect_rotation = "snapped"
     ablation.rotation_rows("v5", None, cfg, None, None, modes=("student", "snapped"))
