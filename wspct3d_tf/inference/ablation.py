@@ -6,8 +6,8 @@ of the tables next to the paper's. Two reference rows are always added so users 
 what distillation buys: the *untrained* student (same architecture, random weights)
 and the *raw proposals* (cached test proposals as detections, ranked by the best
 label-free score we have: the order of the proposal module's own NMS, UPM votes x D_c x
-face fit, UVPM its score from objectness, D_c, face fit and votes; not the density score, which is ~1 for hundreds of
-anchors a frame).
+face fit, UVPM its score from objectness, D_c, face fit and votes; not the density score,
+which is ~1 for hundreds of anchors a frame).
 
 Student rows come first with the paper's yaw (the student's own rotation, VS3D), then
 the same student with the diagnostic yaw modes (`snapped`, `geometric`, `proposal`),
@@ -150,8 +150,9 @@ def nms_rank_scores(count: int) -> np.ndarray:
     """Scores [count] that keep the cached NMS order: 1 for the first, down to 0.1 for the last.
 
     Test proposals are cached in the order of their module's own NMS (UPM: votes x D_c x
-    face fit; UVPM: its score (objectness x D_c x fit x vote support)^(1/4)), the best label-free ranking we have; the values stay
-    above the detector's `min_score` (0.05) so that no proposal is dropped for its rank.
+    face fit; UVPM: its score (objectness x D_c x fit x vote support)^(1/4)), the best
+    label-free ranking we have; the values stay above the detector's `min_score` (0.05) so
+    that no proposal is dropped for its rank.
     """
     if count <= 1:
         return np.ones(count, np.float64)
