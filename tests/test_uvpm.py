@@ -435,15 +435,6 @@ def test_uvpm_face_retry_replaces_weak_boxes_only_when_the_quarter_turn_is_bette
     |cos(yaw)| (a car along x), so every outcome is known by hand."""
     from wspct3d_tf.proposals.uvpm_module import UVPMProposer
 
-    class IdentityAlign:
-        def point_align(self, frame, boxes, plane):
-            return boxes
-
-        def rotation_align(self, frame, boxes):
-            return boxes
-
-    p = UVPMProposer.__new__(UVPMProposer)
-    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()  # the default is 0 (off)
     failing_yaw = 2.5  # a retried box at this yaw fails the checks
 
     def checks(frame, boxes, calib, image_shape):
@@ -451,7 +442,18 @@ def test_uvpm_face_retry_replaces_weak_boxes_only_when_the_quarter_turn_is_bette
         return (np.full(len(boxes), 0.5), np.abs(np.cos(yaw)), np.abs(yaw - failing_yaw) > 1e-6,
                 np.tile(yaw[:, None], (1, 4)))
 
-    p._checks = checks
+    class IdentityAlign:
+        def point_align(self, frame, boxes, plane):
+            return boxes
+
+        def rotation_align(self, frame, boxes):
+            return boxes
+
+        def box_checks(self, frame, boxes, calib, image_shape):
+            return checks(frame, boxes, calib, image_shape)
+
+    p = UVPMProposer.__new__(UVPMProposer)
+    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()  # the default is 0 (off)
     # 0: across (fit 0) -> along; 1: fits, untouched; 2: pi/4 -> 3pi/4 is no better;
     # 3: its retry fails the checks; 4: across and failed the checks -> the passing retry
     yaws = np.array([np.pi / 2, 0.0, np.pi / 4, failing_yaw - np.pi / 2, np.pi / 2])

@@ -185,6 +185,17 @@ class UPM:
         return rotation_alignment(frame, boxes, cfg.align_patch_size, cfg.ground_margin, cfg.rotation_step,
                                   cfg.rotation_steps, cfg.normal_cos)
 
+    def box_checks(self, frame: FrameMap, boxes: np.ndarray, calib, image_shape: tuple[int, int]):
+        """D_c [P], face fit [P], ok [P] (D_c >= delta, wholly identified, in the image) and
+        the projected image boxes [P, 4] of aligned boxes (shared with UVPM)."""
+        cfg = self.cfg
+        dens, fit = density_and_fit(frame, boxes, cfg.patch_size, cfg.ground_margin, cfg.face_tolerance)
+        ok = dens >= cfg.density_threshold
+        ratio = wholeness_ratio(frame, boxes[ok], cfg.align_patch_size, cfg.ground_margin, cfg.wholeness_epsilon)
+        ok[np.nonzero(ok)[0][ratio > cfg.wholeness_ratio]] = False
+        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
+        return dens, fit, ok & valid, img_boxes
+
     def dedupe(self, boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Merge boxes that alignment moved onto the same spot, and count each spot's votes.
 
@@ -282,12 +293,7 @@ class UPM:
         boxes, scores = boxes[sel], scores[sel]
         boxes = self.rotation_align(frame, boxes)
         lap("align")
-        dens, fit = density_and_fit(frame, boxes, cfg.patch_size, cfg.ground_margin, cfg.face_tolerance)
-        ok = dens >= cfg.density_threshold
-        ratio = wholeness_ratio(frame, boxes[ok], cfg.align_patch_size, cfg.ground_margin, cfg.wholeness_epsilon)
-        ok[np.nonzero(ok)[0][ratio > cfg.wholeness_ratio]] = False
-        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
-        ok &= valid
+        dens, fit, ok, img_boxes = self.box_checks(frame, boxes, calib, image_shape)
         rank = (votes * dens * fit)[ok]
         boxes, scores, dens, img_boxes = boxes[ok], scores[ok], dens[ok], img_boxes[ok]
         lap("density")

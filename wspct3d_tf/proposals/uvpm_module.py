@@ -45,7 +45,7 @@ import tensorflow as tf
 
 from wspct3d_tf.config import Config, UVPMConfig
 from wspct3d_tf.geometry.angles import circular_mean, local_to_rotation_y
-from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image
+from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image, wrap_angle
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.proposals.uvpm_features import PseudoCloud, build_pseudo_cloud
 
@@ -140,20 +140,6 @@ class UVPMProposer:
         boxes, scores = boxes[sel], scores[sel]
         return self.upm.rotation_align(frame, boxes), scores, votes.astype(np.float64)
 
-    def _checks(self, frame, boxes: np.ndarray, calib, image_shape):
-        """UPM's box checks: D_c [P], face fit [P], ok [P] (D_c >= delta, whole, in the
-        image) and the projected image boxes [P, 4]."""
-        from wspct3d_tf.proposals.alignment import density_and_fit, wholeness_ratio
-
-        ucfg = self.upm.cfg
-        dens, fit = density_and_fit(frame, boxes, ucfg.patch_size, ucfg.ground_margin, ucfg.face_tolerance)
-        ok = dens >= ucfg.density_threshold
-        ratio = wholeness_ratio(frame, boxes[ok], ucfg.align_patch_size, ucfg.ground_margin,
-                                ucfg.wholeness_epsilon)
-        ok[np.nonzero(ok)[0][ratio > ucfg.wholeness_ratio]] = False
-        img_boxes, valid = project_boxes_to_image(boxes, calib.P2, image_shape)
-        return dens, fit, ok & valid, img_boxes
-
     def retry_faces(self, frame, boxes: np.ndarray, checked, plane, calib, image_shape):
         """Boxes with face fit < `face_retry_fit` re-aligned from yaw + pi/2 (module doc, step 4).
 
@@ -161,7 +147,7 @@ class UVPMProposer:
         larger D_c x fit or the first one failed them.
 
         Returns:
-            boxes [P, 7] and (D_c, fit, ok, image boxes) as `_checks`, for the kept boxes.
+            boxes [P, 7] and (D_c, fit, ok, image boxes) as `UPM.box_checks`, for the kept boxes.
         """
         dens, fit, ok, img = (np.array(a, copy=True) for a in checked)
         boxes = boxes.copy()
@@ -169,9 +155,9 @@ class UVPMProposer:
         if len(weak) == 0:
             return boxes, (dens, fit, ok, img)
         alt = boxes[weak].copy()
-        alt[:, Box3D.RY] = (alt[:, Box3D.RY] + np.pi / 2 + np.pi) % (2 * np.pi) - np.pi
+        alt[:, Box3D.RY] = wrap_angle(alt[:, Box3D.RY] + np.pi / 2)
         alt = self.upm.rotation_align(frame, self.upm.point_align(frame, alt, plane))
-        d2, f2, ok2, img2 = self._checks(frame, alt, calib, image_shape)
+        d2, f2, ok2, img2 = self.upm.box_checks(frame, alt, calib, image_shape)
         better = ok2 & ((d2 * f2 > dens[weak] * fit[weak]) | ~ok[weak])
         w = weak[better]
         boxes[w], dens[w], fit[w], ok[w], img[w] = alt[better], d2[better], f2[better], True, img2[better]
@@ -240,7 +226,7 @@ class UVPMProposer:
         frame = self.upm.frame_map(xyz_map, calib)
         boxes = self.initial_boxes(frame, centers, rot_prob, image, image_shape, calib, rotation_provider)
         boxes, obj, votes = self._align(frame, boxes, obj, plane)
-        checked = self._checks(frame, boxes, calib, image_shape)
+        checked = self.upm.box_checks(frame, boxes, calib, image_shape)
         if self.cfg.face_retry_fit > 0:
             boxes, checked = self.retry_faces(frame, boxes, checked, plane, calib, image_shape)
         dens, fit, ok, img_boxes = checked
