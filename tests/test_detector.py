@@ -13,8 +13,10 @@ from wspct3d_tf.config import Config
 from wspct3d_tf.data.calibration import default_calibration
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import read_labels
+from wspct3d_tf.geometry.angles import circular_mean
 from wspct3d_tf.geometry.boxes import project_boxes_to_image
 from wspct3d_tf.inference.detector import Detector, decode_detections, flatten_ap, write_results
+from wspct3d_tf.models.student_layers import decode_rotation
 from wspct3d_tf.proposals.types import Proposals
 
 IMAGE_SHAPE = (375, 1242)
@@ -107,6 +109,14 @@ def test_detector_on_a_synthetic_frame(synthetic_root, tmp_path):
     assert np.all(labels.bbox[:, [0, 2]] <= w - 1) and np.all(labels.bbox[:, [1, 3]] <= h - 1)
     prob, rot = det.predict(det.xyz_map(ds, fid), props)
     assert prob.shape == (len(props),) and np.all((prob >= 0) & (prob <= 1))
+    # the default decode is VS3D's circular mean, i.e. the model's own "rotation" output
+    _, bins = det.predict_distribution(det.xyz_map(ds, fid), props)
+    assert bins.shape == (len(props), cfg.student.rotation_bins)
+    np.testing.assert_allclose(np.cos(rot - circular_mean(bins)), 1.0, atol=1e-5)
+    axial = det.decode_rotation(bins, "axial")
+    np.testing.assert_allclose(np.cos(axial - np.asarray(decode_rotation(bins, "axial"))), 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="decode"):
+        Detector(det.student, cfg, decode="median")
     results = det.detect(ds, ds.frame_ids[:2], out_dir=tmp_path, show_progress=False)
     assert sorted(p.stem for p in tmp_path.glob("*.txt")) == sorted(ds.frame_ids[:2])
     assert len(results) == 2
@@ -269,11 +279,11 @@ def test_shared_predictions_run_the_student_once_and_change_nothing(synthetic_ro
     keras.utils.set_random_seed(0)
     student = tiny_student((64, 512, 5))
     shared, calls = {}, []
-    for mode in ("student", "snapped", "geometric"):
-        alone = Detector(student, cfg, rotation=mode).detect_frame(ds, fid)
-        det = Detector(student, cfg, rotation=mode, predictions=shared)
-        predict = det.predict
-        det.predict = lambda *a, _p=predict: calls.append(1) or _p(*a)
+    for mode, decode in (("student", "mean"), ("student", "axial"), ("snapped", "mean"), ("geometric", "mean")):
+        alone = Detector(student, cfg, rotation=mode, decode=decode).detect_frame(ds, fid)
+        det = Detector(student, cfg, rotation=mode, predictions=shared, decode=decode)
+        predict = det.predict_distribution
+        det.predict_distribution = lambda *a, _p=predict: calls.append(1) or _p(*a)
         together = det.detect_frame(ds, fid)
         assert len(alone) == len(together) > 0
         np.testing.assert_allclose(together.location, alone.location, atol=1e-6)

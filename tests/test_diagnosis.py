@@ -113,6 +113,9 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     assert rep["student"]["rotation_positives"]["n"] == n_pos > 0  # the student ran on every proposal
     assert 0.0 <= rep["student"]["calibration_error"] <= 1.0
     assert "student yaw" in dg.format_summary(rep)
+    by_decode = rep["student"]["rotation_positives_by_decode"]
+    assert set(by_decode) == {"mean", "axial"} and by_decode["mean"] == rep["student"]["rotation_positives"]
+    assert "axial decode" in dg.format_summary(rep)
     with pytest.raises(ConfigError):
         dg.write_oracle_cache(ds, cache, cache, cfg, "upm")
     oracle = dg.write_oracle_cache(ds, cache, tmp_path / "oracle", cfg, "upm", stream=open("/dev/null", "w"))
@@ -194,20 +197,32 @@ def test_rotation_rows_paper_method_first(monkeypatch):
     shared = []
 
     def fake_row(name, student, cfg, val, cache_dir, proposer=None, results_dir=None, rotation=None,
-                 predictions=None):
-        calls.append((name, rotation, results_dir))
+                 predictions=None, decode=None):
+        calls.append((name, rotation, results_dir, decode))
         shared.append(predictions)
         return ablation.Row(name, {})
 
     monkeypatch.setattr(ablation, "student_row", fake_row)
     cfg = Config()
     assert cfg.distill.detect_rotation == "student" and DemoSize().detect_rotation == "student"
+    assert cfg.distill.rotation_decode == "mean"  # VS3D's prob_to_rot is the default
     rows = ablation.rotation_rows("v5", None, cfg, None, None, results_dir="R")
-    assert [c[1] for c in calls] == ["student", "snapped", "geometric", "proposal"]
-    assert "paper's method" in rows[0].name and all("(diagnostic)" in r.name for r in rows[1:])
-    assert [c[2] for c in calls] == ["R", None, None, None]  # result files are the first row's
+    assert [c[1] for c in calls] == ["student", "student", "snapped", "geometric", "proposal"]
+    assert [c[3] for c in calls] == ["mean", "axial", "mean", "mean", "mean"]
+    assert "paper's method" in rows[0].name and "axial decode (ours)" in rows[1].name
+    assert all("(diagnostic)" in r.name for r in rows[2:]) and "paper's method" not in rows[1].name
+    assert [c[2] for c in calls] == ["R", None, None, None, None]  # result files are the first row's
     assert isinstance(shared[0], dict) and all(p is shared[0] for p in shared)  # one student pass a frame
     calls.clear()
+    ablation.rotation_rows("v5", None, cfg, None, None, axial_row=False)
+    assert [c[3] for c in calls] == ["mean"] * 4
+    calls.clear()
+    cfg.distill.rotation_decode = "axial"  # ours configured: the paper's decode still gets its named row
+    rows = ablation.rotation_rows("v5", None, cfg, None, None, modes=("student",))
+    assert [c[3] for c in calls] == ["axial", "mean"] and "paper's method" in rows[1].name
+    assert "(ours)" in rows[0].name
+    calls.clear()
+    cfg.distill.rotation_decode = "mean"
     cfg.distill.detect_rotation = "snapped"
     ablation.rotation_rows("v5", None, cfg, None, None, modes=("student", "snapped"))
-    assert [c[1] for c in calls] == ["snapped", "student"]
+    assert [c[1] for c in calls] == ["snapped", "student", "student"]

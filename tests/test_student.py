@@ -81,10 +81,14 @@ def test_box_indices_route_proposals_to_their_frame(models, batch, variant):
                 boxes=np.repeat(batch["boxes"][:1], 2, 0), bottom_centers=np.repeat(batch["bottom_centers"][:1], 2, 0),
                 box_indices=np.array([0, 1], np.int32))
     out = model(same, training=False)
-    np.testing.assert_allclose(np.asarray(out["class_logits"])[0], np.asarray(out["class_logits"])[1], atol=1e-5)
+    # relative tolerance too: an untrained ResNet's logits reach the hundreds, where float32 kernels
+    # that split work differently per row (seen on an AMD EPYC) differ in the 7th digit
+    np.testing.assert_allclose(np.asarray(out["class_logits"])[0], np.asarray(out["class_logits"])[1],
+                               rtol=1e-5, atol=1e-5)
     diff = dict(same, xyz_map=batch["xyz_map"])
     out2 = model(diff, training=False)
-    assert not np.allclose(np.asarray(out2["class_logits"])[0], np.asarray(out2["class_logits"])[1], atol=1e-5)
+    assert not np.allclose(np.asarray(out2["class_logits"])[0], np.asarray(out2["class_logits"])[1],
+                           rtol=1e-5, atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -216,3 +220,45 @@ def test_paper_three_channel_map_without_xyz_builds():
     inp = benchmark_inputs(3, (16, 64, 3), frames=1, seed=4)
     out = model(inp, training=False)
     assert tuple(out["mask_prob"].shape) == (3, MASK, MASK) and tuple(out["class_prob"].shape) == (3,)
+
+
+def _bins(mass: dict, n: int = 16) -> np.ndarray:
+    p = np.zeros(n, np.float32)
+    for k, v in mass.items():
+        p[k] = v
+    return p
+
+
+def test_rotation_decodes_agree_on_one_mode_and_axial_keeps_the_axis_of_two():
+    """decode_rotation: VS3D's circular mean vs the axial decode, on hand-made distributions."""
+    from wspct3d_tf.geometry.angles import bin_centers
+    from wspct3d_tf.models.student_layers import decode_rotation
+
+    b = bin_centers(16)  # -pi + k pi / 8
+    one_hot = np.eye(16, dtype=np.float32)
+    for mode in ("mean", "axial"):
+        got = np.asarray(decode_rotation(one_hot, mode))
+        np.testing.assert_allclose(np.cos(got - b), 1.0, atol=1e-5)  # every bin centre exactly
+    # two bins either side of -pi/2 (bins 3 and 5, 0.5 each) -> -pi/2
+    both = np.asarray(decode_rotation(np.stack([_bins({3: 0.5, 5: 0.5})]), "axial"))
+    np.testing.assert_allclose(both, [-np.pi / 2], atol=1e-5)
+    # front / back bimodal: 0.6 at bin 4 (-90 deg), 0.4 at bin 13 (112.5 deg, 22.5 deg past the
+    # opposite). By hand: mean vector (-0.1531, -0.2304) -> -123.6 deg (33.6 off the main mode);
+    # doubled angles 0.6 e^{-i 180} + 0.4 e^{-i 135} = (-0.8828, -0.2828) -> axis -81.1 deg, and the
+    # mean's component along it is +0.204, so the decode keeps -81.1 (8.9 off the main mode).
+    p = np.stack([_bins({4: 0.6, 13: 0.4})])
+    np.testing.assert_allclose(np.degrees(np.asarray(decode_rotation(p, "mean"))), [-123.6], atol=0.1)
+    np.testing.assert_allclose(np.degrees(np.asarray(decode_rotation(p, "axial"))), [-81.1], atol=0.1)
+    # exactly opposite modes: the heavier one gives the direction (0.6 at bin 12 = +90 deg)
+    p = np.stack([_bins({4: 0.4, 12: 0.6}), _bins({4: 0.6, 12: 0.4})])
+    np.testing.assert_allclose(np.asarray(decode_rotation(p, "axial")), [np.pi / 2, -np.pi / 2], atol=1e-5)
+    with pytest.raises(ValueError, match="rotation decode"):
+        decode_rotation(p, "median")
+
+
+def test_rotation_decode_is_a_validated_config_value():
+    cfg = load_config("variant5")
+    assert cfg.distill.rotation_decode == "mean"  # VS3D's prob_to_rot
+    assert load_config("variant5", {"distill.rotation_decode": "axial"}).distill.rotation_decode == "axial"
+    with pytest.raises(ConfigError, match="rotation_decode"):
+        load_config("variant5", {"distill.rotation_decode": "mode"})

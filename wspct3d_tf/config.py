@@ -235,6 +235,8 @@ class DistillConfig:
     # ^ score, then point alignment of the survivors (VS3D main.py); "proposals": the cached test proposals,
     # ^ pre-pruned by votes x D_c x fit (ours, faster)
     detect_rotation: str = "student"      # detection yaw: "student" (VS3D), "snapped", "geometric", "proposal"
+    rotation_decode: str = "mean"         # student yaw from its bins: "mean" (VS3D prob_to_rot, circular mean) or
+    # ^ "axial" (ours: axis from the doubled angles, direction by the larger half; front / back bimodal students)
     snap_directions: int = 2              # "snapped": geometric yaw + k * 2pi/n, k < n (2 = heading only, 4 = every face; ours, measured)
     snap_reference: str = "auto"          # "snapped" around: "proposal" (its yaw), "points" (geometric, recomputed); auto: UPM proposal, UVPM points (ours)
 
@@ -376,7 +378,8 @@ class Config:
         d = self.distill
         for key, value, allowed in (("rotation_loss", d.rotation_loss, ("vs3d", "categorical")),
                                     ("train_anchors", d.train_anchors, ("all", "proposals")),
-                                    ("detect_anchors", d.detect_anchors, ("all", "proposals"))):
+                                    ("detect_anchors", d.detect_anchors, ("all", "proposals")),
+                                    ("rotation_decode", d.rotation_decode, ("mean", "axial"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
         if d.teacher_stages not in (1, 2):

@@ -149,7 +149,12 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
             rec["teacher_score"], rec["teacher_viewpoint"] = t["teacher_score"], t["teacher_viewpoint"]
         if student_detector is not None and len(props):
             xyz = student_detector.xyz_map(dataset, fid)
-            rec["student_prob"], rec["student_rotation"] = student_detector.predict(xyz, props)
+            from wspct3d_tf.models.student_layers import ROTATION_DECODES
+
+            rec["student_prob"], rotation_prob = student_detector.predict_distribution(xyz, props)
+            rec["student_rotation"] = student_detector.decode_rotation(rotation_prob)
+            for decode in ROTATION_DECODES:  # both decodes of the same bins (distill.rotation_decode)
+                rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, decode)
         recs.append(rec)
     return recs
 
@@ -191,7 +196,10 @@ def summarise(recs: list[dict], cfg: Config) -> dict:
     if all("student_prob" in r for r in recs if r["n"]) and any("student_prob" in r for r in recs):
         p, rot = cat("student_prob"), cat("student_rotation")
         high = p > 0.5
+        by_decode = {k[len("student_rotation_"):]: angle_stats(angle_error(cat(k)[positive], alpha[positive]))
+                     for k in sorted({k for r in recs for k in r if k.startswith("student_rotation_")})}
         rep["student"] = {"rotation_positives": angle_stats(angle_error(rot[positive], alpha[positive])),
+                          "rotation_positives_by_decode": by_decode,
                           "precision_at_0.5": float(positive[high].mean()) if high.any() else None,
                           "calibration_error": calibration_error(p, positive.astype(np.float64)),
                           "bands": score_bands(p, positive)}
@@ -240,6 +248,8 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
     if st:
         v = st["rotation_positives"]
         lines.append(_yaw_line("student yaw     ", v, "positives, "))
+        for mode, w in (st.get("rotation_positives_by_decode") or {}).items():
+            lines.append(_yaw_line(f"  {mode} decode".ljust(16), w, ""))
         lines.append(f"  student score    precision at 0.5 {_fmt(st['precision_at_0.5'], pct=True)}, "
                      f"calibration error {_fmt(st['calibration_error'], pct=True)}")
     return "\n".join(lines) + "\n"

@@ -114,35 +114,51 @@ def evaluate_labels(dataset: KittiDataset, detections: dict, cfg: Config) -> dic
 
 def student_row(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
                 results_dir: Path | None = None, rotation: str | None = None,
-                predictions: dict | None = None) -> Row:
-    """Detect with a student on the val frames, evaluate, make a row (rotation, predictions: see Detector)."""
+                predictions: dict | None = None, decode: str | None = None) -> Row:
+    """Detect with a student on the val frames, evaluate, make a row (rotation, predictions, decode: see Detector)."""
     from wspct3d_tf.inference.detector import Detector
 
     det = Detector(student, cfg, proposer=proposer, cache_dir=cache_dir, rotation=rotation,
-                   predictions=predictions)
+                   predictions=predictions, decode=decode)
     dets = det.detect(val, out_dir=results_dir, show_progress=True)
     return Row(name, row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
 
 PAPER_ROTATION = "student"  # the paper's method: the student's own yaw (VS3D)
+PAPER_DECODE = "mean"  # ... read off its bins by VS3D's circular mean (prob_to_rot)
 DIAGNOSTIC_ROTATIONS = ("snapped", "geometric", "proposal")
 
 
+def rotation_row_label(rotation: str, decode: str) -> str:
+    """How a yaw row is named: the paper's method, our decode of the same student yaw, or diagnostic."""
+    if rotation == PAPER_ROTATION:
+        return "paper's method, VS3D" if decode == PAPER_DECODE else "ours"
+    return "diagnostic"
+
+
 def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir: Path, proposer=None,
-                  results_dir: Path | None = None, modes=None) -> list[Row]:
+                  results_dir: Path | None = None, modes=None, axial_row: bool = True) -> list[Row]:
     """One row per detection yaw: the config's first (its results written), then the others.
 
-    The paper's yaw is named "(paper's method)", the others "(diagnostic)".
+    The paper's yaw is named "(paper's method, VS3D)"; with `axial_row`, the student's own yaw read
+    by the other decode (`distill.rotation_decode`) follows it as "..., axial decode (ours)"; the other
+    yaw sources are "(diagnostic)". All rows share one student pass per frame.
     """
     first = cfg.distill.detect_rotation
     modes = list(modes or (PAPER_ROTATION,) + DIAGNOSTIC_ROTATIONS)
     modes = [first] + [m for m in modes if m != first]
+    own = cfg.distill.rotation_decode
+    specs = [(m, own) for m in modes]
+    if axial_row and PAPER_ROTATION in modes:
+        other = "axial" if own == "mean" else "mean"
+        specs.insert(modes.index(PAPER_ROTATION) + 1, (PAPER_ROTATION, other))
     rows = []
     shared: dict = {}  # the student runs once per frame (and anchor mode) for all the yaw rows
-    for k, m in enumerate(modes):
-        tag = "paper's method, VS3D" if m == PAPER_ROTATION else "diagnostic"
-        rows.append(student_row(f"{name}, rotation {m} ({tag})", student, cfg, val, cache_dir, proposer,
-                                results_dir=results_dir if k == 0 else None, rotation=m, predictions=shared))
+    for k, (m, dec) in enumerate(specs):
+        suffix = "" if (m != PAPER_ROTATION or dec == PAPER_DECODE) else f", {dec} decode"
+        rows.append(student_row(f"{name}, rotation {m}{suffix} ({rotation_row_label(m, dec)})", student, cfg, val,
+                                cache_dir, proposer, results_dir=results_dir if k == 0 else None, rotation=m,
+                                predictions=shared, decode=dec))
     return rows
 
 

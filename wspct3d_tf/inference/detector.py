@@ -12,7 +12,8 @@ Per frame:
    test-mode proposals (cached `proposals_{module}_test/ID.npz`, else the proposer's
    `propose(..., training=False)`: score > 0.8, pre-pruned by votes x D_c x fit, NMS 0.3,
    at most 128), and steps 3-5;
-3. the student on every proposal: car probability, rotation (local angle);
+3. the student on every proposal: car probability, rotation (local angle; from its bins by
+   VS3D's circular mean, or the axial decode, `DistillConfig.rotation_decode`);
 4. rotation_y = local + pi/2 - atan2(z, x); the box (fixed car size) is re-aligned with
    UPM's point and rotation alignment at the student's rotation (VS3D), and its
    density D_c recomputed. Other yaw sources (`DistillConfig.detect_rotation`):
@@ -176,13 +177,22 @@ class Detector:
             the proposal's own yaw and alignment; a diagnostic that separates the
             student's scoring from its rotation head).
         predictions: a dict to share the student's outputs per frame with other Detectors of
-            the same student, config and cache (only the yaw source may differ); None = no sharing.
+            the same student, config and cache (only the yaw source and decode may differ);
+            None = no sharing.
+        decode: None = `cfg.distill.rotation_decode`; how the student's rotation bins become
+            its yaw: "mean" (VS3D's circular mean) or "axial" (ours; `decode_rotation`).
     """
 
     def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
                  realign: bool = True, chunk: int | None = None, rotation: str | None = None,
-                 predictions: dict | None = None):
+                 predictions: dict | None = None, decode: str | None = None):
+        from wspct3d_tf.models.student_layers import ROTATION_DECODES
+
         rotation = cfg.distill.detect_rotation if rotation is None else rotation
+        decode = cfg.distill.rotation_decode if decode is None else decode
+        if decode not in ROTATION_DECODES:
+            raise ValueError(f"decode must be one of {ROTATION_DECODES}, got {decode!r}")
+        self.decode = decode
         if rotation not in ROTATION_MODES:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
         if cfg.distill.snap_reference not in ("auto", "proposal", "points"):
@@ -208,8 +218,9 @@ class Detector:
         self.chunk = int(chunk or cfg.upm.max_proposals)
         self._upm = None
         self._forward = tf.function(self._student_call, reduce_retracing=True)
-        # {(anchor mode, frame id): (prob, rot)} shared by Detectors of one student that differ
-        # only in the yaw source (ablation.rotation_rows): the student's outputs do not depend on it
+        # {(anchor mode, frame id): (prob, rotation_prob)} shared by Detectors of one student that
+        # differ only in the yaw source or decode (ablation.rotation_rows): the student's outputs
+        # do not depend on them
         self.predictions = predictions
 
     # ------------------------------------------------------------------ pieces
@@ -335,7 +346,7 @@ class Detector:
     def _student_call(self, xyz_map, boxes, box_indices, bottom_centers):
         out = self.student({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
                             "bottom_centers": bottom_centers}, training=False)
-        return out["class_prob"], out["rotation"]
+        return out["class_prob"], out["rotation_prob"]
 
     def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals):
         """`predict`, through the shared `predictions` dict when there is one."""
@@ -343,14 +354,28 @@ class Detector:
             return self.predict(xyz_map, proposals)
         key = (self.anchors, frame_id)
         if key not in self.predictions:
-            self.predictions[key] = self.predict(xyz_map, proposals)
-        return self.predictions[key]
+            self.predictions[key] = self.predict_distribution(xyz_map, proposals)
+        prob, rotation_prob = self.predictions[key]
+        return prob, self.decode_rotation(rotation_prob)
+
+    def decode_rotation(self, rotation_prob: np.ndarray, decode: str | None = None) -> np.ndarray:
+        """[P, n] rotation bins -> [P] local rotation (this Detector's decode, or `decode`)."""
+        from wspct3d_tf.models.student_layers import decode_rotation
+
+        if not len(rotation_prob):
+            return np.zeros((0,), np.float32)
+        return np.asarray(decode_rotation(np.asarray(rotation_prob, np.float32), decode or self.decode))
 
     def predict(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
-        """Student car probability [P] and local rotation [P], in padded chunks."""
+        """Student car probability [P] and local rotation [P] (this Detector's decode)."""
+        prob, rotation_prob = self.predict_distribution(xyz_map, proposals)
+        return prob, self.decode_rotation(rotation_prob)
+
+    def predict_distribution(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
+        """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks."""
         p = len(proposals)
         if p == 0:
-            return np.zeros((0,), np.float32), np.zeros((0,), np.float32)
+            return np.zeros((0,), np.float32), np.zeros((0, int(self.cfg.student.rotation_bins)), np.float32)
         c = self.chunk
         total = -(-p // c) * c
         boxes = np.zeros((total, 4), np.float32)
@@ -365,7 +390,7 @@ class Detector:
                                     tf.constant(centers[s:s + c]))
             probs.append(cp.numpy())
             rots.append(rot.numpy())
-        return np.concatenate(probs)[:p].reshape(-1), np.concatenate(rots)[:p].reshape(-1)
+        return np.concatenate(probs)[:p].reshape(-1), np.concatenate(rots)[:p]
 
     def _realigner(self, xyz_map: np.ndarray, calib, plane: np.ndarray):
         frame = self.upm.frame_map(xyz_map, calib)

@@ -54,6 +54,7 @@ import numpy as np
 import tensorflow as tf
 
 from wspct3d_tf.config import Config
+from wspct3d_tf.models.student_layers import decode_rotation
 from wspct3d_tf.proposals.xyz_layer import XYZMapEncoder
 from wspct3d_tf.proposals.xyz_map import channel_index, xyz_channel_indices
 
@@ -261,6 +262,7 @@ class EndToEndDetector(tf.Module):
         self.map_cfg = cfg.xyz_map
         self.upm = cfg.upm
         self.fallback_height = float(cfg.plane.fallback_height)
+        self.rotation_decode = cfg.distill.rotation_decode  # as Detector (VS3D's circular mean by default)
         self.encoder = XYZMapEncoder.from_map_config(cfg.xyz_map)
         u = cfg.upm
         gx = np.arange(u.x_range[0], u.x_range[1] - 1e-9, u.grid_step)
@@ -512,7 +514,8 @@ class EndToEndDetector(tf.Module):
         out = self.student({"xyz_map": xyz_map[None], "boxes": boxes,
                             "box_indices": tf.zeros([tf.shape(boxes)[0]], tf.int32),
                             "bottom_centers": centers}, training=False)
-        return tf.reshape(out["class_prob"], [-1])[:-1], tf.reshape(out["rotation"], [-1])[:-1]
+        rot = decode_rotation(out["rotation_prob"], self.rotation_decode)
+        return tf.reshape(out["class_prob"], [-1])[:-1], tf.reshape(rot, [-1])[:-1]
 
     def decode(self, xyz_map, frame: FrameTensors, plane, P2, image_shape, props: dict) -> dict:
         """Final detections (inference.detector.decode_detections with re-alignment)."""

@@ -500,25 +500,55 @@ class SoftmaxChannel(keras.layers.Layer):
         return config
 
 
+ROTATION_DECODES = ("mean", "axial")
+
+
+def decode_rotation(probs, mode: str = "mean"):
+    """[..., n] bin probabilities -> [...] angle in (-pi, pi] (bins: `geometry.angles.bin_centers`).
+
+    "mean" (VS3D `prob_to_rot`): the circular mean atan2(sum p sin b, sum p cos b).
+    "axial" (ours): the axis from the circular mean of the doubled angles (the heading
+    modulo pi), pointed into the half circle holding more mass (the sign of the mean's
+    component along the axis). A LiDAR car looks nearly the same from the front and the
+    back, so a student's distribution is often bimodal at a and a + pi; the circular mean
+    of such a distribution is pulled far off the axis when the two modes are nearly
+    balanced and not exactly opposite, the axial decode is not. For one narrow mode both agree.
+    """
+    if mode not in ROTATION_DECODES:
+        raise ValueError(f"rotation decode must be one of {ROTATION_DECODES}, got {mode!r}")
+    probs = ops.convert_to_tensor(probs)
+    b = bin_centers(int(probs.shape[-1]))
+
+    def moment(k):
+        sin = ops.convert_to_tensor(np.sin(k * b).astype(np.float32), probs.dtype)
+        cos = ops.convert_to_tensor(np.cos(k * b).astype(np.float32), probs.dtype)
+        return ops.sum(probs * sin, axis=-1), ops.sum(probs * cos, axis=-1)
+
+    s1, c1 = moment(1)
+    if mode == "mean":
+        return ops.arctan2(s1, c1)
+    s2, c2 = moment(2)
+    axis = 0.5 * ops.arctan2(s2, c2)  # (-pi/2, pi/2]
+    forward = ops.cos(axis) * c1 + ops.sin(axis) * s1  # the mean's component along the axis
+    angle = ops.where(forward >= 0, axis, axis + np.pi)
+    return ops.arctan2(ops.sin(angle), ops.cos(angle))
+
+
 @keras.saving.register_keras_serializable(package=_PACKAGE)
 class CircularMean(keras.layers.Layer):
-    """[N, n] bin probabilities -> [N] angle atan2(sum p sin b, sum p cos b).
+    """[N, n] bin probabilities -> [N] angle atan2(sum p sin b, sum p cos b) (VS3D `prob_to_rot`).
 
     Bin centres are `geometry.angles.bin_centers(n)` (-pi + k 2pi/n), the teacher's
-    convention, so the result is the local angle (KITTI alpha) in (-pi, pi].
+    convention, so the result is the local angle (KITTI alpha) in (-pi, pi]. The axial
+    decode (`decode_rotation(..., "axial")`) is applied by the detectors on `rotation_prob`.
     """
 
     def __init__(self, num_bins: int = 16, **kwargs):
         super().__init__(**kwargs)
         self.num_bins = int(num_bins)
-        centers = bin_centers(self.num_bins)
-        self._sin = np.sin(centers).astype(np.float32)  # [n]
-        self._cos = np.cos(centers).astype(np.float32)  # [n]
 
     def call(self, probs):
-        s = ops.sum(probs * ops.convert_to_tensor(self._sin), axis=-1)  # [N]
-        c = ops.sum(probs * ops.convert_to_tensor(self._cos), axis=-1)  # [N]
-        return ops.arctan2(s, c)
+        return decode_rotation(probs, "mean")
 
     def compute_output_shape(self, input_shape):
         return tuple(input_shape[:-1])
