@@ -49,6 +49,10 @@ def test_format_curves_by_hand():
     assert len(lines) == 4 and lines[0].count("AP3D@0.5 R11") == 2
     assert lines[2] == "| 0 | 10.00 / 11.00 / 12.00, 40 (20), 0.50 | - |"
     assert lines[3] == "| 200 | 20.00 / 21.00 / 22.00, 30 (15), 0.75 | 5.00 / 6.00 / 7.00, - (-), - |"
+    axial = dict(_point(400, 20.0, 30.0, 0.75), ap3d_axial_easy=40.0, ap3d_axial_moderate=41.0, ap3d_axial_hard=None,
+                 rotation_axial_median_deg=25.0, rotation_axial_mod_pi_deg=10.0)
+    line = lc.format_curves({"v0": [axial]}).strip().splitlines()[2]
+    assert line == "| 400 | 20.00 / 21.00 / 22.00, 30 (15), 0.75; axial: 40.00 / 41.00 / -, 25 (10) |"
 
 
 def test_line_chart_draws_each_series_in_its_colour():
@@ -101,6 +105,8 @@ def test_tiny_curves_teacher_and_oracle_end_to_end(synthetic_root, tmp_path):
         for p in doc["points"]:
             assert all(0.0 <= v <= 100.0 for v in (p["ap3d_easy"], p["ap3d_moderate"], p["ap3d_hard"]))
             assert 0.0 <= p["rotation_median_deg"] <= 180.0 and p["protocol"].startswith("R11")
+            assert all(0.0 <= p[f"ap3d_axial_{d}"] <= 100.0 for d in ("easy", "moderate", "hard"))
+            assert 0.0 <= p["rotation_axial_mod_pi_deg"] <= 90.0
         assert (out / f"v0_{signal}" / "run" / "student.keras").is_file()
     assert (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file()
     md = (out / "curves.md").read_text()

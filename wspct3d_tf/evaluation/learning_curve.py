@@ -8,10 +8,11 @@ For each (variant, signal) one student trains `steps` steps as `train_student` d
 after every `every` steps (and before the first) a point is measured:
 
 * AP3D@0.5 R11 Easy / Moderate / Hard on the val split with the paper's yaw (the student's
-  own rotation, VS3D);
+  own rotation, VS3D's circular mean of its bins), and the same student's yaw read by the
+  axial decode (ours, `distill.rotation_decode`; one student pass serves both);
 * on the training proposals (`evaluation.diagnosis`, labels read for diagnosis only): the
-  student's rotation median error on the positives (and modulo pi), its class precision
-  at 0.5.
+  student's rotation median error on the positives (and modulo pi; both decodes), its class
+  precision at 0.5.
 
 Signals: "teacher" (the demo's teacher; weak supervision) and "oracle" (labels in place of
 the teacher, `diagnosis.write_oracle_cache`; an upper bound of the student side, always
@@ -35,6 +36,7 @@ CURVE_FILE = "curve.json"
 SIGNALS = ("teacher", "oracle")
 MEASURES = (  # key, plot title, y max (None: from the data)
     ("ap3d_moderate", "AP3D@0.5 R11 Moderate (val, paper's yaw)", 100.0),
+    ("ap3d_axial_moderate", "AP3D@0.5 R11 Moderate (val, student yaw, axial decode, ours)", 100.0),
     ("rotation_median_deg", "student yaw median error, deg (train positives)", 180.0),
     ("precision_at_0.5", "student class precision at 0.5 (train proposals)", 1.0),
 )
@@ -43,14 +45,21 @@ MEASURES = (  # key, plot title, y max (None: from the data)
 def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
     """One point of the curve (see module docstring); labels are read for evaluation only."""
     from wspct3d_tf.evaluation.diagnosis import diagnose
-    from wspct3d_tf.inference.ablation import PAPER_ROTATION, student_row
+    from wspct3d_tf.inference.ablation import PAPER_DECODE, PAPER_ROTATION, student_row
 
-    row = student_row(f"step {step}", student, cfg, val, cache, rotation=PAPER_ROTATION)
-    easy, moderate, hard = row.values["R11"]["AP3D@0.5"]
+    shared: dict = {}
+    point = {"step": int(step)}
+    for decode, tag in ((PAPER_DECODE, ""), ("axial", "axial_")):
+        row = student_row(f"step {step}", student, cfg, val, cache, rotation=PAPER_ROTATION, predictions=shared,
+                          decode=decode)
+        for d, v in zip(("easy", "moderate", "hard"), row.values["R11"]["AP3D@0.5"]):
+            point[f"ap3d_{tag}{d}"] = v
     st = diagnose(train, cache, cfg, student=student).get("student", {})
-    rot = st.get("rotation_positives", {})
-    return {"step": int(step), "ap3d_easy": easy, "ap3d_moderate": moderate, "ap3d_hard": hard,
-            "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
+    rot = st.get("rotation_positives_by_decode", {}).get(PAPER_DECODE) or st.get("rotation_positives", {})
+    axial = st.get("rotation_positives_by_decode", {}).get("axial", {})
+    return {**point, "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
+            "rotation_axial_median_deg": axial.get("median_deg"),
+            "rotation_axial_mod_pi_deg": axial.get("median_mod_pi_deg"),
             "precision_at_0.5": st.get("precision_at_0.5"), "protocol": "R11, IoU 0.5, val"}
 
 
@@ -85,7 +94,7 @@ def format_curves(curves: dict) -> str:
     names = list(curves)
     steps = sorted({p["step"] for pts in curves.values() for p in pts})
     head = "| step | " + " | ".join(f"{n}: AP3D@0.5 R11 E / M / H, yaw median (mod pi) deg, precision@0.5"
-                                     for n in names) + " |"
+                                     f" [; axial decode (ours): AP3D, yaw]" for n in names) + " |"
     lines = [head, "| --- |" + " --- |" * len(names)]
 
     def cell(p):
@@ -93,8 +102,14 @@ def format_curves(curves: dict) -> str:
             return "-"
         f = lambda v, fmt: "-" if v is None else fmt.format(v)  # noqa: E731
         ap = " / ".join(f(p[k], "{:.2f}") for k in ("ap3d_easy", "ap3d_moderate", "ap3d_hard"))
-        return (f"{ap}, {f(p['rotation_median_deg'], '{:.0f}')} ({f(p['rotation_mod_pi_deg'], '{:.0f}')}), "
+        text = (f"{ap}, {f(p['rotation_median_deg'], '{:.0f}')} ({f(p['rotation_mod_pi_deg'], '{:.0f}')}), "
                 f"{f(p['precision_at_0.5'], '{:.2f}')}")
+        if p.get("ap3d_axial_moderate") is not None:  # points measured before the axial decode lack it
+            axial = " / ".join(f(p.get(k), "{:.2f}") for k in ("ap3d_axial_easy", "ap3d_axial_moderate",
+                                                                 "ap3d_axial_hard"))
+            text += (f"; axial: {axial}, {f(p.get('rotation_axial_median_deg'), '{:.0f}')} "
+                     f"({f(p.get('rotation_axial_mod_pi_deg'), '{:.0f}')})")
+        return text
 
     for s in steps:
         by = {n: next((p for p in curves[n] if p["step"] == s), None) for n in names}
@@ -110,7 +125,8 @@ def write_curve_outputs(out: Path, curves: dict, steps: int | None = None) -> li
     atomic_write_text(out / "curves.md", format_curves(curves))
     paths = []
     for key, title, y_max in MEASURES:
-        series = {n: ([p["step"] for p in pts], [p[key] for p in pts]) for n, pts in curves.items()}
+        series = {n: ([p["step"] for p in pts if p.get(key) is not None], [p[key] for p in pts if p.get(key) is not None])
+                  for n, pts in curves.items()}  # points measured before a measure existed lack it
         p = out / f"curves_{key.replace('.', '')}.png"
         write_image(p, draw_line_chart(series, title, "student steps", y_max=y_max, x_max=steps))
         paths.append(p)
