@@ -120,6 +120,7 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
     VS3D's every anchor > 0.9, or the selected proposals), so the teacher rows line up with
     the cached teacher outputs.
     """
+    from wspct3d_tf.models.student_layers import ROTATION_DECODES
     from wspct3d_tf.training.pipeline import (frame_train_proposals, load_proposals, load_teacher_targets,
                                               teacher_targets_path)
 
@@ -149,12 +150,10 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
             rec["teacher_score"], rec["teacher_viewpoint"] = t["teacher_score"], t["teacher_viewpoint"]
         if student_detector is not None and len(props):
             xyz = student_detector.xyz_map(dataset, fid)
-            from wspct3d_tf.models.student_layers import ROTATION_DECODES
-
             rec["student_prob"], rotation_prob = student_detector.predict_distribution(xyz, props)
-            rec["student_rotation"] = student_detector.decode_rotation(rotation_prob)
             for decode in ROTATION_DECODES:  # both decodes of the same bins (distill.rotation_decode)
                 rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, decode)
+            rec["student_rotation"] = rec[f"student_rotation_{student_detector.decode}"]
         recs.append(rec)
     return recs
 

@@ -55,8 +55,8 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
         for d, v in zip(("easy", "moderate", "hard"), row.values["R11"]["AP3D@0.5"]):
             point[f"ap3d_{tag}{d}"] = v
     st = diagnose(train, cache, cfg, student=student).get("student", {})
-    rot = st.get("rotation_positives_by_decode", {}).get(PAPER_DECODE) or st.get("rotation_positives", {})
-    axial = st.get("rotation_positives_by_decode", {}).get("axial", {})
+    by_decode = st.get("rotation_positives_by_decode", {})
+    rot, axial = by_decode.get(PAPER_DECODE, {}), by_decode.get("axial", {})
     return {**point, "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
             "rotation_axial_median_deg": axial.get("median_deg"),
             "rotation_axial_mod_pi_deg": axial.get("median_mod_pi_deg"),

@@ -155,8 +155,9 @@ def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir:
     rows = []
     shared: dict = {}  # the student runs once per frame (and anchor mode) for all the yaw rows
     for k, (m, dec) in enumerate(specs):
-        suffix = "" if (m != PAPER_ROTATION or dec == PAPER_DECODE) else f", {dec} decode"
-        rows.append(student_row(f"{name}, rotation {m}{suffix} ({rotation_row_label(m, dec)})", student, cfg, val,
+        label = rotation_row_label(m, dec)
+        suffix = f", {dec} decode" if label == "ours" else ""
+        rows.append(student_row(f"{name}, rotation {m}{suffix} ({label})", student, cfg, val,
                                 cache_dir, proposer, results_dir=results_dir if k == 0 else None, rotation=m,
                                 predictions=shared, decode=dec))
     return rows
