@@ -262,3 +262,31 @@ def test_rotation_decode_is_a_validated_config_value():
     assert load_config("variant5", {"distill.rotation_decode": "axial"}).distill.rotation_decode == "axial"
     with pytest.raises(ConfigError, match="rotation_decode"):
         load_config("variant5", {"distill.rotation_decode": "mode"})
+
+
+def test_flatten_fusion_keeps_where_a_feature_lies_and_round_trips(batch, tmp_path):
+    """`student.fusion`: "gap" pools each branch to one vector (a feature's place in the crop is
+    lost); "flatten" (VS3D's fusion) feeds every cell, so the head's input width is g*g*2D + (s/32)^2*2048."""
+    keras.utils.set_random_seed(0)
+    gap = build_student(load_config("variant4", TINY).student, MAP_SHAPE)
+    flat = build_student(load_config("variant4", {**TINY, "student.fusion": "flatten"}).student, MAP_SHAPE)
+    g, d = TINY["student.sa_grid"], TINY["student.sa_channels"]
+    local = (TINY["student.crop_size"] // 32) ** 2 * 2048
+    assert gap.get_layer("branch_concat").output.shape[-1] == 2 * d + 2048
+    assert flat.get_layer("branch_concat").output.shape[-1] == g * g * 2 * d + local
+    with pytest.raises(ValueError):
+        gap.get_layer("global_flatten")
+    out = flat(batch, training=False)
+    assert set(out) == set(OUTPUT_NAMES) and tuple(out["rotation_prob"].shape) == (N, 16)
+    path = tmp_path / "flat.keras"
+    flat.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["fusion"] == "flatten"
+    np.testing.assert_allclose(np.asarray(loaded(batch, training=False)["rotation_prob"]),
+                               np.asarray(out["rotation_prob"]), atol=1e-6)
+
+
+def test_fusion_is_a_validated_config_value():
+    assert load_config("variant5").student.fusion == "gap"
+    with pytest.raises(ConfigError, match="student.fusion"):
+        load_config("variant5", {"student.fusion": "max"})

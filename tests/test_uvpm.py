@@ -586,3 +586,36 @@ def test_train_uvpm_writes_training_frame_calibration(synthetic_root, tmp_path):
     assert make_uvpm_proposer(res["model_path"], cfg).objectness_threshold == pytest.approx(cal["objectness_threshold"])
     cfg.uvpm.objectness_threshold = 0.25  # an explicit value wins
     assert make_uvpm_proposer(res["model_path"], cfg).objectness_threshold == pytest.approx(0.25)
+
+
+def test_raw_ap_ranks_proposals_by_their_nms_order_not_their_score(synthetic_root):
+    """`uvpm_eval.raw_ap` ranks each frame's proposals in their order (the module's own NMS order,
+    as the demo's raw rows), so UPM's density score (about 1 for hundreds of anchors) cannot reorder them."""
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.geometry.boxes import Box3D, project_boxes_to_image
+    from wspct3d_tf.proposals.uvpm_eval import raw_ap
+
+    cfg = load_config("variant5")
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = next(f for f in ds.frame_ids if (ds.labels(f).type == "Car").sum() >= 2)
+    lab = ds.labels(fid)
+    cars = lab.boxes3d()[lab.type == "Car"].astype(np.float64)
+    cars[:, Box3D.SIZE] = cfg.upm.box_size  # what decode_detections gives every box
+    miss = cars[:1].copy()
+    miss[:, Box3D.X] += 6.0  # a car's width and more off: a false positive
+    calib = ds.calib(fid)
+
+    def props(boxes, score):
+        img, _ = project_boxes_to_image(boxes, calib.P2, ds.image_shape(fid))
+        n = len(boxes)
+        return Proposals(boxes=boxes.astype(np.float32), score=np.asarray(score, np.float32),
+                         density=np.ones(n, np.float32), image_boxes=img.astype(np.float32),
+                         map_boxes=np.zeros((n, 4), np.float32), bottom_centers_velo=np.zeros((n, 3), np.float32))
+
+    n = len(cars)
+    miss_first_low_score = raw_ap(ds, cfg, {fid: props(np.concatenate([miss, cars]), [0.1] + [1.0] * n)})
+    miss_first = raw_ap(ds, cfg, {fid: props(np.concatenate([miss, cars]), [1.0] + [0.5] * n)})
+    miss_last = raw_ap(ds, cfg, {fid: props(np.concatenate([cars, miss]), [1.0] * n + [0.1])})
+    key = "AP2D_R11_0.5_hard"
+    assert miss_first_low_score[key] == pytest.approx(miss_first[key])  # the score does not reorder
+    assert miss_last[key] > miss_first[key] + 1.0

@@ -198,6 +198,8 @@ class StudentConfig:
     vs3d_crop_size: int = 32              # variant 0's per-proposal crop (VS3D: 32 x 32)
     vs3d_roi_size: int = 2                # variant 0's RoIAlign side (VS3D: 2 x 2)
     crop_impl: str = "crop_and_resize"    # RoIAlign kernel (DESIGN 6); "gather": same maths, TFLite-convertible
+    fusion: str = "gap"                   # variants 1-5, branches -> FC heads: "gap" global average pooling (ours);
+    # ^ "flatten": both branches flattened, as VS3D's student does (keeps where a feature lies in the crop)
 
 
 @dataclasses.dataclass
@@ -369,6 +371,8 @@ class Config:
                               f"got {s.backbone!r}")
         if s.num_sa_blocks not in (0, 2, 4):
             raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
+        if s.fusion not in ("gap", "flatten"):
+            raise ConfigError(f"{source}: student.fusion must be one of ['gap', 'flatten'], got {s.fusion!r}")
         if self.teacher.architecture not in ("vgg16", "vs3d"):
             raise ConfigError(f"{source}: teacher.architecture must be 'vgg16' or 'vs3d', "
                               f"got {self.teacher.architecture!r}")

@@ -67,7 +67,11 @@ class DemoSize:
     # 32.97 / 47.61 / 40.55 AP3D@0.5 at 400 steps (64 + 64: 38.84 / 41.20 / 35.60), so the demo
     # trains 400 steps of 32 + 32 (ours; VS3D samples 64 + 64 over 160k steps).
     student_steps: int = 400
-    student_lr: float = 1e-4          # Adam (VS3D 1e-4 over 160k steps)
+    # Adam 3e-4 (ours; VS3D 1e-4 over 160k steps): 400 steps are 1/400 of VS3D's schedule. Seed 0
+    # (docs/results.md, issue 13, seventh session): 1e-4 -> 3e-4 took the student's yaw median on
+    # the train proposals from 53 to 31 deg and the paper's method from 1.67 / 5.64 / 3.94 to
+    # 24.01 / 34.29 / 29.71 AP3D@0.5; 1e-3 broke the class head (every AP 0).
+    student_lr: float = 3e-4
     student_samples: int = 32         # positives and as many negatives sampled a step (VS3D 64 + 64)
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16

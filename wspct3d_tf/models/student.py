@@ -40,7 +40,9 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
     branch 2       (local) ResNet50 / ResNet53 on the crop -> [N, s/32, s/32, 2048];
                    RoIAlign of the map features at s/32, projected to 2048 channels by
                    a 1x1 conv, is added channel-wise (paper).
-    fusion         global average pooling of both branches, concatenation; two FC
+    fusion         `fusion="gap"`: global average pooling of both branches (ours);
+                   "flatten": both flattened (VS3D's fusion, keeps the position of a
+                   feature in the crop); concatenation; two FC
                    layers (`fc_units` then n) to the rotation bins and two (`fc_units`
                    then 2) to the class (paper: "two fully connected layers").
 """
@@ -62,6 +64,7 @@ from wspct3d_tf.models.student_layers import (
 )
 
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
+FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)
 OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
                 "class_logits", "rotation_logits", "mask_logits")
 
@@ -145,7 +148,7 @@ class StudentNet(keras.Model):
                  attention_heads: int = 1, attention_dropout: float = 0.5, ffn_filters: int = 4,
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
-                 name: str = "student", **kwargs):
+                 fusion: str = "gap", name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         map_filters = tuple(int(f) for f in map_filters)
@@ -158,6 +161,8 @@ class StudentNet(keras.Model):
         n_down = _log2_exact(crop_size // sa_grid, "crop_size / sa_grid")
         if not map_filters:
             raise ValueError("StudentNet: map_filters must not be empty")
+        if fusion not in FUSIONS:
+            raise ValueError(f"StudentNet: fusion must be one of {FUSIONS}, got {fusion!r}")
 
         inputs = student_inputs(map_shape)
         xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
@@ -211,10 +216,13 @@ class StudentNet(keras.Model):
         local = keras.layers.Add(name="local_roi_add")([local, roi_local])
 
         # Fusion of both branches.
-        fused = keras.layers.Concatenate(name="branch_concat")([
-            keras.layers.GlobalAveragePooling2D(name="global_pool")(global_feat),  # [N, 2D] (D if N = 0)
-            keras.layers.GlobalAveragePooling2D(name="local_pool")(local),  # [N, 2048]
-        ])
+        if fusion == "gap":
+            pooled = [keras.layers.GlobalAveragePooling2D(name="global_pool")(global_feat),  # [N, 2D] (D if N = 0)
+                      keras.layers.GlobalAveragePooling2D(name="local_pool")(local)]  # [N, 2048]
+        else:  # "flatten": keeps where in the crop a feature lies (front / back of a car; VS3D's fusion)
+            pooled = [keras.layers.Flatten(name="global_flatten")(global_feat),  # [N, g * g * 2D]
+                      keras.layers.Flatten(name="local_flatten")(local)]  # [N, (s/32)^2 * 2048]
+        fused = keras.layers.Concatenate(name="branch_concat")(pooled)
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units])
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
 
@@ -234,6 +242,7 @@ class StudentNet(keras.Model):
         self.rotation_bins = int(rotation_bins)
         self.mask_size = int(mask_size)
         self.crop_impl = crop_impl
+        self.fusion = fusion
 
     def get_config(self):
         return {
@@ -244,8 +253,8 @@ class StudentNet(keras.Model):
             "attention_dropout": self.attention_dropout, "ffn_filters": self.ffn_filters,
             "map_filters": list(self.map_filters), "map_groups": self.map_groups,
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
-            "mask_size": self.mask_size, "crop_impl": self.crop_impl, "name": self.name,
-            "trainable": self.trainable,
+            "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
+            "name": self.name, "trainable": self.trainable,
         }
 
     @classmethod
