@@ -176,19 +176,24 @@ def nms_rank_scores(count: int) -> np.ndarray:
     return 1.0 - 0.9 * np.arange(count) / (count - 1)
 
 
-def ranked_proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache_dir: Path, module: str):
-    """A frame's raw test proposals as detections, ranked by `nms_rank_scores` (own yaw and alignment)."""
+def ranked_detections(props, calib, image_shape, cfg: Config):
+    """Proposals as detections in their order (`nms_rank_scores`), each with its own yaw and alignment."""
     from wspct3d_tf.geometry.angles import rotation_y_to_local
     from wspct3d_tf.geometry.boxes import Box3D
     from wspct3d_tf.inference.detector import decode_detections
+
+    b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
+    local = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else np.zeros(0)
+    score = nms_rank_scores(len(props))
+    return decode_detections(props, score, local, calib, image_shape, cfg, score_override=score)
+
+
+def ranked_proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache_dir: Path, module: str):
+    """A frame's raw cached test proposals as detections (`ranked_detections`)."""
     from wspct3d_tf.training.pipeline import load_proposals
 
     props = load_proposals(Path(cache_dir), module, "test", frame_id)
-    b = props.boxes.astype(np.float64)
-    local = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(props) else np.zeros(0)
-    score = nms_rank_scores(len(props))
-    return decode_detections(props, score, local, dataset.calib(frame_id), dataset.image_shape(frame_id), cfg,
-                             score_override=score)
+    return ranked_detections(props, dataset.calib(frame_id), dataset.image_shape(frame_id), cfg)
 
 
 def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:

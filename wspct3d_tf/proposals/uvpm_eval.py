@@ -153,19 +153,12 @@ def raw_ap(dataset, cfg: Config, proposals: dict) -> dict:
     exactly as `inference.ablation.proposals_row` ranks the cached ones, and not by
     `Proposals.score` (UPM's is the density score, about 1 for hundreds of anchors);
     flat {"AP3D_R11_0.5_moderate": %, ...}."""
-    from wspct3d_tf.geometry.angles import rotation_y_to_local
-    from wspct3d_tf.geometry.boxes import Box3D
-    from wspct3d_tf.inference.ablation import nms_rank_scores
-    from wspct3d_tf.inference.detector import decode_detections, evaluate_detections, flatten_ap
+    from wspct3d_tf.inference.ablation import ranked_detections
+    from wspct3d_tf.inference.detector import evaluate_detections, flatten_ap
     from wspct3d_tf.proposals.prepare import _image_shape
 
-    dets = {}
-    for fid, p in proposals.items():
-        b = np.asarray(p.boxes, np.float64).reshape(-1, 7)
-        local = rotation_y_to_local(b[:, Box3D.RY], b[:, Box3D.X], b[:, Box3D.Z]) if len(p) else np.zeros(0)
-        rank = nms_rank_scores(len(p))
-        dets[fid] = decode_detections(p, rank, local, dataset.calib(fid), _image_shape(dataset, fid), cfg,
-                                      score_override=rank)
+    dets = {fid: ranked_detections(p, dataset.calib(fid), _image_shape(dataset, fid), cfg)
+            for fid, p in proposals.items()}
     return flatten_ap(evaluate_detections(dataset, dets, cfg))
 
 
