@@ -108,3 +108,11 @@ def test_parse_override():
 def test_every_config_file_loads():
     for p in sorted(CONFIG_DIR.glob("*.yaml")):
         assert isinstance(load_config(p), Config)
+
+
+def test_crop_jitter_must_be_a_share_below_one_half():
+    assert load_config("variant5", {"distill.crop_jitter": 0.1}).distill.crop_jitter == 0.1
+    assert load_config("variant5").distill.crop_jitter == 0.0  # VS3D: fixed crops
+    for bad in (-0.1, 0.5):
+        with pytest.raises(ConfigError, match="distill.crop_jitter"):
+            load_config("variant5", {"distill.crop_jitter": bad})

@@ -10,7 +10,7 @@ import tensorflow as tf
 from distill_stubs import batch_dataset, synthetic_batch, tiny_student, tiny_teacher
 from wspct3d_tf.config import Config
 from wspct3d_tf.training import losses
-from wspct3d_tf.training.distill_model import DistillationModel, hash_uniform, sample_proposals
+from wspct3d_tf.training.distill_model import DistillationModel, hash_uniform, jitter_map_boxes, sample_proposals
 from wspct3d_tf.training.schedule import make_optimizer
 
 
@@ -149,6 +149,31 @@ def test_model_config_round_trip():
     assert clone.num_positives == model.num_positives
     assert clone.xyz_channels == [0, 1, 2]
     assert len(clone.student.weights) == len(model.student.weights)
+
+
+def test_crop_jitter_moves_boxes_within_bounds_and_only_in_training(rng):
+    boxes = np.tile(np.array([[0.2, 0.4, 0.6, 0.5]], np.float32), (500, 1))  # h 0.4, w 0.1
+    out = jitter_map_boxes(tf.constant(boxes), 0.15, tf.constant([3, 4], tf.int32)).numpy()
+    h, w = out[:, 2] - out[:, 0], out[:, 3] - out[:, 1]
+    cy, cx = (out[:, 0] + out[:, 2]) / 2, (out[:, 1] + out[:, 3]) / 2
+    assert np.all(np.abs(cy - 0.4) <= 0.15 * 0.4 + 1e-6) and np.all(np.abs(cx - 0.45) <= 0.15 * 0.1 + 1e-6)
+    assert np.all((h >= 0.85 * 0.4 - 1e-6) & (h <= 1.15 * 0.4 + 1e-6))
+    assert np.all((w >= 0.85 * 0.1 - 1e-6) & (w <= 1.15 * 0.1 + 1e-6))
+    assert np.std(cy) > 0.01 and np.std(w) > 0.003  # really moved, not a no-op
+    again = jitter_map_boxes(tf.constant(boxes), 0.15, tf.constant([3, 4], tf.int32)).numpy()
+    np.testing.assert_array_equal(out, again)  # seeded
+    # In the model: training losses see jittered crops, evaluation losses the stored ones.
+    batch = {k: tf.constant(v) for k, v in synthetic_batch(rng).items()}
+    cfg = Config()
+    cfg.distill.crop_jitter = 0.2
+    jittered, plain = _model(cfg, num=20), _model(num=20)
+    jittered.student.set_weights(plain.student.get_weights())
+    assert float(jittered.compute_losses(batch)["loss"]) == pytest.approx(float(plain.compute_losses(batch)["loss"]))
+    assert float(jittered.compute_losses(batch, training=True)["mask_loss"]) != pytest.approx(
+        float(plain.compute_losses(batch, training=True)["mask_loss"]), rel=1e-6)
+    assert DistillationModel.from_config(jittered.get_config()).crop_jitter == 0.2
+    with pytest.raises(ValueError, match="crop_jitter"):
+        DistillationModel(tiny_student(), crop_jitter=0.7)
 
 
 def _fake_cache(tmp_path, synthetic_root, scores):

@@ -280,3 +280,27 @@ def test_planes_written_on_request_match_the_road_returns(tmp_path):
     assert np.percentile(np.abs(dist), 95) < 0.06  # 2 cm range noise, along slanted rays
     lidar = frame.calib.velo_to_rect_points(np.zeros((1, 3)))[0]
     assert abs(abs(lidar @ plane[:3] + plane[3]) - cfg.sensor_height) <= cfg.max_road_offset + 0.01
+
+
+def test_car_cabin_setback_places_the_cabin_behind_the_body_centre():
+    """`car_cabin_setback` (fractions of the length) moves the cabin toward the rear, capped flush."""
+    from wspct3d_tf.data.synthetic.scene import make_vehicle
+    from wspct3d_tf.geometry.boxes import Box3D
+
+    box = np.array([2.0, 1.6, 20.0, 1.5, 1.6, 4.0, 0.3])  # rear is -x of the car's heading
+    heading = np.array([np.cos(0.3), -np.sin(0.3)])  # KITTI: +x of the car in the camera (x, z) plane
+
+    def setback(rng_range):
+        car = make_vehicle("Car", box, np.random.default_rng(1), cabin_setback=rng_range)
+        body, cabin = car.parts
+        d = cabin[[Box3D.X, Box3D.Z]] - body[[Box3D.X, Box3D.Z]]
+        return float(-(d @ heading)) / box[Box3D.L], cabin[Box3D.L] / box[Box3D.L]
+
+    s, _ = setback((0.1, 0.1))
+    assert s == pytest.approx(0.1, abs=1e-6)
+    s, lc = setback((0.0, 0.0))
+    assert s == pytest.approx(0.0, abs=1e-6)
+    s, lc = setback((0.5, 0.5))  # more than the body allows: flush with the rear
+    assert s == pytest.approx((1 - lc) / 2, abs=1e-6)
+    # the default config keeps the earlier range, so the demo's scenes are unchanged
+    assert SyntheticConfig().car_cabin_setback == [0.0, 0.12]

@@ -222,6 +222,8 @@ class DistillConfig:
     max_anchors: int = 1024               # at most 1024 anchors > 0.9 per frame (VS3D random_keep 1024)
     num_positives: int = 64               # teacher > 0.7 (VS3D: 128 // 2)
     num_negatives: int = 64               # teacher < 0.4 (VS3D: 128 // 2)
+    crop_jitter: float = 0.0              # training crops shifted / scaled by up to +-this share of their size
+    # ^ (ours; 0 = VS3D: fixed crops; measured in docs/results.md, issue 13, eighth session)
     learning_rate: float = 1e-4           # Adam (VS3D)
     decay_rate: float = 0.2               # x0.2 ... (VS3D)
     decay_steps: int = 120000             # ... per 120k steps (VS3D)
@@ -302,6 +304,8 @@ class SyntheticConfig:
     car_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.1, 0.4])
     van_size_mean: list = dataclasses.field(default_factory=lambda: [2.21, 1.90, 5.08])
     van_size_std: list = dataclasses.field(default_factory=lambda: [0.15, 0.1, 0.4])
+    car_cabin_setback: list = dataclasses.field(default_factory=lambda: [0.0, 0.12])  # cabin centre behind
+    # ^ the body centre, fractions of the length [min, max] (ours): the only front / back cue of the car's shape
     pedestrian_size_mean: list = dataclasses.field(default_factory=lambda: [1.76, 0.66, 0.84])
     pedestrian_size_std: list = dataclasses.field(default_factory=lambda: [0.1, 0.08, 0.15])
     cyclist_size_mean: list = dataclasses.field(default_factory=lambda: [1.74, 0.60, 1.76])
@@ -388,6 +392,8 @@ class Config:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
         if d.teacher_stages not in (1, 2):
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
+        if not 0.0 <= float(d.crop_jitter) < 0.5:
+            raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
         # sizes and counts a run cannot work with (a 0-step run would still train one step)
         positive = {"student.crop_size": s.crop_size, "student.mask_size": s.mask_size,
                     "student.sa_grid": s.sa_grid, "student.rotation_bins": s.rotation_bins,

@@ -162,6 +162,19 @@ def _gather(x, idx):
     return tf.gather(x, idx, batch_dims=1)
 
 
+def jitter_map_boxes(map_boxes, jitter: float, seed):
+    """[N, 4] map boxes (y1, x1, y2, x2) shifted by up to +-`jitter` of their size and scaled by
+    1 +- `jitter` per axis (ours; training only): the student sees each training car through
+    ever new crops, as VS3D's unaligned anchors vary, instead of the same few fixed boxes."""
+    n = ops.shape(map_boxes)[0]
+    u = tf.random.stateless_uniform((n, 4), seed, -jitter, jitter)  # dy, dx, sy, sx
+    y1, x1, y2, x2 = (map_boxes[:, k] for k in range(4))
+    cy, cx, h, w = (y1 + y2) / 2, (x1 + x2) / 2, y2 - y1, x2 - x1
+    cy, cx = cy + u[:, 0] * h, cx + u[:, 1] * w
+    h, w = h * (1 + u[:, 2]), w * (1 + u[:, 3])
+    return ops.stack([cy - h / 2, cx - w / 2, cy + h / 2, cx + w / 2], axis=-1)
+
+
 @keras.saving.register_keras_serializable(package="wspct3d")
 class DistillationModel(keras.Model):
     """Frozen teacher + student, trained with the VS3D distillation losses.
@@ -183,7 +196,7 @@ class DistillationModel(keras.Model):
                  score_mu: float = 0.70, score_sigma: float = 0.15, ambiguous_low: float = 0.4,
                  ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
-                 num_positives: int = 64, num_negatives: int = 64, **kwargs):
+                 num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0, **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -206,6 +219,9 @@ class DistillationModel(keras.Model):
         self.rotation_variance = rotation_variance
         self.num_positives = int(num_positives)
         self.num_negatives = int(num_negatives)
+        if not 0.0 <= float(crop_jitter) < 0.5:
+            raise ValueError(f"crop_jitter must be in [0, 0.5), got {crop_jitter!r}")
+        self.crop_jitter = float(crop_jitter)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
         self.positives_tracker = keras.metrics.Mean(name="positives")
         self.built = True  # sub-models are built; BackupAndRestore needs a built model
@@ -222,7 +238,7 @@ class DistillationModel(keras.Model):
                    ambiguous_high=d.ambiguous_high, class_weight=d.class_weight,
                    rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
-                   num_negatives=d.num_negatives)
+                   num_negatives=d.num_negatives, crop_jitter=d.crop_jitter)
 
     # ------------------------------------------------------------------ keras API
 
@@ -246,7 +262,7 @@ class DistillationModel(keras.Model):
             "ambiguous_high": self.ambiguous_high, "class_weight": self.class_weight,
             "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
             "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
-            "num_negatives": self.num_negatives})
+            "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter})
         return config
 
     @classmethod
@@ -295,6 +311,8 @@ class DistillationModel(keras.Model):
             return ops.take(_flatten(_gather(ops.cast(x, "float32"), idx)), source, axis=0)
 
         map_boxes = pick(data["map_boxes"])  # [N, 4]
+        if training and self.crop_jitter > 0:
+            map_boxes = jitter_map_boxes(map_boxes, self.crop_jitter, self._seed())
         centers_velo = pick(data["bottom_centers"])  # [N, 3]
         boxes = pick(data["boxes"])  # [N, 7]
         s = ops.reshape(pick(ops.expand_dims(score, -1)), (-1,))  # [N]

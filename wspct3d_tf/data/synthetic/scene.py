@@ -181,8 +181,14 @@ def _size(rng: np.random.Generator, mean, std) -> np.ndarray:
 
 # --------------------------------------------------------------------------- object builders
 
-def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float = 0.0) -> SceneObject:
-    """Car or van: lower body + cabin (shorter, set back, a little narrower)."""
+def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float = 0.0,
+                 cabin_setback=(0.0, 0.12)) -> SceneObject:
+    """Car or van: lower body + cabin (shorter, set back, a little narrower).
+
+    A car's cabin centre sits `cabin_setback` (a [min, max] range, fractions of the length)
+    behind the body's centre, capped flush with the rear; a van's cabin is flush with the rear.
+    That offset is the LiDAR shape's only front / back cue.
+    """
     h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
     if kind == "Van":
         hb = h * rng.uniform(0.42, 0.5)
@@ -191,7 +197,7 @@ def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: f
     else:
         hb = h * rng.uniform(0.46, 0.56)
         lc = l * rng.uniform(0.45, 0.58)
-        dx = -rng.uniform(0.0, 0.12) * l
+        dx = -rng.uniform(float(cabin_setback[0]), float(cabin_setback[1])) * l
         dx = max(dx, -(l - lc) / 2)
     wc = w * rng.uniform(0.86, 0.94)
     parts = inset_parts(np.stack([_part(box, 0.0, 0.0, 0.0, hb, w, l), _part(box, dx, hb, 0.0, h - hb, wc, lc)]),
@@ -344,7 +350,7 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     n_vans = int(rng.integers(cfg.vans_per_frame[0], cfg.vans_per_frame[1] + 1))
     for kind, n in (("Van", n_vans), ("Car", n_cars)):
         for _ in range(n):
-            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng, cfg.label_margin), vehicle_proposal(kind))
+            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng, cfg.label_margin, cfg.car_cabin_setback), vehicle_proposal(kind))
 
     def person_proposal():
         size = _size(rng, cfg.pedestrian_size_mean, cfg.pedestrian_size_std)
