@@ -116,3 +116,10 @@ def test_crop_jitter_must_be_a_share_below_one_half():
     for bad in (-0.1, 0.5):
         with pytest.raises(ConfigError, match="distill.crop_jitter"):
             load_config("variant5", {"distill.crop_jitter": bad})
+
+
+def test_uvpm_candidate_and_rotation_names_are_checked_at_load():
+    assert load_config("variant5", {"uvpm.candidates": "clusters"}).uvpm.candidates == "clusters"
+    for key, bad in (("uvpm.candidates", "seeds"), ("uvpm.rotation_source", "teacher")):
+        with pytest.raises(ConfigError, match=key):
+            load_config("variant5", {key: bad})

@@ -619,3 +619,24 @@ def test_raw_ap_ranks_proposals_by_their_nms_order_not_their_score(synthetic_roo
     key = "AP2D_R11_0.5_hard"
     assert miss_first_low_score[key] == pytest.approx(miss_first[key])  # the score does not reorder
     assert miss_last[key] > miss_first[key] + 1.0
+
+
+
+def test_candidates_are_the_valid_clusters_then_the_valid_seeds_votes():
+    """"clusters" gives the valid clusters; "clusters+seeds" adds each valid seed's vote with its
+    vote score (sigmoid of the logit) and a uniform rotation; padded seeds never become candidates."""
+    from wspct3d_tf.proposals.uvpm_module import candidates
+
+    out = {"cluster_mask": np.array([1.0, 0.0]), "center": np.array([[1.0, 0, 5], [9, 9, 9]]),
+           "objectness": np.array([0.7, 0.9]), "rotation_prob": np.full((2, 4), 0.25, np.float32),
+           "seed_mask": np.array([1.0, 1.0, 0.0]), "vote_xyz": np.array([[1.5, 0, 5.5], [2.5, 0, 6.5], [7, 7, 7]]),
+           "vote_score_logits": np.array([0.0, np.log(3.0), 5.0])}
+    c, o, r = candidates(out, "clusters")
+    np.testing.assert_allclose(c, [[1, 0, 5]])
+    np.testing.assert_allclose(o, [0.7])
+    c, o, r = candidates(out, "clusters+seeds")
+    np.testing.assert_allclose(c, [[1, 0, 5], [1.5, 0, 5.5], [2.5, 0, 6.5]])
+    np.testing.assert_allclose(o, [0.7, 0.5, 0.75])
+    np.testing.assert_allclose(r[1:], 0.25)
+    with pytest.raises(ValueError, match="clusters\\+seeds"):
+        candidates(out, "anchors")

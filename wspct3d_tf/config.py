@@ -390,6 +390,10 @@ class Config:
                                     ("rotation_decode", d.rotation_decode, ("mean", "axial"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
+        for key, value, allowed in (("candidates", self.uvpm.candidates, ("clusters", "clusters+seeds")),
+                                    ("rotation_source", self.uvpm.rotation_source, ("geometric", "head"))):
+            if value not in allowed:
+                raise ConfigError(f"{source}: uvpm.{key} must be one of {list(allowed)}, got {value!r}")
         if d.teacher_stages not in (1, 2):
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
