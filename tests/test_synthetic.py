@@ -291,7 +291,7 @@ def test_car_cabin_setback_places_the_cabin_behind_the_body_centre():
     heading = np.array([np.cos(0.3), -np.sin(0.3)])  # KITTI: +x of the car in the camera (x, z) plane
 
     def setback(rng_range):
-        car = make_vehicle("Car", box, np.random.default_rng(1), cabin_setback=rng_range)
+        car = make_vehicle("Car", box, np.random.default_rng(1), 0.0, cabin_setback=rng_range)
         body, cabin = car.parts
         d = cabin[[Box3D.X, Box3D.Z]] - body[[Box3D.X, Box3D.Z]]
         return float(-(d @ heading)) / box[Box3D.L], cabin[Box3D.L] / box[Box3D.L]

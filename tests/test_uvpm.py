@@ -621,7 +621,6 @@ def test_raw_ap_ranks_proposals_by_their_nms_order_not_their_score(synthetic_roo
     assert miss_last[key] > miss_first[key] + 1.0
 
 
-
 def test_candidates_are_the_valid_clusters_then_the_valid_seeds_votes():
     """"clusters" gives the valid clusters; "clusters+seeds" adds each valid seed's vote with its
     vote score (sigmoid of the logit) and a uniform rotation; padded seeds never become candidates."""

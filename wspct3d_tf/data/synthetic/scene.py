@@ -181,13 +181,13 @@ def _size(rng: np.random.Generator, mean, std) -> np.ndarray:
 
 # --------------------------------------------------------------------------- object builders
 
-def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float = 0.0,
-                 cabin_setback=(0.0, 0.12)) -> SceneObject:
+def make_vehicle(kind: str, box: np.ndarray, rng: np.random.Generator, margin: float,
+                 cabin_setback) -> SceneObject:
     """Car or van: lower body + cabin (shorter, set back, a little narrower).
 
-    A car's cabin centre sits `cabin_setback` (a [min, max] range, fractions of the length)
-    behind the body's centre, capped flush with the rear; a van's cabin is flush with the rear.
-    That offset is the LiDAR shape's only front / back cue.
+    A car's cabin centre sits `cabin_setback` (a [min, max] range, fractions of the length;
+    `SyntheticConfig.car_cabin_setback`) behind the body's centre, capped flush with the rear; a
+    van's cabin is flush with the rear. That offset is the LiDAR shape's only front / back cue.
     """
     h, w, l = box[Box3D.H], box[Box3D.W], box[Box3D.L]
     if kind == "Van":
@@ -350,7 +350,8 @@ def sample_scene(rng: np.random.Generator, cfg: SyntheticConfig, calib: Calibrat
     n_vans = int(rng.integers(cfg.vans_per_frame[0], cfg.vans_per_frame[1] + 1))
     for kind, n in (("Van", n_vans), ("Car", n_cars)):
         for _ in range(n):
-            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng, cfg.label_margin, cfg.car_cabin_setback), vehicle_proposal(kind))
+            placer.try_add(lambda b, k=kind: make_vehicle(k, b, rng, cfg.label_margin, cfg.car_cabin_setback),
+                           vehicle_proposal(kind))
 
     def person_proposal():
         size = _size(rng, cfg.pedestrian_size_mean, cfg.pedestrian_size_std)
