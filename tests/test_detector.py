@@ -13,7 +13,7 @@ from wspct3d_tf.config import Config
 from wspct3d_tf.data.calibration import default_calibration
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import read_labels
-from wspct3d_tf.geometry.angles import circular_mean
+from wspct3d_tf.geometry.angles import circular_mean, local_to_rotation_y
 from wspct3d_tf.geometry.boxes import project_boxes_to_image
 from wspct3d_tf.inference.detector import Detector, decode_detections, flatten_ap, write_results
 from wspct3d_tf.models.student_layers import decode_rotation
@@ -94,6 +94,12 @@ def test_flatten_ap_names():
     assert flat["AP2D_R11_0.5_hard"] == 3.0
 
 
+def _with_frame(student, frame: str):
+    """A stub student that says what its rotation bins measure (as StudentNet records it)."""
+    student.rotation_frame = frame
+    return student
+
+
 def test_detector_on_a_synthetic_frame(synthetic_root, tmp_path):
     cfg = Config()
     cfg.student.proposals = "upm"
@@ -113,8 +119,15 @@ def test_detector_on_a_synthetic_frame(synthetic_root, tmp_path):
     _, bins = det.predict_distribution(det.xyz_map(ds, fid), props)
     assert bins.shape == (len(props), cfg.student.rotation_bins)
     np.testing.assert_allclose(np.cos(rot - circular_mean(bins)), 1.0, atol=1e-5)
-    axial = det.decode_rotation(bins, "axial")
+    axial = det.decode_rotation(bins, props.boxes, "axial")
     np.testing.assert_allclose(np.cos(axial - np.asarray(decode_rotation(bins, "axial"))), 1.0, atol=1e-6)
+    # a student whose bins measure rotation_y (VS3D): its yaw comes back as the local angle at each box
+    ry_det = Detector(_with_frame(tiny_student((64, 512, 5)), "rotation_y"), cfg, cache_dir=None)
+    local = ry_det.decode_rotation(bins, props.boxes)
+    b = np.asarray(props.boxes, np.float64)
+    np.testing.assert_allclose(np.cos(local_to_rotation_y(local, b[:, 0], b[:, 2]) - circular_mean(bins)),
+                               1.0, atol=1e-5)
+    assert np.max(np.abs(np.sin(local - rot))) > 0.1  # not the local student's reading of the same bins
     with pytest.raises(ValueError, match="decode"):
         Detector(det.student, cfg, decode="median")
     results = det.detect(ds, ds.frame_ids[:2], out_dir=tmp_path, show_progress=False)

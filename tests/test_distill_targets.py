@@ -127,6 +127,34 @@ def test_rotation_mask_and_class_terms_equal_numpy_losses_weighted_by_s_prime():
     assert abs(s_prime[0] - s_prime[1]) > 0.5  # the weights differ, so an unweighted mean would not pass
 
 
+def test_a_rotation_y_student_is_distilled_towards_rotation_y():
+    """VS3D's rotation target is rotation_y = local + pi/2 - atan2(z, x) at the box (filt_image),
+    not the teacher's local angle (what a student with rotation_frame "local" learns)."""
+    keras.utils.set_random_seed(1)
+    raw = _batch()
+    batch = {k: tf.constant(v) for k, v in raw.items()}
+    student = tiny_student((H, W, 5), M)
+    student.rotation_frame = "rotation_y"
+    model = _model(student=student)
+    assert model.rotation_frame == "rotation_y"
+    terms = model.compute_losses(batch)
+    out = student({"xyz_map": raw["xyz_map"], "boxes": MAP_BOXES, "box_indices": np.zeros(2, np.int32),
+                   "bottom_centers": raw["bottom_centers"][0]})
+    s = raw["teacher_score"][0].astype(np.float64)
+    s_prime = (math.exp(-(1 - 0.7) / 0.15) + 1) / (np.exp(-(s - 0.7) / 0.15) + 1)
+    bins = np.arange(-np.pi, np.pi, np.pi / 8)
+
+    def loss_towards(angle):
+        d = np.abs(np.angle(np.exp(1j * (angle[:, None] - bins[None]))))
+        target = np.exp(-d ** 2 / 0.1)
+        target /= target.sum(1, keepdims=True)
+        return np.mean(_bce(out["rotation_prob"].numpy(), target).mean(1) * s_prime)
+
+    ry = VIEWPOINT + math.pi / 2 - np.arctan2(BOXES[:, 2], BOXES[:, 0])
+    assert float(terms["rotation_loss"]) == pytest.approx(loss_towards(ry), rel=1e-4)
+    assert loss_towards(ry) != pytest.approx(loss_towards(VIEWPOINT), rel=1e-3)  # the two frames differ here
+
+
 def test_online_score_is_min_of_class_and_full():
     teacher = tiny_teacher(8)
     kernel, bias = (np.zeros_like(w) for w in teacher.get_weights())  # Dense(mean colour / 255)

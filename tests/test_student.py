@@ -286,6 +286,29 @@ def test_flatten_fusion_keeps_where_a_feature_lies_and_round_trips(batch, tmp_pa
                                np.asarray(out["rotation_prob"]), atol=1e-6)
 
 
+def test_rotation_frame_is_a_config_value_recorded_and_saved(tmp_path):
+    """student.rotation_frame: "local" (ours, the default) or VS3D's "rotation_y"; the model records
+    its frame, a saved model keeps it, and a student saved before the frame was recorded reads as
+    "local" (what it was trained on)."""
+    from wspct3d_tf.models.student_layers import student_rotation_frame
+
+    assert load_config("variant5").student.rotation_frame == "local"
+    with pytest.raises(ConfigError, match="student.rotation_frame"):
+        load_config("variant5", {"student.rotation_frame": "alpha"})
+    for variant in (0, 4):
+        model = build_student(load_config(f"variant{variant}", {**TINY, "student.rotation_frame": "rotation_y"}).student,
+                              MAP_SHAPE)
+        assert student_rotation_frame(model) == "rotation_y"
+        path = tmp_path / f"v{variant}.keras"
+        model.save(path)
+        assert student_rotation_frame(keras.saving.load_model(path, safe_mode=True)) == "rotation_y"
+        old = {k: v for k, v in model.get_config().items() if k != "rotation_frame"}
+        assert type(model).from_config(old).rotation_frame == "local"
+        assert build_student(load_config(f"variant{variant}", TINY).student, MAP_SHAPE).rotation_frame == "local"
+    with pytest.raises(ValueError, match="rotation_frame"):
+        type(model).from_config(dict(old, rotation_frame="yaw"))
+
+
 def test_fusion_is_a_validated_config_value():
     assert load_config("variant5").student.fusion == "gap"
     with pytest.raises(ConfigError, match="student.fusion"):

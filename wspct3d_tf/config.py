@@ -21,6 +21,7 @@ import yaml
 from wspct3d_tf.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 
 
 @dataclasses.dataclass
@@ -200,6 +201,10 @@ class StudentConfig:
     crop_impl: str = "crop_and_resize"    # RoIAlign kernel (DESIGN 6); "gather": same maths, TFLite-convertible
     fusion: str = "gap"                   # variants 1-5, branches -> FC heads: "gap" global average pooling (ours);
     # ^ "flatten": both branches flattened, as VS3D's student does (keeps where a feature lies in the crop)
+    rotation_frame: str = "local"         # what the 16 rotation bins measure: "local", the teacher's local angle
+    # ^ (KITTI alpha; ours: measured better than VS3D's at the demo's 400 steps, 3 seeds, docs/results.md);
+    # ^ "rotation_y": the camera-frame yaw (VS3D: filt_image turns the teacher's local angle into rotation_y,
+    # ^ the student's target and output)
 
 
 @dataclasses.dataclass
@@ -377,6 +382,9 @@ class Config:
             raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
         if s.fusion not in ("gap", "flatten"):
             raise ConfigError(f"{source}: student.fusion must be one of ['gap', 'flatten'], got {s.fusion!r}")
+        if s.rotation_frame not in ROTATION_FRAMES:
+            raise ConfigError(f"{source}: student.rotation_frame must be one of {list(ROTATION_FRAMES)}, "
+                              f"got {s.rotation_frame!r}")
         if self.teacher.architecture not in ("vgg16", "vs3d"):
             raise ConfigError(f"{source}: teacher.architecture must be 'vgg16' or 'vs3d', "
                               f"got {self.teacher.architecture!r}")

@@ -152,7 +152,8 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
             xyz = student_detector.xyz_map(dataset, fid)
             rec["student_prob"], rotation_prob = student_detector.predict_distribution(xyz, props)
             for decode in ROTATION_DECODES:  # both decodes of the same bins (distill.rotation_decode)
-                rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, decode)
+                rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, props.boxes,
+                                                                                      decode)
             rec["student_rotation"] = rec[f"student_rotation_{student_detector.decode}"]
         recs.append(rec)
     return recs

@@ -356,20 +356,29 @@ class Detector:
         if key not in self.predictions:
             self.predictions[key] = self.predict_distribution(xyz_map, proposals)
         prob, rotation_prob = self.predictions[key]
-        return prob, self.decode_rotation(rotation_prob)
+        return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
-    def decode_rotation(self, rotation_prob: np.ndarray, decode: str | None = None) -> np.ndarray:
-        """[P, n] rotation bins -> [P] local rotation (this Detector's decode, or `decode`)."""
-        from wspct3d_tf.models.student_layers import decode_rotation
+    def decode_rotation(self, rotation_prob: np.ndarray, boxes: np.ndarray,
+                        decode: str | None = None) -> np.ndarray:
+        """[P, n] rotation bins -> [P] local rotation (this Detector's decode, or `decode`).
+
+        `boxes` [P, 7] (camera frame) turn a "rotation_y" student's yaw into the local angle that
+        the rest of the detector takes (exact: both decodes commute with a rotation of the bins).
+        """
+        from wspct3d_tf.models.student_layers import decode_rotation, student_rotation_frame
 
         if not len(rotation_prob):
             return np.zeros((0,), np.float32)
-        return np.asarray(decode_rotation(np.asarray(rotation_prob, np.float32), decode or self.decode))
+        rot = np.asarray(decode_rotation(np.asarray(rotation_prob, np.float32), decode or self.decode))
+        if student_rotation_frame(self.student) == "local":
+            return rot
+        b = np.asarray(boxes, np.float64).reshape(-1, 7)
+        return rotation_y_to_local(rot.astype(np.float64), b[:, Box3D.X], b[:, Box3D.Z]).astype(np.float32)
 
     def predict(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and local rotation [P] (this Detector's decode)."""
         prob, rotation_prob = self.predict_distribution(xyz_map, proposals)
-        return prob, self.decode_rotation(rotation_prob)
+        return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
     def predict_distribution(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks."""

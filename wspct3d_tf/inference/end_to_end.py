@@ -14,7 +14,7 @@ numpy with UPM proposals (DESIGN.md 4.1, 6):
    (`UPM.dedupe`), rotation alignment, D_c and face fit, the wholeness check,
    image-box NMS ordered by votes * D_c * face fit (`tf.image.non_max_suppression`,
    IoU 0.3, at most 128);
-5. the student on every proposal; rotation_y from its local angle; re-alignment at
+5. the student on every proposal; rotation_y from its bins (its `rotation_frame`); re-alignment at
    that rotation (point + rotation alignment, D_c); score >= 0.05, D_c >= 0.1,
    final image-box NMS.
 
@@ -54,7 +54,7 @@ import numpy as np
 import tensorflow as tf
 
 from wspct3d_tf.config import Config
-from wspct3d_tf.models.student_layers import decode_rotation
+from wspct3d_tf.models.student_layers import decode_rotation, student_rotation_frame
 from wspct3d_tf.proposals.xyz_layer import XYZMapEncoder
 from wspct3d_tf.proposals.xyz_map import channel_index, xyz_channel_indices
 
@@ -263,6 +263,7 @@ class EndToEndDetector(tf.Module):
         self.upm = cfg.upm
         self.fallback_height = float(cfg.plane.fallback_height)
         self.rotation_decode = cfg.distill.rotation_decode  # as Detector (VS3D's circular mean by default)
+        self.rotation_frame = student_rotation_frame(student)  # the bins' yaw: rotation_y (VS3D) or local
         self.encoder = XYZMapEncoder.from_map_config(cfg.xyz_map)
         u = cfg.upm
         gx = np.arange(u.x_range[0], u.x_range[1] - 1e-9, u.grid_step)
@@ -507,8 +508,8 @@ class EndToEndDetector(tf.Module):
 
     # ------------------------------------------------------------------ student + decoding
     def student_outputs(self, xyz_map, props: dict):
-        """Student car probability [P] and local rotation [P] (Detector.predict), with one dummy box
-        appended so an empty frame still has a batch."""
+        """Student car probability [P] and rotation [P] in its `rotation_frame` (Detector.predict),
+        with one dummy box appended so an empty frame still has a batch."""
         boxes = tf.concat([props["map_boxes"], tf.constant([[0.0, 0.0, 0.1, 0.1]], F32)], 0)
         centers = tf.concat([props["bottom_centers_velo"], tf.zeros([1, 3], F32)], 0)
         out = self.student({"xyz_map": xyz_map[None], "boxes": boxes,
@@ -522,7 +523,8 @@ class EndToEndDetector(tf.Module):
         u = self.upm
         prob, rot = self.student_outputs(xyz_map, props)
         b = tf.cast(props["boxes"], F64)
-        ry = _wrap(tf.cast(rot, F64) + math.pi / 2 - tf.atan2(b[:, 2], b[:, 0]))
+        ry = _wrap(tf.cast(rot, F64)) if self.rotation_frame == "rotation_y" else \
+            _wrap(tf.cast(rot, F64) + math.pi / 2 - tf.atan2(b[:, 2], b[:, 0]))
         boxes = _with_size(b, h=u.box_size[0], w=u.box_size[1], l=u.box_size[2], ry=ry)
         boxes = self.rotation_align(frame, self.point_align(frame, boxes, plane))
         dens = self.density(frame, boxes)

@@ -46,7 +46,7 @@ def _build_wspct3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
         attention_dropout=cfg.attention_dropout, ffn_filters=cfg.ffn_filters,
         map_filters=cfg.map_filters, map_groups=cfg.map_groups, fc_units=cfg.fc_units,
         rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
-        fusion=cfg.fusion, name=f"student_variant{cfg.variant}")
+        fusion=cfg.fusion, rotation_frame=cfg.rotation_frame, name=f"student_variant{cfg.variant}")
 
 
 @register_student("vs3d")
@@ -55,7 +55,7 @@ def _build_vs3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
         map_shape=map_shape, crop_size=cfg.vs3d_crop_size, roi_size=cfg.vs3d_roi_size,
         xyz_channels=xyz_channels, groups=cfg.map_groups, fc_units=cfg.fc_units,
         rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
-        name=f"student_variant{cfg.variant}")
+        rotation_frame=cfg.rotation_frame, name=f"student_variant{cfg.variant}")
 
 
 def xyz_channel_indices(channel_names) -> tuple[int, ...]:

@@ -10,8 +10,10 @@ Inputs (a dict; the names are fixed, distillation and export rely on them):
 Outputs (a dict):
     "class_prob":      [N] car probability (softmax of "class_logits", channel 1).
     "rotation_prob":   [N, n] distribution over the n = 16 rotation bins.
-    "rotation":        [N] circular mean over `geometry.angles.bin_centers(n)`: the local
-                       angle (KITTI alpha), the teacher's convention.
+    "rotation":        [N] circular mean over `geometry.angles.bin_centers(n)`, in the
+                       student's `rotation_frame`: "local" (KITTI alpha, the teacher's
+                       convention; the default) or "rotation_y" (the camera-frame yaw, VS3D);
+                       `student_layers.student_rotation_frame` reads it.
     "mask_prob":       [N, m, m] per-cell foreground probability of the proposal's crop
                        (the crop resampled to m x m; m = mask_size, VS3D: 32).
     "class_logits":    [N, 2] (background, car) logits, for numerically stable losses.
@@ -61,6 +63,7 @@ from wspct3d_tf.models.student_layers import (
     RoIAlign,
     SelfAttentionBlock,
     SoftmaxChannel,
+    check_rotation_frame,
 )
 
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
@@ -141,6 +144,9 @@ class StudentNet(keras.Model):
         rotation_bins: n (16).
         mask_size: m (VS3D: 32).
         crop_impl: "crop_and_resize" or "gather" (RoIAlign; "gather" converts to TFLite).
+        rotation_frame: what the rotation bins measure, "rotation_y" (VS3D) or "local" (the
+            teacher's local angle, the default, and what students saved before the frame was
+            recorded were); recorded so that detectors read a saved student right.
     """
 
     def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
@@ -148,7 +154,7 @@ class StudentNet(keras.Model):
                  attention_heads: int = 1, attention_dropout: float = 0.5, ffn_filters: int = 4,
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
-                 fusion: str = "gap", name: str = "student", **kwargs):
+                 fusion: str = "gap", rotation_frame: str = "local", name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         map_filters = tuple(int(f) for f in map_filters)
@@ -164,6 +170,7 @@ class StudentNet(keras.Model):
         if fusion not in FUSIONS:
             raise ValueError(f"StudentNet: fusion must be one of {FUSIONS}, got {fusion!r}")
 
+        check_rotation_frame(rotation_frame, "StudentNet")
         inputs = student_inputs(map_shape)
         xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
 
@@ -242,6 +249,7 @@ class StudentNet(keras.Model):
         self.rotation_bins = int(rotation_bins)
         self.mask_size = int(mask_size)
         self.crop_impl = crop_impl
+        self.rotation_frame = rotation_frame
         self.fusion = fusion
 
     def get_config(self):
@@ -254,6 +262,7 @@ class StudentNet(keras.Model):
             "map_filters": list(self.map_filters), "map_groups": self.map_groups,
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
+            "rotation_frame": self.rotation_frame,
             "name": self.name, "trainable": self.trainable,
         }
 

@@ -503,6 +503,26 @@ class SoftmaxChannel(keras.layers.Layer):
 ROTATION_DECODES = ("mean", "axial")
 
 
+def check_rotation_frame(frame: str, who: str) -> str:
+    """`frame` if it is one of config.ROTATION_FRAMES, else ValueError naming `who`."""
+    from wspct3d_tf.config import ROTATION_FRAMES
+
+    if frame not in ROTATION_FRAMES:
+        raise ValueError(f"{who}: rotation_frame must be one of {ROTATION_FRAMES}, got {frame!r}")
+    return frame
+
+
+def student_rotation_frame(student) -> str:
+    """What a student's rotation bins measure: "rotation_y" (VS3D) or "local" (KITTI alpha).
+
+    Students saved before the frame was recorded have no attribute: they were trained on the
+    local angle.
+    """
+    return getattr(student, "rotation_frame", "local")
+
+
+
+
 def decode_rotation(probs, mode: str = "mean"):
     """[..., n] bin probabilities -> [...] angle in (-pi, pi] (bins: `geometry.angles.bin_centers`).
 

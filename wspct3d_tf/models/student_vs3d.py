@@ -26,7 +26,7 @@ from __future__ import annotations
 import keras
 
 from wspct3d_tf.models.student import student_heads, student_inputs
-from wspct3d_tf.models.student_layers import Conv2DBlock, ProposalCrop, RoIAlign
+from wspct3d_tf.models.student_layers import Conv2DBlock, ProposalCrop, RoIAlign, check_rotation_frame
 
 VS3D_MAP_STAGES = ((32, (1, 2)), (32, (1, 2)), (64, (1, 2)), (128, (2, 2)), (128, (2, 2)))  # VS3D backbone
 VS3D_CROP_STAGES = (32, 32, 64, 128)  # VS3D per-proposal convs, 2x2 pools between
@@ -47,15 +47,20 @@ class VS3DStudent(keras.Model):
         rotation_bins: n (16).
         mask_size: m (VS3D: 32, the crop size).
         crop_impl: "crop_and_resize" or "gather" (RoIAlign; "gather" converts to TFLite).
+        rotation_frame: what the rotation bins measure, "rotation_y" (VS3D) or "local" (the
+            teacher's local angle, the default, and what students saved before the frame was
+            recorded were); recorded so that detectors read a saved student right.
     """
 
     def __init__(self, map_shape=(64, 512, 5), crop_size: int = 32, roi_size: int = 2, xyz_channels=(0, 1, 2),
                  groups: int = 4, fc_units: int = 256, rotation_bins: int = 16, mask_size: int = 32,
-                 crop_impl: str = "crop_and_resize", name: str = "vs3d_student", **kwargs):
+                 crop_impl: str = "crop_and_resize", rotation_frame: str = "local", name: str = "vs3d_student",
+                 **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         if crop_size % 8:
             raise ValueError(f"VS3DStudent: crop_size must be divisible by 8, got {crop_size}")
+        check_rotation_frame(rotation_frame, "VS3DStudent")
         inputs = student_inputs(map_shape)
         xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
         gn = dict(norm="group", groups=groups)
@@ -104,12 +109,14 @@ class VS3DStudent(keras.Model):
         self.rotation_bins = int(rotation_bins)
         self.mask_size = int(mask_size)
         self.crop_impl = crop_impl
+        self.rotation_frame = rotation_frame
 
     def get_config(self):
         return {
             "map_shape": list(self.map_shape), "crop_size": self.crop_size, "roi_size": self.roi_size,
             "xyz_channels": list(self.xyz_channels), "groups": self.groups, "fc_units": self.fc_units,
             "rotation_bins": self.rotation_bins, "mask_size": self.mask_size, "crop_impl": self.crop_impl,
+            "rotation_frame": self.rotation_frame,
             "name": self.name,
             "trainable": self.trainable,
         }

@@ -20,7 +20,9 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
    to the camera frame and tested against `boxes` (the aligned box) turned to the
    teacher's rotation. The student sees the map's first `student_channels` channels
    (the configured ones, proposals.xyz_map.stored_channels).
-5. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step.
+5. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step. The rotation
+   target is the teacher's local angle (the student's `rotation_frame` "local", the default), or
+   that angle turned into rotation_y at the box, as VS3D's filt_image does ("rotation_y").
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
@@ -42,7 +44,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.models.student_layers import nearest_crop
+from wspct3d_tf.models.student_layers import nearest_crop, student_rotation_frame
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
@@ -222,6 +224,7 @@ class DistillationModel(keras.Model):
         if not 0.0 <= float(crop_jitter) < 0.5:
             raise ValueError(f"crop_jitter must be in [0, 0.5), got {crop_jitter!r}")
         self.crop_jitter = float(crop_jitter)
+        self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
         self.positives_tracker = keras.metrics.Mean(name="positives")
         self.built = True  # sub-models are built; BackupAndRestore needs a built model
@@ -329,7 +332,11 @@ class DistillationModel(keras.Model):
         weight = losses.rectify_score(s, self.score_mu, self.score_sigma)  # s'
         cls = losses.class_loss(out["class_prob"], s, counted, self.score_mu, self.score_sigma,
                                 self.ambiguous_low, self.ambiguous_high)
-        rot = losses.rotation_loss(out["rotation_prob"], vp, weight, counted, self.rotation_variance,
+        # VS3D's target is rotation_y (filt_image: local + pi/2 - atan2(z, x) at the anchor); the local
+        # angle (ours, the default) learned better at the demo's 400 steps (docs/results.md, tenth session).
+        rot_target = vp if self.rotation_frame == "local" else \
+            losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+        rot = losses.rotation_loss(out["rotation_prob"], rot_target, weight, counted, self.rotation_variance,
                                    self.rotation_loss)
         msk = losses.mask_loss(out["mask_prob"], target, weight, counted)
         l2 = losses.l2_penalty(self.student.trainable_variables, self.l2)
