@@ -156,6 +156,29 @@ def test_parity_with_the_python_detector(kitti_sample, models):
 
 
 @pytest.mark.large
+def test_a_rotation_y_student_gives_the_python_detectors_yaw(kitti_sample, models):
+    """A student whose bins measure rotation_y (VS3D, `student.rotation_frame`): the graph reads
+    its yaw as the Python detector does (were it read as a local angle, every yaw would be off by
+    pi/2 - atan2(z, x))."""
+    local_student, cfg, _, _ = models
+    student = tiny_student((64, 512, 5))
+    student.set_weights(local_student.get_weights())
+    student.rotation_frame = "rotation_y"
+    module, det = e2e.EndToEndDetector(student, cfg), Detector(student, cfg)
+    assert module.rotation_frame == "rotation_y"
+    ds = KittiDataset(kitti_sample, split=None, frame_ids=PARITY_FRAMES[1:2])
+    fid = PARITY_FRAMES[1]
+    labels = det.detect_frame(ds, fid)
+    dets, _ = _run(module, ds.points(fid), ds.calib(fid), ds.image_shape(fid), det.plane(ds, fid))
+    got = dets["boxes"].numpy()
+    want = np.concatenate([labels.location, labels.dimensions, labels.rotation_y[:, None]], 1)
+    k, m = _match(want, got, 0.01)
+    assert len(want) > 0 and len(k) >= len(want) - 1
+    np.testing.assert_allclose(np.cos(got[m, 6] - want[k, 6]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(dets["alpha"].numpy()[m], labels.alpha[k], atol=1e-3)
+
+
+@pytest.mark.large
 def test_non_finite_points_are_dropped_in_the_graph(kitti_sample, models):
     _, _, module, det = models
     ds = KittiDataset(kitti_sample, split=None, frame_ids=["000003"])

@@ -521,8 +521,6 @@ def student_rotation_frame(student) -> str:
     return getattr(student, "rotation_frame", "local")
 
 
-
-
 def decode_rotation(probs, mode: str = "mean"):
     """[..., n] bin probabilities -> [...] angle in (-pi, pi] (bins: `geometry.angles.bin_centers`).
 
