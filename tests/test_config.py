@@ -123,3 +123,14 @@ def test_uvpm_candidate_and_rotation_names_are_checked_at_load():
     for key, bad in (("uvpm.candidates", "seeds"), ("uvpm.rotation_source", "teacher")):
         with pytest.raises(ConfigError, match=key):
             load_config("variant5", {key: bad})
+
+
+def test_demo_config_carries_the_demo_sizes_into_the_student_config(tmp_path):
+    from wspct3d_tf.inference.demo import DemoSize, demo_config
+
+    size = DemoSize(student_steps=80, student_lr=2e-4, student_samples=16, student_crop_jitter=0.05)
+    cfg = demo_config(5, size, tmp_path / "demo")
+    assert cfg.distill.crop_jitter == pytest.approx(0.05)
+    assert cfg.distill.steps_per_epoch == 20 and cfg.distill.learning_rate == pytest.approx(2e-4)
+    assert cfg.distill.num_positives == cfg.distill.num_negatives == 16
+    assert demo_config(5, DemoSize(), tmp_path / "d").distill.crop_jitter == DemoSize().student_crop_jitter

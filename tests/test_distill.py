@@ -243,3 +243,43 @@ def test_online_teacher_mode_crops_and_trains(tmp_path, synthetic_root):
     model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
     hist = model.fit(data, steps_per_epoch=1, epochs=1, verbose=0, shuffle=False)
     assert np.isfinite(hist.history["loss"][0])
+
+
+class _RawWeights(keras.callbacks.Callback):
+    """The student's first kernel after every optimizer step (before fit's EMA write-back)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def on_train_batch_end(self, batch, logs=None):
+        self.seen.append(keras.ops.convert_to_numpy(self.model.student.trainable_variables[0]).copy())
+
+
+def test_ema_student_is_the_moving_average_of_its_steps(rng):
+    cfg = Config()
+    cfg.distill.learning_rate = 1e-2
+    cfg.distill.ema_momentum = 0.6
+    model = _model(cfg)
+    raw = _RawWeights()
+    model.fit(batch_dataset(synthetic_batch(rng)), steps_per_epoch=6, epochs=1, verbose=0, shuffle=False,
+              callbacks=[raw])
+    expected = raw.seen[0]  # Keras' EMA starts at the first step's weights, then m * avg + (1 - m) * w
+    for w in raw.seen[1:]:
+        expected = 0.6 * expected + 0.4 * w
+    final = keras.ops.convert_to_numpy(model.student.trainable_variables[0])
+    np.testing.assert_allclose(final, expected, rtol=1e-5, atol=1e-7)
+    assert np.abs(final - raw.seen[-1]).max() > 1e-4  # the average, not the last step's weights
+
+
+def test_ema_off_keeps_the_last_weights_and_bad_momentum_is_refused(rng):
+    model = _model(Config())
+    raw = _RawWeights()
+    model.fit(batch_dataset(synthetic_batch(rng)), steps_per_epoch=3, epochs=1, verbose=0, shuffle=False,
+              callbacks=[raw])
+    np.testing.assert_array_equal(keras.ops.convert_to_numpy(model.student.trainable_variables[0]), raw.seen[-1])
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="ema_momentum"):
+        load_config("variant5", {"distill.ema_momentum": 1.0})

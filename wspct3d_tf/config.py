@@ -237,6 +237,8 @@ class DistillConfig:
     eval_every_epochs: int = 1            # KITTI val AP every N epochs (0 = never; needs label_2)
     steps_per_epoch: int = 1000
     lr_staircase: bool = False            # continuous decay (VS3D exponential_decay staircase=False)
+    ema_momentum: float = 0.0             # > 0: the saved student is the moving average of its weights
+    # ^ (Keras' optimizer EMA, ours; 0 = VS3D: the last weights)
     teacher_mode: str = "cached"          # "cached": teacher outputs precomputed once (frozen); "online"
     teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
@@ -406,6 +408,8 @@ class Config:
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
             raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
+        if not 0.0 <= float(d.ema_momentum) < 1.0:
+            raise ConfigError(f"{source}: distill.ema_momentum must be in [0, 1), got {d.ema_momentum}")
         # sizes and counts a run cannot work with (a 0-step run would still train one step)
         positive = {"student.crop_size": s.crop_size, "student.mask_size": s.mask_size,
                     "student.sa_grid": s.sa_grid, "student.rotation_bins": s.rotation_bins,

@@ -73,6 +73,7 @@ class DemoSize:
     # 24.01 / 34.29 / 29.71 AP3D@0.5; 1e-3 broke the class head (every AP 0).
     student_lr: float = 3e-4
     student_samples: int = 32         # positives and as many negatives sampled a step (VS3D 64 + 64)
+    student_crop_jitter: float = 0.0  # distill.crop_jitter (ours; 0 = VS3D's fixed crops)
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -98,6 +99,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
+        "distill.crop_jitter": size.student_crop_jitter,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it

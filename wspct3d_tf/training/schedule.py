@@ -5,6 +5,7 @@ from __future__ import annotations
 import keras
 
 from wspct3d_tf.config import DistillConfig
+from wspct3d_tf.errors import ConfigError
 
 
 def make_lr_schedule(cfg: DistillConfig) -> keras.optimizers.schedules.ExponentialDecay:
@@ -19,8 +20,17 @@ def make_lr_schedule(cfg: DistillConfig) -> keras.optimizers.schedules.Exponenti
 
 
 def make_optimizer(cfg: DistillConfig) -> keras.optimizers.Adam:
-    """Adam on the decaying schedule (VS3D). L2 is added to the loss, not to the optimizer."""
-    return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg))
+    """Adam on the decaying schedule (VS3D). L2 is added to the loss, not to the optimizer.
+
+    `ema_momentum > 0` (ours) keeps a moving average of the weights in the optimizer's state (so
+    BackupAndRestore resumes it) and `fit` writes it into the model when training ends.
+    """
+    m = float(cfg.ema_momentum)
+    if not 0.0 <= m < 1.0:
+        raise ConfigError(f"distill.ema_momentum must be in [0, 1), got {cfg.ema_momentum}")
+    if m == 0.0:
+        return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg))
+    return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg), use_ema=True, ema_momentum=m)
 
 
 def current_learning_rate(optimizer: keras.optimizers.Optimizer) -> float:
