@@ -28,9 +28,7 @@ def make_optimizer(cfg: DistillConfig) -> keras.optimizers.Adam:
     m = float(cfg.ema_momentum)
     if not 0.0 <= m < 1.0:
         raise ConfigError(f"distill.ema_momentum must be in [0, 1), got {cfg.ema_momentum}")
-    if m == 0.0:
-        return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg))
-    return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg), use_ema=True, ema_momentum=m)
+    return keras.optimizers.Adam(learning_rate=make_lr_schedule(cfg), use_ema=m > 0.0, ema_momentum=m)
 
 
 def current_learning_rate(optimizer: keras.optimizers.Optimizer) -> float:
