@@ -134,3 +134,6 @@ def test_demo_config_carries_the_demo_sizes_into_the_student_config(tmp_path):
     assert cfg.distill.steps_per_epoch == 20 and cfg.distill.learning_rate == pytest.approx(2e-4)
     assert cfg.distill.num_positives == cfg.distill.num_negatives == 16
     assert demo_config(5, DemoSize(), tmp_path / "d").distill.crop_jitter == DemoSize().student_crop_jitter
+    assert demo_config(5, DemoSize(), tmp_path / "d").distill.teacher_flip is True  # the demo reads both looks
+    assert demo_config(5, DemoSize(teacher_flip=False), tmp_path / "e").distill.teacher_flip is False
+    assert load_config("variant5").distill.teacher_flip is False  # the configs keep VS3D's one look

@@ -97,6 +97,24 @@ def test_fit_reduces_loss_and_freezes_teacher(rng):
     assert all("tiny_teacher" not in v.path for v in model.trainable_variables)
 
 
+def test_online_teacher_reads_flip_averaged_outputs_when_asked(rng):
+    from wspct3d_tf.models.teacher import teacher_forward
+
+    teacher = tiny_teacher(8)
+    batch = {k: tf.constant(v) for k, v in synthetic_batch(rng, online_crop=8).items()}
+    cfg = Config()
+    cfg.distill.teacher_flip = True
+    flipped, plain = _model(cfg, teacher=teacher), _model(teacher=teacher)
+    crops = batch["teacher_crops"]
+    flat = tf.reshape(crops, (-1,) + tuple(crops.shape[2:]))
+    ref = teacher_forward(teacher, flat, flip=True)
+    score, viewpoint = (keras.ops.convert_to_numpy(t) for t in flipped.teacher_outputs(batch))
+    np.testing.assert_allclose(viewpoint.reshape(-1), keras.ops.convert_to_numpy(ref["viewpoint"]), atol=1e-5)
+    one_look = keras.ops.convert_to_numpy(plain.teacher_outputs(batch)[1])
+    assert np.abs(viewpoint - one_look).max() > 1e-4
+    assert DistillationModel.from_config(flipped.get_config()).teacher_flip is True
+
+
 class _Crash(keras.callbacks.Callback):
     def __init__(self, at_step):
         super().__init__()
@@ -223,6 +241,31 @@ def test_frame_example_selects_pads_and_never_retraces(tmp_path, synthetic_root)
     batch = next(iter(data))
     assert set(batch) == {"xyz_map", "map_boxes", "bottom_centers", "boxes", "valid", "velo_to_rect",
                           "teacher_score", "teacher_viewpoint"}
+
+
+def test_teacher_cache_records_flip_and_rescores_when_it_changes(tmp_path, synthetic_root):
+    from wspct3d_tf.training.pipeline import frame_example, precompute_teacher_targets, teacher_targets_path
+
+    ds, cache = _fake_cache(tmp_path, synthetic_root, [0.95, 0.99, 0.91])
+    cfg = Config()
+    cfg.distill.train_anchors = "proposals"
+    cfg.distill.max_anchors = 4
+    teacher = tiny_teacher(8)
+    n = len(ds.frame_ids)
+    assert precompute_teacher_targets(teacher, ds, cache, cfg, "upm", show_progress=False) == n
+    assert precompute_teacher_targets(teacher, ds, cache, cfg, "upm", show_progress=False) == 0  # up to date
+    path = teacher_targets_path(cache, "upm", ds.frame_ids[0])
+    with np.load(path) as z:
+        assert not bool(z["teacher_flip"])
+        one_look = z["teacher_viewpoint"].copy()
+    cfg.distill.teacher_flip = True  # read another way: every frame is scored again
+    assert precompute_teacher_targets(teacher, ds, cache, cfg, "upm", show_progress=False) == n
+    assert precompute_teacher_targets(teacher, ds, cache, cfg, "upm", show_progress=False) == 0
+    with np.load(path) as z:
+        assert bool(z["teacher_flip"])
+        assert np.abs(z["teacher_viewpoint"] - one_look).max() > 1e-4
+    ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")  # training reads the rescored file
+    np.testing.assert_allclose(ex["teacher_viewpoint"][:3], np.load(path)["teacher_viewpoint"], atol=1e-6)
 
 
 def test_online_teacher_mode_crops_and_trains(tmp_path, synthetic_root):

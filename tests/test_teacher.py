@@ -16,8 +16,10 @@ from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError
 from wspct3d_tf.geometry.angles import circular_mean, soft_bin_target
 from wspct3d_tf.models.layers_common import (BatchStatNormalization, CircularMeanAngle, GrayMaxNormalize,
                                              VGGPreprocess)
+from wspct3d_tf.data.crops import mirror_azimuth
+from wspct3d_tf.geometry.angles import bin_centers
 from wspct3d_tf.models.teacher import (OUTPUT_KEYS, TeacherRotation, build_teacher, load_teacher,
-                                       soft_bin_target_tf, teacher_score)
+                                       mirror_bin_order, soft_bin_target_tf, teacher_forward, teacher_score)
 
 CROP = 32  # smallest input keras' VGG16 accepts
 
@@ -161,6 +163,56 @@ def test_teacher_rotation_provider(vs3d_teacher, rng):
     np.testing.assert_allclose(got, ref["viewpoint"].numpy(), atol=1e-5)
     np.testing.assert_allclose(provider.last_scores, teacher_score({k: ref[k].numpy() for k in ref}), atol=1e-6)
     assert provider(image, np.zeros((0, 4)), np.zeros((0, 7))).shape == (0,)
+
+
+def _circ_diff(a, b):
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    return np.abs(np.arctan2(np.sin(d), np.cos(d)))
+
+
+def test_mirror_bin_order_sends_each_bin_centre_to_its_mirror():
+    for n in (4, 16):
+        order = mirror_bin_order(n)
+        centres = bin_centers(n)
+        assert _circ_diff(centres[order], mirror_azimuth(centres)).max() < 1e-9
+        np.testing.assert_array_equal(order[order], np.arange(n))  # a flip undone by a flip
+    assert mirror_bin_order(16)[4] == 4  # -pi / 2 (car seen from the back) is its own mirror
+    for bad in (1, 15):
+        with pytest.raises(ValueError, match="even"):
+            mirror_bin_order(bad)
+
+
+def test_flip_averaged_teacher_is_the_mean_of_both_looks_and_mirror_equivariant(vs3d_teacher, rng):
+    crops = rng.uniform(0, 255, (5, CROP, CROP, 3)).astype(np.float32)
+    mirrored = crops[:, :, ::-1].copy()
+    plain = {k: v.numpy() for k, v in teacher_forward(vs3d_teacher, crops).items()}
+    ref = {k: v.numpy() for k, v in vs3d_teacher(crops, training=False).items()}
+    for k in OUTPUT_KEYS:
+        np.testing.assert_array_equal(plain[k], ref[k])  # flip off: exactly the model's one look
+    look2 = {k: v.numpy() for k, v in vs3d_teacher(mirrored, training=False).items()}
+    a = {k: keras.ops.convert_to_numpy(v) for k, v in teacher_forward(vs3d_teacher, crops, flip=True).items()}
+    order = mirror_bin_order(16)
+    np.testing.assert_allclose(a["class_prob"], 0.5 * (ref["class_prob"] + look2["class_prob"]), atol=1e-6)
+    np.testing.assert_allclose(a["viewpoint_prob"], 0.5 * (ref["viewpoint_prob"] + look2["viewpoint_prob"][:, order]),
+                               atol=1e-6)
+    assert _circ_diff(a["viewpoint"], circular_mean(a["viewpoint_prob"])).max() < 1e-4
+    # the mirrored crops' flip-averaged reading is the mirror of the crops' reading
+    b = {k: keras.ops.convert_to_numpy(v) for k, v in teacher_forward(vs3d_teacher, mirrored, flip=True).items()}
+    np.testing.assert_allclose(b["full_prob"], a["full_prob"], atol=1e-6)
+    np.testing.assert_allclose(b["viewpoint_prob"], a["viewpoint_prob"][:, order], atol=1e-6)
+    assert _circ_diff(b["viewpoint"], mirror_azimuth(a["viewpoint"])).max() < 1e-4
+    assert _circ_diff(a["viewpoint"], plain["viewpoint"]).max() > 1e-3  # the mirror look changed the reading
+
+
+def test_teacher_rotation_provider_with_flip(vs3d_teacher, rng):
+    image = rng.integers(0, 256, (60, 90, 3), dtype=np.uint8)
+    boxes2d = np.array([[0, 0, 40, 30], [10, 5, 80, 55], [50, 20, 89, 59]], np.float32)
+    provider = TeacherRotation(vs3d_teacher, batch_size=8, flip=True)  # one batch: VS3D normalises over it
+    got = provider(image, boxes2d)
+    ref = teacher_forward(vs3d_teacher, crop_proposals(image, boxes2d, CROP), flip=True)
+    assert _circ_diff(got, keras.ops.convert_to_numpy(ref["viewpoint"])).max() < 1e-4
+    np.testing.assert_allclose(provider.last_scores,
+                               teacher_score({k: keras.ops.convert_to_numpy(v) for k, v in ref.items()}), atol=1e-5)
 
 
 # --------------------------------------------------------------------------- training

@@ -241,6 +241,8 @@ class DistillConfig:
     # ^ (Keras' optimizer EMA, ours; 0 = VS3D: the last weights)
     teacher_mode: str = "cached"          # "cached": teacher outputs precomputed once (frozen); "online"
     teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
+    teacher_flip: bool = False            # teacher outputs averaged over each crop and its mirror image, viewpoint
+    # ^ bins mirrored (ours, models.teacher.teacher_forward; False = VS3D: one look a crop)
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
     detect_anchors: str = "all"           # "all": student on every anchor > 0.8, image NMS (0.3, 128) by its
     # ^ score, then point alignment of the survivors (VS3D main.py); "proposals": the cached test proposals,

@@ -60,6 +60,10 @@ class DemoSize:
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
+    # The distillation reads the teacher on each crop and its mirror image (distill.teacher_flip, ours;
+    # VS3D one look). Twelfth session, the same teachers: viewpoint median on the train proposals 16 / 12 /
+    # 24 -> 14 / 10 / 19 deg (seeds 0 / 1 / 2), at about 1 min more scoring (docs/results.md, issue 13).
+    teacher_flip: bool = True
     uvpm_epochs: int = 3
     # Student: the heading needs steps (seed 0, docs/results.md issue 13: yaw median on the train
     # proposals 43 deg after 200 steps of 64 + 64, 29 after 400; the paper's method passes raw UPM
@@ -99,7 +103,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
-        "distill.crop_jitter": size.student_crop_jitter,
+        "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it

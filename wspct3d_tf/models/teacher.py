@@ -218,6 +218,46 @@ def wrap_angle_tf(a):
     return tf.math.floormod(a + math.pi, 2.0 * math.pi) - math.pi
 
 
+def mirror_bin_order(num_bins: int) -> np.ndarray:
+    """Where a horizontal image flip sends each viewpoint bin: [n] int, bin k -> (n / 2 - k) mod n.
+
+    The flip maps an azimuth a to pi - a (`data.crops.mirror_azimuth`); for the centre
+    -pi + 2 pi k / n that is the centre of bin n / 2 - k, so `prob_mirror[:, order]` reads the
+    mirrored crop's bins in the original crop's frame. Needs an even n.
+    """
+    n = int(num_bins)
+    if n < 2 or n % 2:
+        raise ValueError(f"a horizontal flip maps viewpoint bins onto bins only for an even count >= 2, got {n}")
+    return (n // 2 - np.arange(n)) % n
+
+
+def teacher_forward(model: keras.Model, crops, flip: bool = False) -> dict:
+    """The teacher's output dict on [B, S, S, 3] crops, or with `flip` its flip-averaged outputs.
+
+    `flip` (ours; `distill.teacher_flip`; VS3D reads each crop once): the mean of the outputs
+    on the crops and on their mirror images, the mirror's viewpoint bins read back in the
+    crop's frame (`mirror_bin_order`), the viewpoint the circular mean of the averaged bins.
+    A car's mirror image is a car at the mirrored azimuth, so the two looks err apart and their
+    mean errs less: on the demo's training proposals the viewpoint median fell from 16 / 12 / 24
+    to 14 / 10 / 19 degrees (seeds 0 / 1 / 2; docs/results.md, issue 13, twelfth session).
+    The mirror runs as its own batch, so a batch-statistics teacher normalises it over mirrors.
+    """
+    out = model(crops, training=False)
+    if not flip:
+        return out
+    mirror = model(keras.ops.flip(crops, axis=2), training=False)
+    n = int(out["viewpoint_prob"].shape[-1])
+    order = keras.ops.convert_to_tensor(mirror_bin_order(n), "int32")
+    prob = 0.5 * (out["viewpoint_prob"] + keras.ops.take(mirror["viewpoint_prob"], order, axis=1))
+    centers = bin_centers_list(n)
+    sin = keras.ops.convert_to_tensor([math.sin(b) for b in centers], prob.dtype)
+    cos = keras.ops.convert_to_tensor([math.cos(b) for b in centers], prob.dtype)
+    viewpoint = keras.ops.arctan2(keras.ops.sum(prob * sin, axis=-1), keras.ops.sum(prob * cos, axis=-1))
+    return {"class_prob": 0.5 * (out["class_prob"] + mirror["class_prob"]),
+            "full_prob": 0.5 * (out["full_prob"] + mirror["full_prob"]),
+            "viewpoint_prob": prob, "viewpoint": viewpoint}
+
+
 @keras.saving.register_keras_serializable(package="wspct3d")
 class MaskedAngularError(keras.metrics.Metric):
     """Mean absolute circular error in degrees over targets that are finite.
@@ -266,12 +306,16 @@ class TeacherRotation:
         model: a teacher keras.Model, or a path to a saved `.keras` teacher.
         batch_size: crops per teacher call (VS3D's batch-statistics teacher
             normalises over these, as VS3D ran it over a frame's proposals).
+        flip: average each crop's outputs with its mirror image's (`teacher_forward`; ours).
     """
 
-    def __init__(self, model: keras.Model | str | Path, batch_size: int = 256):
+    def __init__(self, model: keras.Model | str | Path, batch_size: int = 256, flip: bool = False):
         self.model = load_teacher(model) if isinstance(model, (str, Path)) else model
         self.crop_size = int(self.model.input_shape[1])
         self.batch_size = int(batch_size)
+        self.flip = bool(flip)
+        if self.flip:
+            mirror_bin_order(int(self.model.output["viewpoint_prob"].shape[-1]))  # fails early on an odd count
         self.last_scores = np.zeros((0,), np.float32)
 
     def predict(self, image, image_boxes) -> dict:
@@ -290,7 +334,7 @@ class TeacherRotation:
         parts = []
         for start in range(0, p, self.batch_size):  # loop over batches, not proposals
             crops = crop_proposals(img, boxes2d[start:start + self.batch_size], self.crop_size)
-            out = self.model(crops, training=False)
+            out = teacher_forward(self.model, crops, self.flip)
             parts.append({k: keras.ops.convert_to_numpy(out[k]) for k in OUTPUT_KEYS})
         return {k: np.concatenate([q[k] for q in parts]).astype(np.float32) for k in OUTPUT_KEYS}
 

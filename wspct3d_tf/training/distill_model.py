@@ -45,6 +45,7 @@ from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.models.student_layers import nearest_crop, student_rotation_frame
+from wspct3d_tf.models.teacher import teacher_forward
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
@@ -198,7 +199,8 @@ class DistillationModel(keras.Model):
                  score_mu: float = 0.70, score_sigma: float = 0.15, ambiguous_low: float = 0.4,
                  ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
-                 num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0, **kwargs):
+                 num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
+                 teacher_flip: bool = False, **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -224,6 +226,7 @@ class DistillationModel(keras.Model):
         if not 0.0 <= float(crop_jitter) < 0.5:
             raise ValueError(f"crop_jitter must be in [0, 0.5), got {crop_jitter!r}")
         self.crop_jitter = float(crop_jitter)
+        self.teacher_flip = bool(teacher_flip)  # online teacher: flip-averaged looks (ours)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
         self.positives_tracker = keras.metrics.Mean(name="positives")
@@ -241,7 +244,7 @@ class DistillationModel(keras.Model):
                    ambiguous_high=d.ambiguous_high, class_weight=d.class_weight,
                    rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
-                   num_negatives=d.num_negatives, crop_jitter=d.crop_jitter)
+                   num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip)
 
     # ------------------------------------------------------------------ keras API
 
@@ -265,7 +268,8 @@ class DistillationModel(keras.Model):
             "ambiguous_high": self.ambiguous_high, "class_weight": self.class_weight,
             "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
             "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
-            "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter})
+            "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
+            "teacher_flip": self.teacher_flip})
         return config
 
     @classmethod
@@ -287,7 +291,7 @@ class DistillationModel(keras.Model):
         crops = data["teacher_crops"]  # [B, A, S, S, 3]
         b, a = ops.shape(crops)[0], ops.shape(crops)[1]
         flat = ops.reshape(crops, (-1,) + tuple(crops.shape[2:]))  # [B*A, S, S, 3]
-        out = self.teacher(ops.cast(flat, "float32"), training=False)
+        out = teacher_forward(self.teacher, ops.cast(flat, "float32"), self.teacher_flip)
         score = ops.minimum(out["class_prob"][:, 1], out["full_prob"][:, 1])
         return (ops.stop_gradient(ops.reshape(score, (b, a))),
                 ops.stop_gradient(ops.reshape(out["viewpoint"], (b, a))))

@@ -216,13 +216,14 @@ def precompute_teacher_targets(teacher, dataset: KittiDataset, cache: str | Path
     all_anchors = uses_all_anchors(cfg, module)
     if all_anchors:
         ensure_train_anchors(dataset, cache, cfg, show_progress)
-    provider = TeacherRotation(teacher, batch_size=cfg.distill.teacher_batch)
+    flip = bool(cfg.distill.teacher_flip)
+    provider = TeacherRotation(teacher, batch_size=cfg.distill.teacher_batch, flip=flip)
     done = 0
     for fid in progress(list(dataset.frame_ids), desc=f"teacher scores ({module})",
                         stream=None if show_progress else _NullStream()):
         props = frame_train_proposals(cache, cfg, module, fid)
         out_path = teacher_targets_path(cache, module, fid)
-        if not overwrite and _teacher_file_matches(out_path, props):
+        if not overwrite and _teacher_file_matches(out_path, props, flip):
             continue
         extra = {}
         if not len(props):
@@ -237,7 +238,8 @@ def precompute_teacher_targets(teacher, dataset: KittiDataset, cache: str | Path
             score = provider.last_scores
         atomic_save_npz(out_path, teacher_score=score.astype(np.float32),
                         teacher_viewpoint=viewpoint.astype(np.float32),
-                        image_boxes=props.image_boxes.astype(np.float32), **extra)
+                        image_boxes=props.image_boxes.astype(np.float32),
+                        teacher_flip=np.asarray(flip), **extra)
         done += 1
     return done
 
@@ -275,13 +277,17 @@ def aligned_target_boxes(dataset: KittiDataset, cache: Path, cfg: Config, frame_
     return upm.point_align(upm.frame_map(xyz, calib), anchor_boxes(centers, cfg.upm.box_size, rotation_y), plane)
 
 
-def _teacher_file_matches(path: Path, props: Proposals) -> bool:
+def _teacher_file_matches(path: Path, props: Proposals, flip: bool | None = None) -> bool:
+    """The cached outputs are of these proposals (and, unless `flip` is None, read that way:
+    one look a crop or flip-averaged, `distill.teacher_flip`)."""
     if not path.is_file():
         return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            return z["image_boxes"].shape == props.image_boxes.shape and np.allclose(
+            cached_flip = bool(z["teacher_flip"]) if "teacher_flip" in z.files else False  # older caches: one look
+            same_boxes = z["image_boxes"].shape == props.image_boxes.shape and np.allclose(
                 z["image_boxes"], props.image_boxes)
+            return same_boxes and (flip is None or cached_flip == bool(flip))
     except (ValueError, OSError, KeyError):
         return False
 
