@@ -109,6 +109,7 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     precompute_teacher_targets(tiny_teacher(cfg.teacher.crop_size), ds, cache, cfg, "upm", show_progress=False)
     rep = dg.diagnose(ds, cache, cfg, "upm", student=tiny_student((64, 512, 5)))
     assert rep["oracle_teacher"] is False and rep["proposals"]["total"] > 0 and "teacher" in rep
+    assert rep["teacher"]["reading"] == "one look" and "(one look)" in dg.format_summary(rep)
     n_pos = round(rep["proposals"]["positive_share"] * rep["proposals"]["total"])
     assert rep["student"]["rotation_positives"]["n"] == n_pos > 0  # the student ran on every proposal
     assert 0.0 <= rep["student"]["calibration_error"] <= 1.0
@@ -116,6 +117,9 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     by_decode = rep["student"]["rotation_positives_by_decode"]
     assert set(by_decode) == {"mean", "axial"} and by_decode["mean"] == rep["student"]["rotation_positives"]
     assert "axial decode" in dg.format_summary(rep)
+    cfg.distill.teacher_flip = True  # rescored with both looks: the report says which signal it measured
+    precompute_teacher_targets(tiny_teacher(cfg.teacher.crop_size), ds, cache, cfg, "upm", show_progress=False)
+    assert dg.diagnose(ds, cache, cfg, "upm")["teacher"]["reading"] == "flip-averaged"
     with pytest.raises(ConfigError):
         dg.write_oracle_cache(ds, cache, cache, cfg, "upm")
     oracle = dg.write_oracle_cache(ds, cache, tmp_path / "oracle", cfg, "upm", stream=open("/dev/null", "w"))
@@ -132,6 +136,7 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     assert n_near > 0
     orep = dg.diagnose(ds, oracle, cfg, "upm")
     assert orep["oracle_teacher"] is True
+    assert orep["teacher"]["reading"] == "ORACLE labels"
     assert orep["teacher"]["precision_high"] == 1.0  # within 1 m is within 2 m
     assert orep["teacher"]["viewpoint_true_positives"]["median_deg"] == pytest.approx(0.0, abs=1e-3)
 

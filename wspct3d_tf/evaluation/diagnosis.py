@@ -122,7 +122,7 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
     """
     from wspct3d_tf.models.student_layers import ROTATION_DECODES
     from wspct3d_tf.training.pipeline import (frame_train_proposals, load_proposals, load_teacher_targets,
-                                              teacher_targets_path)
+                                              teacher_targets_flipped, teacher_targets_path)
 
     recs = []
     for fid in dataset.frame_ids:
@@ -148,6 +148,7 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
         if mode == "train" and teacher_targets_path(tc, module, fid).is_file():
             t = load_teacher_targets(tc, module, fid, props)
             rec["teacher_score"], rec["teacher_viewpoint"] = t["teacher_score"], t["teacher_viewpoint"]
+            rec["teacher_flip"] = teacher_targets_flipped(tc, module, fid)
         if student_detector is not None and len(props):
             xyz = student_detector.xyz_map(dataset, fid)
             rec["student_prob"], rotation_prob = student_detector.predict_distribution(xyz, props)
@@ -177,7 +178,10 @@ def summarise(recs: list[dict], cfg: Config) -> dict:
         s, v = cat("teacher_score"), cat("teacher_viewpoint")
         high = s > HIGH_SCORE
         tp = high & positive
-        rep["teacher"] = {"high_threshold": HIGH_SCORE, "high": int(high.sum()),
+        flips = {bool(r["teacher_flip"]) for r in recs if "teacher_flip" in r}
+        reading = {frozenset({True}): "flip-averaged", frozenset({False}): "one look"}.get(frozenset(flips), "mixed")
+        rep["teacher"] = {"reading": reading,  # distill.teacher_flip of the cached outputs
+                          "high_threshold": HIGH_SCORE, "high": int(high.sum()),
                           "precision_high": float(positive[high].mean()) if high.any() else None,
                           "positives_scored_high": float(high[positive].mean()) if positive.any() else None,
                           "bands": score_bands(s, positive),
@@ -236,7 +240,7 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
     if t:
         v = t["viewpoint_true_positives"]
         lines.append(f"  teacher s > 0.7  {t['high']} proposals, precision {_fmt(t['precision_high'], pct=True)}, "
-                     f"{_fmt(t['positives_scored_high'], pct=True)} of positives above")
+                     f"{_fmt(t['positives_scored_high'], pct=True)} of positives above ({t['reading']})")
         lines.append(_yaw_line("teacher yaw (TP)", v, ""))
         lines.append("  teacher bands    " + ", ".join(f"{b['band']}: {b['n']} ({_fmt(b['precision'], pct=True)})"
                                                    for b in t["bands"]))
@@ -277,6 +281,8 @@ def diagnose(dataset, cache: str | Path, cfg: Config, module: str | None = None,
     rep = summarise(recs, cfg)
     rep.update({"module": module, "mode": mode, "cache": str(cache),
                 "oracle_teacher": is_oracle_cache(teacher_cache or cache)})
+    if rep["oracle_teacher"] and "teacher" in rep:
+        rep["teacher"]["reading"] = "ORACLE labels"
     return rep
 
 

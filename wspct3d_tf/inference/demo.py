@@ -62,7 +62,8 @@ class DemoSize:
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     # The distillation reads the teacher on each crop and its mirror image (distill.teacher_flip, ours;
     # VS3D one look). Twelfth session, the same teachers: viewpoint median on the train proposals 16 / 12 /
-    # 24 -> 14 / 10 / 19 deg (seeds 0 / 1 / 2), at about 1 min more scoring (docs/results.md, issue 13).
+    # 24 -> 14 / 10 / 19 deg (seeds 0 / 1 / 2), the paper's method from 1 to 9 of 9 cells above raw UPM;
+    # fresh demos 7 of 9; about 1 min more scoring (docs/results.md, issue 13).
     teacher_flip: bool = True
     uvpm_epochs: int = 3
     # Student: the heading needs steps (seed 0, docs/results.md issue 13: yaw median on the train

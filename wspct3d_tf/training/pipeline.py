@@ -292,6 +292,12 @@ def _teacher_file_matches(path: Path, props: Proposals, flip: bool | None = None
         return False
 
 
+def teacher_targets_flipped(cache: Path, module: str, frame_id: str) -> bool:
+    """Whether a frame's cached teacher outputs are flip-averaged (`distill.teacher_flip`); older files: no."""
+    with np.load(teacher_targets_path(cache, module, frame_id), allow_pickle=False) as z:
+        return bool(z["teacher_flip"]) if "teacher_flip" in z.files else False
+
+
 def load_teacher_targets(cache: Path, module: str, frame_id: str, props: Proposals) -> dict:
     """TEACHER_KEYS arrays, plus `target_boxes` when the file has them."""
     p = teacher_targets_path(cache, module, frame_id)
