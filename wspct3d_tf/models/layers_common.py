@@ -23,6 +23,14 @@ def bin_centers_list(num_bins: int) -> list[float]:
     return [-math.pi + k * (2.0 * math.pi / num_bins) for k in range(num_bins)]
 
 
+def circular_mean_angle(probs):
+    """[..., n] bin probabilities -> [...] angle atan2(sum p sin b, sum p cos b), b = `bin_centers_list(n)`."""
+    centers = bin_centers_list(int(probs.shape[-1]))
+    sin = ops.convert_to_tensor([math.sin(b) for b in centers], dtype=probs.dtype)  # [n]
+    cos = ops.convert_to_tensor([math.cos(b) for b in centers], dtype=probs.dtype)  # [n]
+    return ops.arctan2(ops.sum(probs * sin, axis=-1), ops.sum(probs * cos, axis=-1))
+
+
 @keras.saving.register_keras_serializable(package="wspct3d")
 class CircularMeanAngle(keras.layers.Layer):
     """Angle of a bin distribution by circular mean: atan2(sum p sin b, sum p cos b).
@@ -44,16 +52,9 @@ class CircularMeanAngle(keras.layers.Layer):
         if num_bins < 2:
             raise ValueError(f"num_bins must be >= 2, got {num_bins}")
         self.num_bins = int(num_bins)
-        centers = bin_centers_list(self.num_bins)
-        self._sin = [math.sin(b) for b in centers]
-        self._cos = [math.cos(b) for b in centers]
 
     def call(self, probs):
-        sin = ops.convert_to_tensor(self._sin, dtype=probs.dtype)  # [n]
-        cos = ops.convert_to_tensor(self._cos, dtype=probs.dtype)  # [n]
-        s = ops.sum(probs * sin, axis=-1)  # [B]
-        c = ops.sum(probs * cos, axis=-1)  # [B]
-        return ops.arctan2(s, c)
+        return circular_mean_angle(probs)
 
     def compute_output_shape(self, input_shape):
         return tuple(input_shape[:-1])

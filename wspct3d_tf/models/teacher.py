@@ -29,7 +29,7 @@ import numpy as np
 import tensorflow as tf
 
 from wspct3d_tf.errors import CheckpointError
-from wspct3d_tf.models.layers_common import CircularMeanAngle, VGGPreprocess, bin_centers_list
+from wspct3d_tf.models.layers_common import CircularMeanAngle, VGGPreprocess, bin_centers_list, circular_mean_angle
 
 ARCHITECTURES = ("vgg16", "vs3d")
 OUTPUT_KEYS = ("class_prob", "full_prob", "viewpoint_prob", "viewpoint")
@@ -249,13 +249,9 @@ def teacher_forward(model: keras.Model, crops, flip: bool = False) -> dict:
     n = int(out["viewpoint_prob"].shape[-1])
     order = keras.ops.convert_to_tensor(mirror_bin_order(n), "int32")
     prob = 0.5 * (out["viewpoint_prob"] + keras.ops.take(mirror["viewpoint_prob"], order, axis=1))
-    centers = bin_centers_list(n)
-    sin = keras.ops.convert_to_tensor([math.sin(b) for b in centers], prob.dtype)
-    cos = keras.ops.convert_to_tensor([math.cos(b) for b in centers], prob.dtype)
-    viewpoint = keras.ops.arctan2(keras.ops.sum(prob * sin, axis=-1), keras.ops.sum(prob * cos, axis=-1))
     return {"class_prob": 0.5 * (out["class_prob"] + mirror["class_prob"]),
             "full_prob": 0.5 * (out["full_prob"] + mirror["full_prob"]),
-            "viewpoint_prob": prob, "viewpoint": viewpoint}
+            "viewpoint_prob": prob, "viewpoint": circular_mean_angle(prob)}
 
 
 @keras.saving.register_keras_serializable(package="wspct3d")

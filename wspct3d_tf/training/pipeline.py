@@ -284,18 +284,22 @@ def _teacher_file_matches(path: Path, props: Proposals, flip: bool | None = None
         return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            cached_flip = bool(z["teacher_flip"]) if "teacher_flip" in z.files else False  # older caches: one look
             same_boxes = z["image_boxes"].shape == props.image_boxes.shape and np.allclose(
                 z["image_boxes"], props.image_boxes)
-            return same_boxes and (flip is None or cached_flip == bool(flip))
+            return same_boxes and (flip is None or _read_flipped(z) == bool(flip))
     except (ValueError, OSError, KeyError):
         return False
 
 
+def _read_flipped(z) -> bool:
+    """An open teacher file's `teacher_flip` flag; files written before it existed hold one look."""
+    return bool(z["teacher_flip"]) if "teacher_flip" in z.files else False
+
+
 def teacher_targets_flipped(cache: Path, module: str, frame_id: str) -> bool:
-    """Whether a frame's cached teacher outputs are flip-averaged (`distill.teacher_flip`); older files: no."""
+    """Whether a frame's cached teacher outputs are flip-averaged (`distill.teacher_flip`)."""
     with np.load(teacher_targets_path(cache, module, frame_id), allow_pickle=False) as z:
-        return bool(z["teacher_flip"]) if "teacher_flip" in z.files else False
+        return _read_flipped(z)
 
 
 def load_teacher_targets(cache: Path, module: str, frame_id: str, props: Proposals) -> dict:
