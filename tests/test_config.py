@@ -137,3 +137,17 @@ def test_demo_config_carries_the_demo_sizes_into_the_student_config(tmp_path):
     assert demo_config(5, DemoSize(), tmp_path / "d").distill.teacher_flip is True  # the demo reads both looks
     assert demo_config(5, DemoSize(teacher_flip=False), tmp_path / "e").distill.teacher_flip is False
     assert load_config("variant5").distill.teacher_flip is False  # the configs keep VS3D's one look
+
+
+def test_demo_config_carries_the_students_mirror_settings(tmp_path):
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.inference.demo import DemoSize, demo_config
+
+    cfg = demo_config(5, DemoSize(student_mirror=0.5, student_flip=True), tmp_path / "demo")
+    assert cfg.distill.mirror_augment == pytest.approx(0.5) and cfg.distill.student_flip is True
+    plain = demo_config(5, DemoSize(student_mirror=0.0, student_flip=False), tmp_path / "plain")
+    assert plain.distill.mirror_augment == 0.0 and plain.distill.student_flip is False
+    base = load_config("variant5")
+    assert base.distill.mirror_augment == 0.0 and base.distill.student_flip is False  # configs: VS3D
+    with pytest.raises(ConfigError, match="mirror_augment"):
+        load_config("variant5", {"distill.mirror_augment": 1.5})

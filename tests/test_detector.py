@@ -302,4 +302,74 @@ def test_shared_predictions_run_the_student_once_and_change_nothing(synthetic_ro
         np.testing.assert_allclose(together.location, alone.location, atol=1e-6)
         np.testing.assert_allclose(together.rotation_y, alone.rotation_y, atol=1e-6)
         np.testing.assert_allclose(together.score, alone.score, atol=1e-6)
-    assert len(calls) == 1 and list(shared) == [(anchors, fid)]
+    assert len(calls) == 1 and list(shared) == [(anchors, False, fid)]
+
+
+def test_mirror_student_inputs_is_the_map_of_the_mirrored_scan():
+    """distill.student_flip reads the student on the scene reflected in the velodyne x-z plane:
+    the mirrored map is exactly the map built from the scan with y negated, a point's box
+    coordinate goes to 1 - x, and mirroring twice gives the inputs back."""
+    from wspct3d_tf.inference.detector import mirror_student_inputs
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map, map_coords, to_crop_and_resize
+
+    cfg = Config().xyz_map
+    rng = np.random.default_rng(3)
+    n = 4000
+    pts = np.stack([rng.uniform(3, 60, n), rng.uniform(-25, 25, n), rng.uniform(-2.5, 1.0, n),
+                    rng.uniform(0, 1, n)], axis=1)
+    pts = pts[np.abs(np.arctan2(pts[:, 1], pts[:, 0])) < 0.6]
+    mirrored_scan = pts * np.array([1.0, -1.0, 1.0, 1.0])
+    xyz = build_xyz_map(pts, cfg)[None]
+    want = build_xyz_map(mirrored_scan, cfg)[None]
+    centers = pts[:5, :3].astype(np.float32)
+    rows, cols = map_coords(pts[:5, :3], cfg)
+    ny, nx = to_crop_and_resize(rows, cols, cfg)
+    boxes = np.stack([ny, nx, ny + 0.1, nx + 0.05], axis=1).astype(np.float32)  # boxes whose left edge is a point
+    m, b, c = mirror_student_inputs(xyz, boxes, centers, cfg.channels)
+    assert np.abs(xyz - want).max() > 1.0  # the scan is not symmetric: the test can fail
+    np.testing.assert_allclose(m, want, atol=1e-5)
+    m_rows, m_cols = map_coords(mirrored_scan[:5, :3], cfg)
+    m_ny, m_nx = to_crop_and_resize(m_rows, m_cols, cfg)
+    np.testing.assert_allclose(b[:, 3], m_nx, atol=1e-5)  # the left edge became the right one
+    np.testing.assert_allclose(b[:, [0, 2]], boxes[:, [0, 2]])
+    np.testing.assert_allclose(c, mirrored_scan[:5, :3], atol=1e-6)
+    back = mirror_student_inputs(m, b, c, cfg.channels)
+    for got, orig in zip(back, (xyz, boxes, centers)):
+        np.testing.assert_allclose(got, orig, atol=1e-6)
+    # a map without a lateral channel (the paper's three) is only reversed
+    m3, _, _ = mirror_student_inputs(xyz[..., 2:5], boxes, centers, ["height", "range", "reflectance"])
+    np.testing.assert_allclose(m3, xyz[:, :, ::-1, 2:5])
+
+
+def test_student_flip_averages_the_map_and_its_mirror(synthetic_root):
+    """With distill.student_flip the Detector's class probability is the mean over both looks and
+    its rotation bins the mean of the map's and the mirror's read back (bin k -> n/2 - k)."""
+    from wspct3d_tf.inference.detector import mirror_student_inputs
+    from wspct3d_tf.models.teacher import mirror_bin_order
+
+    cfg = Config()
+    cfg.student.proposals = "upm"
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = ds.frame_ids[0]
+    keras.utils.set_random_seed(0)
+    student = tiny_student((64, 512, 5))
+    one = Detector(student, cfg)
+    assert one.flip is False  # the configs keep VS3D's one look
+    two = Detector(student, cfg, flip=True)
+    cfg_flip = Config()
+    cfg_flip.distill.student_flip = True
+    assert Detector(student, cfg_flip).flip is True
+    xyz = one.xyz_map(ds, fid)
+    calib = ds.calib(fid)
+    props = one.test_anchors(xyz, one.plane(ds, fid), calib, ds.image_shape(fid)).select(np.arange(6))
+    p1, r1 = one.predict_distribution(xyz, props)
+    p2, r2 = two.predict_distribution(xyz, props)
+    m, b, c = mirror_student_inputs(xyz[None, ..., :5], props.map_boxes, props.bottom_centers_velo,
+                                    cfg.xyz_map.channels)
+    out = student({"xyz_map": m, "boxes": b, "box_indices": np.zeros(len(b), np.int32), "bottom_centers": c},
+                  training=False)
+    pm, rm = np.asarray(out["class_prob"]).reshape(-1), np.asarray(out["rotation_prob"])
+    assert np.abs(r1 - rm[:, mirror_bin_order(r1.shape[1])]).max() > 1e-3  # the two looks differ
+    np.testing.assert_allclose(p2, 0.5 * (p1 + pm), atol=1e-5)
+    np.testing.assert_allclose(r2, 0.5 * (r1 + rm[:, mirror_bin_order(r1.shape[1])]), atol=1e-5)
+    np.testing.assert_allclose(r2.sum(1), 1.0, atol=1e-5)

@@ -117,6 +117,12 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     by_decode = rep["student"]["rotation_positives_by_decode"]
     assert set(by_decode) == {"mean", "axial"} and by_decode["mean"] == rep["student"]["rotation_positives"]
     assert "axial decode" in dg.format_summary(rep)
+    assert rep["student"]["reading"] == "one look"
+    # the like-for-like student yaw: on exactly the teacher's true positives
+    cfg.distill.student_flip = True  # the student read on the map and its mirror: said so, other numbers
+    flipped = dg.diagnose(ds, cache, cfg, "upm", student=tiny_student((64, 512, 5)))["student"]
+    assert flipped["reading"] == "map and its mirror (ours)"
+    cfg.distill.student_flip = False
     cfg.distill.teacher_flip = True  # rescored with both looks: the report says which signal it measured
     precompute_teacher_targets(tiny_teacher(cfg.teacher.crop_size), ds, cache, cfg, "upm", show_progress=False)
     assert dg.diagnose(ds, cache, cfg, "upm")["teacher"]["reading"] == "flip-averaged"
@@ -134,8 +140,13 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
         np.testing.assert_allclose(t["teacher_score"], np.where(near, 0.95, 0.05), atol=1e-6)
         np.testing.assert_allclose(t["teacher_viewpoint"][near], ds.labels(fid).alpha[j[near]], atol=1e-5)
     assert n_near > 0
-    orep = dg.diagnose(ds, oracle, cfg, "upm")
+    orep = dg.diagnose(ds, oracle, cfg, "upm", student=tiny_student((64, 512, 5)))
     assert orep["oracle_teacher"] is True
+    # the like-for-like student yaw: on exactly the teacher's true positives (fewer than all positives)
+    tp_n = orep["teacher"]["viewpoint_true_positives"]["n"]
+    assert orep["student"]["rotation_teacher_true_positives"]["n"] == tp_n > 0
+    assert tp_n < orep["student"]["rotation_positives"]["n"]
+    assert "on teacher TPs" in dg.format_summary(orep)
     assert orep["teacher"]["reading"] == "ORACLE labels"
     assert orep["teacher"]["precision_high"] == 1.0  # within 1 m is within 2 m
     assert orep["teacher"]["viewpoint_true_positives"]["median_deg"] == pytest.approx(0.0, abs=1e-3)

@@ -326,3 +326,62 @@ def test_ema_off_keeps_the_last_weights_and_bad_momentum_is_refused(rng):
 
     with pytest.raises(ConfigError, match="ema_momentum"):
         load_config("variant5", {"distill.ema_momentum": 1.0})
+
+
+def _mirrored_batch(batch: dict) -> dict:
+    """The batch's scene reflected in the velodyne x-z plane, built by hand (numpy): the map's
+    columns reversed and its y channel negated, boxes x -> 1 - x, velodyne y and camera x negated,
+    rotation_y and the teacher's local angle a -> pi - a (synthetic_batch's velo_to_rect maps
+    velodyne y to camera -x, so both mirrors are one)."""
+    out = {k: np.array(v) for k, v in batch.items()}
+    out["xyz_map"] = out["xyz_map"][:, :, ::-1, :].copy()
+    out["xyz_map"][..., 1] *= -1
+    mb = out["map_boxes"]
+    out["map_boxes"] = np.stack([mb[..., 0], 1 - mb[..., 3], mb[..., 2], 1 - mb[..., 1]], -1)
+    out["bottom_centers"][..., 1] *= -1
+    out["boxes"][..., 0] *= -1
+    out["boxes"][..., 6] = np.pi - out["boxes"][..., 6]
+    out["teacher_viewpoint"] = np.pi - out["teacher_viewpoint"]
+    return {k: tf.constant(v.astype(np.float32)) for k, v in out.items()}
+
+
+def test_mirror_augment_is_training_on_the_mirrored_scene(rng):
+    """distill.mirror_augment = 1 trains on every frame's mirror: the same losses as the plain model
+    on the batch mirrored by hand (map, boxes, centres, mask target, rotation target); evaluation
+    losses never mirror; at 0.5 about half the frames are mirrored, each exactly or not at all."""
+    from wspct3d_tf.training.distill_model import mirror_frames
+
+    batch = synthetic_batch(rng, frames=2, anchors=12)
+    batch["boxes"][..., 6] = rng.uniform(-3, 3, size=batch["boxes"].shape[:2])
+    tensors = {k: tf.constant(v) for k, v in batch.items()}
+    cfg = Config()
+    cfg.distill.mirror_augment = 1.0
+    mirror, plain = _model(cfg, num=6), _model(num=6)
+    mirror.student.set_weights(plain.student.get_weights())
+    got = mirror.compute_losses(tensors, training=True)
+    want = plain.compute_losses(_mirrored_batch(batch), training=True)
+    unmirrored = plain.compute_losses(tensors, training=True)
+    for name in ("class_loss", "rotation_loss", "mask_loss", "loss"):
+        assert float(got[name]) == pytest.approx(float(want[name]), rel=1e-4, abs=1e-6), name
+    assert abs(float(got["rotation_loss"]) - float(unmirrored["rotation_loss"])) > 1e-4  # it did mirror
+    assert abs(float(got["mask_loss"]) - float(unmirrored["mask_loss"])) > 1e-6
+    assert float(mirror.compute_losses(tensors)["loss"]) == pytest.approx(float(plain.compute_losses(tensors)["loss"]))
+    # at 0.5: per frame, seeded
+    cfg.distill.mirror_augment = 0.5
+    half = _model(cfg, num=6)
+    maps = tf.constant(rng.normal(size=(64, 8, 32, 5)).astype(np.float32))
+    boxes = tf.constant(np.tile([[0.1, 0.2, 0.5, 0.3]], (64, 1)).astype(np.float32))
+    centers = tf.constant(rng.normal(size=(64, 3)).astype(np.float32))
+    m, b, c, flipped = half._mirror_some(maps, boxes, centers, tf.range(64), 64)
+    flipped = np.asarray(flipped)
+    assert 16 < flipped.sum() < 48
+    want_maps = np.where(flipped[:, None, None, None], np.asarray(mirror_frames(maps, 1)), np.asarray(maps))
+    np.testing.assert_allclose(np.asarray(m), want_maps)
+    np.testing.assert_allclose(np.asarray(b)[flipped], np.tile([[0.1, 0.7, 0.5, 0.8]], (flipped.sum(), 1)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c)[~flipped], np.asarray(centers)[~flipped])
+    np.testing.assert_allclose(np.asarray(c)[flipped, 1], -np.asarray(centers)[flipped, 1])
+    again = half._mirror_some(maps, boxes, centers, tf.range(64), 64)[3]
+    np.testing.assert_array_equal(np.asarray(again), flipped)  # seeded
+    assert DistillationModel.from_config(half.get_config()).mirror_augment == 0.5
+    with pytest.raises(ValueError, match="mirror_augment"):
+        DistillationModel(tiny_student(), mirror_augment=1.5)

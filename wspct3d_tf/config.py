@@ -229,6 +229,8 @@ class DistillConfig:
     num_negatives: int = 64               # teacher < 0.4 (VS3D: 128 // 2)
     crop_jitter: float = 0.0              # training crops shifted / scaled by up to +-this share of their size
     # ^ (ours; 0 = VS3D: fixed crops; measured in docs/results.md, issue 13, eighth session)
+    mirror_augment: float = 0.0           # share of training frames the student sees mirrored (map columns
+    # ^ reversed, lateral y negated, boxes and mask mirrored, rotation target pi - a; ours; 0 = VS3D: never)
     learning_rate: float = 1e-4           # Adam (VS3D)
     decay_rate: float = 0.2               # x0.2 ... (VS3D)
     decay_steps: int = 120000             # ... per 120k steps (VS3D)
@@ -243,6 +245,9 @@ class DistillConfig:
     teacher_batch: int = 64               # crops per teacher forward when precomputing (memory only)
     teacher_flip: bool = False            # teacher outputs averaged over each crop and its mirror image, viewpoint
     # ^ bins mirrored (ours, models.teacher.teacher_forward; False = VS3D: one look a crop)
+    student_flip: bool = False            # test-time student outputs averaged over the XYZ map and its mirror (map
+    # ^ columns reversed, lateral y negated, rotation bins mirrored; ours, inference.detector.mirror_student_inputs;
+    # ^ False = VS3D: one look)
     shuffle_buffer: int = 256             # frames in the tf.data shuffle buffer (seeded by cfg.seed)
     detect_anchors: str = "all"           # "all": student on every anchor > 0.8, image NMS (0.3, 128) by its
     # ^ score, then point alignment of the survivors (VS3D main.py); "proposals": the cached test proposals,
@@ -408,6 +413,8 @@ class Config:
                 raise ConfigError(f"{source}: uvpm.{key} must be one of {list(allowed)}, got {value!r}")
         if d.teacher_stages not in (1, 2):
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
+        if not 0.0 <= float(d.mirror_augment) <= 1.0:
+            raise ConfigError(f"{source}: distill.mirror_augment must be in [0, 1], got {d.mirror_augment}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
             raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
         if not 0.0 <= float(d.ema_momentum) < 1.0:

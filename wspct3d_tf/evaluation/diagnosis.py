@@ -156,6 +156,7 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
                 rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, props.boxes,
                                                                                       decode)
             rec["student_rotation"] = rec[f"student_rotation_{student_detector.decode}"]
+            rec["student_flip"] = student_detector.flip
         recs.append(rec)
     return recs
 
@@ -174,6 +175,7 @@ def summarise(recs: list[dict], cfg: Config) -> dict:
                          "positive_share": float((cat("distance") <= POSITIVE_RADIUS_M).mean()) if n.sum() else None}}
     dist, alpha = cat("distance"), cat("alpha")
     positive = dist <= POSITIVE_RADIUS_M if dist is not None else None
+    tp = None  # the teacher's true positives (teacher > 0.7, near a car), when teacher outputs exist
     if all("teacher_score" in r for r in recs) and recs:
         s, v = cat("teacher_score"), cat("teacher_viewpoint")
         high = s > HIGH_SCORE
@@ -202,11 +204,15 @@ def summarise(recs: list[dict], cfg: Config) -> dict:
         high = p > 0.5
         by_decode = {k[len("student_rotation_"):]: angle_stats(angle_error(cat(k)[positive], alpha[positive]))
                      for k in sorted({k for r in recs for k in r if k.startswith("student_rotation_")})}
-        rep["student"] = {"rotation_positives": angle_stats(angle_error(rot[positive], alpha[positive])),
+        flips = {bool(r["student_flip"]) for r in recs if "student_flip" in r}
+        rep["student"] = {"reading": "map and its mirror (ours)" if flips == {True} else "one look",
+                          "rotation_positives": angle_stats(angle_error(rot[positive], alpha[positive])),
                           "rotation_positives_by_decode": by_decode,
                           "precision_at_0.5": float(positive[high].mean()) if high.any() else None,
                           "calibration_error": calibration_error(p, positive.astype(np.float64)),
                           "bands": score_bands(p, positive)}
+        if tp is not None:  # the same proposals as the teacher's viewpoint figure: the like-for-like ratio
+            rep["student"]["rotation_teacher_true_positives"] = angle_stats(angle_error(rot[tp], alpha[tp]))
     return rep
 
 
@@ -251,9 +257,11 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
     st = rep.get("student")
     if st:
         v = st["rotation_positives"]
-        lines.append(_yaw_line("student yaw     ", v, "positives, "))
+        lines.append(_yaw_line("student yaw     ", v, f"positives, {st.get('reading', 'one look')}, "))
         for mode, w in (st.get("rotation_positives_by_decode") or {}).items():
             lines.append(_yaw_line(f"  {mode} decode".ljust(16), w, ""))
+        if st.get("rotation_teacher_true_positives"):
+            lines.append(_yaw_line("  on teacher TPs", st["rotation_teacher_true_positives"], "the teacher's, "))
         lines.append(f"  student score    precision at 0.5 {_fmt(st['precision_at_0.5'], pct=True)}, "
                      f"calibration error {_fmt(st['calibration_error'], pct=True)}")
     return "\n".join(lines) + "\n"

@@ -79,6 +79,13 @@ class DemoSize:
     student_lr: float = 3e-4
     student_samples: int = 32         # positives and as many negatives sampled a step (VS3D 64 + 64)
     student_crop_jitter: float = 0.0  # distill.crop_jitter (ours; 0 = VS3D's fixed crops)
+    # Half the training frames seen in a mirror (distill.mirror_augment, ours; VS3D never mirrors).
+    # Thirteenth session, seed 0, the same folder: the paper's method 30.12 / 39.92 / 32.61 AP3D@0.5
+    # without, 37.50 / 46.69 / 39.93 with (raw UPM 31.04 / 34.66 / 30.49; docs/results.md, issue 13).
+    student_mirror: float = 0.5
+    # The student read on the map and its mirror at test time (distill.student_flip, ours): measured
+    # no better on the same folder (30.06 / 40.60 / 35.21, and its training yaw 27 -> 49 deg), so off.
+    student_flip: bool = False
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -105,6 +112,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
+        "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it

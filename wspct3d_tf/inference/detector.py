@@ -54,6 +54,32 @@ CLASS_NAME = "Car"
 UNKNOWN = -1  # truncated / occluded of detections: unknown (the devkit ignores them)
 
 
+def mirror_student_inputs(xyz_map: np.ndarray, boxes: np.ndarray, bottom_centers: np.ndarray,
+                          channels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The student's inputs seen in a mirror: the scene reflected in the velodyne x-z plane.
+
+    The map's column u is `center_col - azimuth / h_res` with the centre column at half the
+    width (`proposals.xyz_map`), so azimuth -> -azimuth reverses the columns exactly; a
+    normalised box x -> 1 - x (crop_and_resize puts 0 and 1 at the first and last cell
+    centres); the lateral velodyne y (a "y" channel, the bottom centres' y) changes sign,
+    every other channel (x, z, range, reflectance, height) is unchanged. A heading a maps to
+    pi - a in the camera and the local frame alike (`models.teacher.mirror_bin_order`).
+
+    Args:
+        xyz_map: [B, H, W, C] student channels; boxes: [P, 4] normalised (y1, x1, y2, x2);
+        bottom_centers: [P, 3] velodyne; channels: the C channel names.
+    """
+    m = np.array(np.asarray(xyz_map)[:, :, ::-1, :])
+    names = list(channels)
+    if "y" in names:
+        m[..., names.index("y")] *= -1.0
+    b = np.asarray(boxes, np.float32)
+    mirrored = np.stack([b[:, 0], 1.0 - b[:, 3], b[:, 2], 1.0 - b[:, 1]], axis=-1).astype(np.float32)
+    c = np.array(bottom_centers, np.float32).reshape(-1, 3)
+    c[:, 1] *= -1.0
+    return m.astype(np.float32), mirrored, c
+
+
 def decode_detections(proposals: Proposals, class_prob: np.ndarray, rotation: np.ndarray, calib,
                       image_shape: tuple[int, int], cfg: Config, realign=None,
                       score_override: np.ndarray | None = None) -> ObjectLabels:
@@ -181,11 +207,14 @@ class Detector:
             None = no sharing.
         decode: None = `cfg.distill.rotation_decode`; how the student's rotation bins become
             its yaw: "mean" (VS3D's circular mean) or "axial" (ours; `decode_rotation`).
+        flip: None = `cfg.distill.student_flip`; True (ours) averages the student's outputs on
+            the map and on its mirror (`mirror_student_inputs`), the mirror's rotation bins read
+            back in the map's frame; False (VS3D) reads the map once.
     """
 
     def __init__(self, student, cfg: Config, proposer=None, cache_dir: str | Path | None = None,
                  realign: bool = True, chunk: int | None = None, rotation: str | None = None,
-                 predictions: dict | None = None, decode: str | None = None):
+                 predictions: dict | None = None, decode: str | None = None, flip: bool | None = None):
         from wspct3d_tf.models.student_layers import ROTATION_DECODES
 
         rotation = cfg.distill.detect_rotation if rotation is None else rotation
@@ -193,6 +222,7 @@ class Detector:
         if decode not in ROTATION_DECODES:
             raise ValueError(f"decode must be one of {ROTATION_DECODES}, got {decode!r}")
         self.decode = decode
+        self.flip = bool(cfg.distill.student_flip if flip is None else flip)
         if rotation not in ROTATION_MODES:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
         if cfg.distill.snap_reference not in ("auto", "proposal", "points"):
@@ -352,7 +382,7 @@ class Detector:
         """`predict`, through the shared `predictions` dict when there is one."""
         if self.predictions is None:
             return self.predict(xyz_map, proposals)
-        key = (self.anchors, frame_id)
+        key = (self.anchors, self.flip, frame_id)
         if key not in self.predictions:
             self.predictions[key] = self.predict_distribution(xyz_map, proposals)
         prob, rotation_prob = self.predictions[key]
@@ -392,14 +422,28 @@ class Detector:
         boxes[p:] = [0.0, 0.0, 0.1, 0.1]  # any valid box; outputs dropped
         centers = np.zeros((total, 3), np.float32)
         centers[:p] = proposals.bottom_centers_velo
-        m = tf.constant(np.asarray(xyz_map, np.float32)[None, ..., : len(self.cfg.xyz_map.channels)])  # student channels
+        channels = list(self.cfg.xyz_map.channels)
+        m = np.asarray(xyz_map, np.float32)[None, ..., : len(channels)]  # student channels
+        prob, rot = self._forward_chunks(m, boxes, centers)
+        if self.flip:  # ours (distill.student_flip): the mirror's outputs, its bins read back
+            from wspct3d_tf.models.teacher import mirror_bin_order
+
+            m_prob, m_rot = self._forward_chunks(*mirror_student_inputs(m, boxes, centers, channels))
+            prob = 0.5 * (prob + m_prob)
+            rot = 0.5 * (rot + m_rot[:, mirror_bin_order(rot.shape[-1])])
+        return prob[:p].reshape(-1), rot[:p]
+
+    def _forward_chunks(self, m: np.ndarray, boxes: np.ndarray, centers: np.ndarray):
+        """The student on a padded list of boxes, `chunk` at a time -> [total], [total, n]."""
+        m = tf.constant(m)
+        c = self.chunk
         probs, rots = [], []
-        for s in range(0, total, c):
+        for s in range(0, len(boxes), c):
             cp, rot = self._forward(m, tf.constant(boxes[s:s + c]), tf.zeros([c], tf.int32),
                                     tf.constant(centers[s:s + c]))
             probs.append(cp.numpy())
             rots.append(rot.numpy())
-        return np.concatenate(probs)[:p].reshape(-1), np.concatenate(rots)[:p]
+        return np.concatenate(probs).reshape(-1), np.concatenate(rots)
 
     def _realigner(self, xyz_map: np.ndarray, calib, plane: np.ndarray):
         frame = self.upm.frame_map(xyz_map, calib)

@@ -23,6 +23,11 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
 5. Loss = 1 * class + 5 * rotation + 2 * mask + L2 (losses.py), one Adam step. The rotation
    target is the teacher's local angle (the student's `rotation_frame` "local", the default), or
    that angle turned into rotation_y at the box, as VS3D's filt_image does ("rotation_y").
+6. Mirror augmentation (`distill.mirror_augment`, ours; 0 = VS3D): in training, each frame is
+   seen in a mirror (the velodyne x-z plane) with that probability: map columns reversed and
+   its lateral y negated, the crop boxes x -> 1 - x, the bottom centres' y negated, the mask
+   target mirrored with its crop, the rotation target a -> pi - a. The teacher's score is
+   unchanged (a mirrored car is a car).
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
@@ -39,7 +44,10 @@ Batch layout (what `pipeline.make_train_dataset` yields)::
 
 from __future__ import annotations
 
+import math
+
 import keras
+import numpy as np
 import tensorflow as tf
 from keras import ops
 
@@ -178,6 +186,23 @@ def jitter_map_boxes(map_boxes, jitter: float, seed):
     return ops.stack([cy - h / 2, cx - w / 2, cy + h / 2, cx + w / 2], axis=-1)
 
 
+def mirror_frames(xyz_map, lateral_channel):
+    """[B, H, W, C] maps seen in a mirror (the velodyne x-z plane): columns reversed, the lateral
+    y channel (index `lateral_channel`, None when the map has none) negated. Same geometry as
+    `inference.detector.mirror_student_inputs` (the test-time reading)."""
+    m = ops.flip(xyz_map, axis=2)
+    if lateral_channel is None:
+        return m
+    sign = np.ones((int(xyz_map.shape[-1]),), np.float32)
+    sign[int(lateral_channel)] = -1.0
+    return m * ops.convert_to_tensor(sign)
+
+
+def mirror_map_boxes(map_boxes):
+    """[N, 4] normalised (y1, x1, y2, x2) -> the mirror's boxes (x -> 1 - x)."""
+    return ops.stack([map_boxes[:, 0], 1.0 - map_boxes[:, 3], map_boxes[:, 2], 1.0 - map_boxes[:, 1]], axis=-1)
+
+
 @keras.saving.register_keras_serializable(package="wspct3d")
 class DistillationModel(keras.Model):
     """Frozen teacher + student, trained with the VS3D distillation losses.
@@ -200,7 +225,7 @@ class DistillationModel(keras.Model):
                  ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
                  num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
-                 teacher_flip: bool = False, **kwargs):
+                 teacher_flip: bool = False, mirror_augment: float = 0.0, **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -227,6 +252,9 @@ class DistillationModel(keras.Model):
             raise ValueError(f"crop_jitter must be in [0, 0.5), got {crop_jitter!r}")
         self.crop_jitter = float(crop_jitter)
         self.teacher_flip = bool(teacher_flip)  # online teacher: flip-averaged looks (ours)
+        if not 0.0 <= float(mirror_augment) <= 1.0:
+            raise ValueError(f"mirror_augment must be in [0, 1], got {mirror_augment!r}")
+        self.mirror_augment = float(mirror_augment)  # share of training frames mirrored (ours)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
         self.positives_tracker = keras.metrics.Mean(name="positives")
@@ -244,7 +272,8 @@ class DistillationModel(keras.Model):
                    ambiguous_high=d.ambiguous_high, class_weight=d.class_weight,
                    rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
-                   num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip)
+                   num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip,
+                   mirror_augment=d.mirror_augment)
 
     # ------------------------------------------------------------------ keras API
 
@@ -269,7 +298,7 @@ class DistillationModel(keras.Model):
             "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
             "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
             "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
-            "teacher_flip": self.teacher_flip})
+            "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment})
         return config
 
     @classmethod
@@ -327,11 +356,19 @@ class DistillationModel(keras.Model):
         box_indices = ops.floor_divide(source, s_count)  # [N] frame of each slot
 
         student_map = xyz_map if self.student_channels is None else xyz_map[..., : self.student_channels]
-        out = self.student({"xyz_map": student_map, "boxes": map_boxes, "box_indices": box_indices,
-                            "bottom_centers": centers_velo}, training=training)
+        student_boxes, student_centers = map_boxes, centers_velo
+        mirrored = None
+        if training and self.mirror_augment > 0:  # ours: some frames seen in a mirror (module doc)
+            student_map, student_boxes, student_centers, mirrored = self._mirror_some(
+                student_map, map_boxes, centers_velo, box_indices, b)
+        out = self.student({"xyz_map": student_map, "boxes": student_boxes, "box_indices": box_indices,
+                            "bottom_centers": student_centers}, training=training)
 
+        # the mask target of the unmirrored crop; a mirrored crop's target is its mirror image
         target = mask_target(xyz_map, self.xyz_channels, map_boxes, box_indices, data["velo_to_rect"], boxes, vp,
                              out["mask_prob"].shape[-1])
+        if mirrored is not None:
+            target = ops.where(mirrored[:, None, None], ops.flip(target, axis=2), target)
 
         weight = losses.rectify_score(s, self.score_mu, self.score_sigma)  # s'
         cls = losses.class_loss(out["class_prob"], s, counted, self.score_mu, self.score_sigma,
@@ -340,6 +377,8 @@ class DistillationModel(keras.Model):
         # angle (ours, the default) learned better at the demo's 400 steps (docs/results.md, tenth session).
         rot_target = vp if self.rotation_frame == "local" else \
             losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+        if mirrored is not None:  # a heading a is pi - a in the mirror (camera and local frame alike)
+            rot_target = ops.where(mirrored, math.pi - rot_target, rot_target)
         rot = losses.rotation_loss(out["rotation_prob"], rot_target, weight, counted, self.rotation_variance,
                                    self.rotation_loss)
         msk = losses.mask_loss(out["mask_prob"], target, weight, counted)
@@ -348,6 +387,18 @@ class DistillationModel(keras.Model):
         positives = ops.sum(sel[:, : self.num_positives]) / ops.cast(b, "float32")  # per frame
         return {"loss": total, "class_loss": cls, "rotation_loss": rot, "mask_loss": msk, "l2_loss": l2,
                 "positives": positives}
+
+    def _mirror_some(self, student_map, map_boxes, centers_velo, box_indices, frames):
+        """Mirror each frame with probability `mirror_augment` (seeded hash per step and frame):
+        -> the student's map, boxes and bottom centres, and [N] bool, which slots are mirrored."""
+        seed = ops.cast(self._seed(), "int64") + ops.convert_to_tensor([0x2545F491, 0], "int64")
+        flip = hash_uniform(ops.reshape(frames, (1,)), seed) < self.mirror_augment  # [B]
+        lateral = self.xyz_channels[1] if self.xyz_channels[1] < int(student_map.shape[-1]) else None
+        student_map = ops.where(flip[:, None, None, None], mirror_frames(student_map, lateral), student_map)
+        mirrored = ops.take(flip, box_indices, axis=0)  # [N]
+        boxes = ops.where(mirrored[:, None], mirror_map_boxes(map_boxes), map_boxes)
+        centers = ops.where(mirrored[:, None], centers_velo * ops.convert_to_tensor([1.0, -1.0, 1.0]), centers_velo)
+        return student_map, boxes, centers, mirrored
 
     def _update_metrics(self, terms):
         for name in LOSS_NAMES:
