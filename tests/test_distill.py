@@ -349,7 +349,7 @@ def test_mirror_augment_is_training_on_the_mirrored_scene(rng):
     """distill.mirror_augment = 1 trains on every frame's mirror: the same losses as the plain model
     on the batch mirrored by hand (map, boxes, centres, mask target, rotation target); evaluation
     losses never mirror; at 0.5 about half the frames are mirrored, each exactly or not at all."""
-    from wspct3d_tf.training.distill_model import mirror_frames
+    from wspct3d_tf.models.student_layers import mirror_maps as mirror_frames
 
     batch = synthetic_batch(rng, frames=2, anchors=12)
     batch["boxes"][..., 6] = rng.uniform(-3, 3, size=batch["boxes"].shape[:2])

@@ -56,28 +56,24 @@ UNKNOWN = -1  # truncated / occluded of detections: unknown (the devkit ignores 
 
 def mirror_student_inputs(xyz_map: np.ndarray, boxes: np.ndarray, bottom_centers: np.ndarray,
                           channels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The student's inputs seen in a mirror: the scene reflected in the velodyne x-z plane.
-
-    The map's column u is `center_col - azimuth / h_res` with the centre column at half the
-    width (`proposals.xyz_map`), so azimuth -> -azimuth reverses the columns exactly; a
-    normalised box x -> 1 - x (crop_and_resize puts 0 and 1 at the first and last cell
-    centres); the lateral velodyne y (a "y" channel, the bottom centres' y) changes sign,
-    every other channel (x, z, range, reflectance, height) is unchanged. A heading a maps to
-    pi - a in the camera and the local frame alike (`models.teacher.mirror_bin_order`).
+    """The student's inputs seen in a mirror: the scene reflected in the velodyne x-z plane
+    (`models.student_layers.mirror_maps` / `mirror_map_boxes`, as the distillation's
+    `mirror_augment`); the lateral velodyne y (a "y" channel, the bottom centres' y) changes
+    sign, every other channel (x, z, range, reflectance, height) is unchanged. A heading a maps
+    to pi - a in the camera and the local frame alike (`models.teacher.mirror_bin_order`).
 
     Args:
         xyz_map: [B, H, W, C] student channels; boxes: [P, 4] normalised (y1, x1, y2, x2);
         bottom_centers: [P, 3] velodyne; channels: the C channel names.
     """
-    m = np.array(np.asarray(xyz_map)[:, :, ::-1, :])
+    from wspct3d_tf.models.student_layers import mirror_map_boxes, mirror_maps
+
     names = list(channels)
-    if "y" in names:
-        m[..., names.index("y")] *= -1.0
-    b = np.asarray(boxes, np.float32)
-    mirrored = np.stack([b[:, 0], 1.0 - b[:, 3], b[:, 2], 1.0 - b[:, 1]], axis=-1).astype(np.float32)
+    m = np.asarray(mirror_maps(np.asarray(xyz_map, np.float32), names.index("y") if "y" in names else None))
+    b = np.asarray(mirror_map_boxes(np.asarray(boxes, np.float32).reshape(-1, 4)), np.float32)
     c = np.array(bottom_centers, np.float32).reshape(-1, 3)
     c[:, 1] *= -1.0
-    return m.astype(np.float32), mirrored, c
+    return m.astype(np.float32), b, c
 
 
 def decode_detections(proposals: Proposals, class_prob: np.ndarray, rotation: np.ndarray, calib,

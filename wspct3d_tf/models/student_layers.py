@@ -503,6 +503,28 @@ class SoftmaxChannel(keras.layers.Layer):
 ROTATION_DECODES = ("mean", "axial")
 
 
+def mirror_maps(xyz_map, lateral_channel):
+    """[B, H, W, C] XYZ maps seen in a mirror (the velodyne x-z plane): columns reversed, the
+    lateral y channel (index `lateral_channel`, None when the map has none) negated.
+
+    The map's column is `center_col - azimuth / h_res` with the centre column at half the width
+    (`proposals.xyz_map`), so azimuth -> -azimuth reverses the columns exactly. Used by the
+    distillation's `mirror_augment` and the detector's `student_flip` (ours, both).
+    """
+    m = ops.flip(xyz_map, axis=2)
+    if lateral_channel is None:
+        return m
+    sign = np.ones((int(xyz_map.shape[-1]),), np.float32)
+    sign[int(lateral_channel)] = -1.0
+    return m * ops.convert_to_tensor(sign)
+
+
+def mirror_map_boxes(map_boxes):
+    """[N, 4] normalised (y1, x1, y2, x2) -> the mirror's boxes (x -> 1 - x: crop_and_resize puts
+    0 and 1 at the first and last cell centres)."""
+    return ops.stack([map_boxes[:, 0], 1.0 - map_boxes[:, 3], map_boxes[:, 2], 1.0 - map_boxes[:, 1]], axis=-1)
+
+
 def check_rotation_frame(frame: str, who: str) -> str:
     """`frame` if it is one of config.ROTATION_FRAMES, else ValueError naming `who`."""
     from wspct3d_tf.config import ROTATION_FRAMES

@@ -47,12 +47,11 @@ from __future__ import annotations
 import math
 
 import keras
-import numpy as np
 import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.models.student_layers import nearest_crop, student_rotation_frame
+from wspct3d_tf.models.student_layers import mirror_map_boxes, mirror_maps, nearest_crop, student_rotation_frame
 from wspct3d_tf.models.teacher import teacher_forward
 from wspct3d_tf.training import losses
 
@@ -184,23 +183,6 @@ def jitter_map_boxes(map_boxes, jitter: float, seed):
     cy, cx = cy + u[:, 0] * h, cx + u[:, 1] * w
     h, w = h * (1 + u[:, 2]), w * (1 + u[:, 3])
     return ops.stack([cy - h / 2, cx - w / 2, cy + h / 2, cx + w / 2], axis=-1)
-
-
-def mirror_frames(xyz_map, lateral_channel):
-    """[B, H, W, C] maps seen in a mirror (the velodyne x-z plane): columns reversed, the lateral
-    y channel (index `lateral_channel`, None when the map has none) negated. Same geometry as
-    `inference.detector.mirror_student_inputs` (the test-time reading)."""
-    m = ops.flip(xyz_map, axis=2)
-    if lateral_channel is None:
-        return m
-    sign = np.ones((int(xyz_map.shape[-1]),), np.float32)
-    sign[int(lateral_channel)] = -1.0
-    return m * ops.convert_to_tensor(sign)
-
-
-def mirror_map_boxes(map_boxes):
-    """[N, 4] normalised (y1, x1, y2, x2) -> the mirror's boxes (x -> 1 - x)."""
-    return ops.stack([map_boxes[:, 0], 1.0 - map_boxes[:, 3], map_boxes[:, 2], 1.0 - map_boxes[:, 1]], axis=-1)
 
 
 @keras.saving.register_keras_serializable(package="wspct3d")
@@ -394,7 +376,7 @@ class DistillationModel(keras.Model):
         seed = ops.cast(self._seed(), "int64") + ops.convert_to_tensor([0x2545F491, 0], "int64")
         flip = hash_uniform(ops.reshape(frames, (1,)), seed) < self.mirror_augment  # [B]
         lateral = self.xyz_channels[1] if self.xyz_channels[1] < int(student_map.shape[-1]) else None
-        student_map = ops.where(flip[:, None, None, None], mirror_frames(student_map, lateral), student_map)
+        student_map = ops.where(flip[:, None, None, None], mirror_maps(student_map, lateral), student_map)
         mirrored = ops.take(flip, box_indices, axis=0)  # [N]
         boxes = ops.where(mirrored[:, None], mirror_map_boxes(map_boxes), map_boxes)
         centers = ops.where(mirrored[:, None], centers_velo * ops.convert_to_tensor([1.0, -1.0, 1.0]), centers_velo)
