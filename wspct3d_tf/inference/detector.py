@@ -66,13 +66,12 @@ def mirror_student_inputs(xyz_map: np.ndarray, boxes: np.ndarray, bottom_centers
         xyz_map: [B, H, W, C] student channels; boxes: [P, 4] normalised (y1, x1, y2, x2);
         bottom_centers: [P, 3] velodyne; channels: the C channel names.
     """
-    from wspct3d_tf.models.student_layers import mirror_map_boxes, mirror_maps
+    from wspct3d_tf.models.student_layers import mirror_bottom_centers, mirror_map_boxes, mirror_maps
 
     names = list(channels)
     m = np.asarray(mirror_maps(np.asarray(xyz_map, np.float32), names.index("y") if "y" in names else None))
     b = np.asarray(mirror_map_boxes(np.asarray(boxes, np.float32).reshape(-1, 4)), np.float32)
-    c = np.array(bottom_centers, np.float32).reshape(-1, 3)
-    c[:, 1] *= -1.0
+    c = np.asarray(mirror_bottom_centers(np.asarray(bottom_centers, np.float32).reshape(-1, 3)), np.float32)
     return m.astype(np.float32), b, c
 
 

@@ -525,6 +525,11 @@ def mirror_map_boxes(map_boxes):
     return ops.stack([map_boxes[:, 0], 1.0 - map_boxes[:, 3], map_boxes[:, 2], 1.0 - map_boxes[:, 1]], axis=-1)
 
 
+def mirror_bottom_centers(bottom_centers):
+    """[N, 3] velodyne bottom centres -> the mirror's (lateral y negated)."""
+    return bottom_centers * ops.convert_to_tensor([1.0, -1.0, 1.0], "float32")
+
+
 def check_rotation_frame(frame: str, who: str) -> str:
     """`frame` if it is one of config.ROTATION_FRAMES, else ValueError naming `who`."""
     from wspct3d_tf.config import ROTATION_FRAMES

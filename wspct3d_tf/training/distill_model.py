@@ -51,7 +51,8 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.models.student_layers import mirror_map_boxes, mirror_maps, nearest_crop, student_rotation_frame
+from wspct3d_tf.models.student_layers import (mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
+                                              student_rotation_frame)
 from wspct3d_tf.models.teacher import teacher_forward
 from wspct3d_tf.training import losses
 
@@ -379,7 +380,7 @@ class DistillationModel(keras.Model):
         student_map = ops.where(flip[:, None, None, None], mirror_maps(student_map, lateral), student_map)
         mirrored = ops.take(flip, box_indices, axis=0)  # [N]
         boxes = ops.where(mirrored[:, None], mirror_map_boxes(map_boxes), map_boxes)
-        centers = ops.where(mirrored[:, None], centers_velo * ops.convert_to_tensor([1.0, -1.0, 1.0]), centers_velo)
+        centers = ops.where(mirrored[:, None], mirror_bottom_centers(centers_velo), centers_velo)
         return student_map, boxes, centers, mirrored
 
     def _update_metrics(self, terms):
