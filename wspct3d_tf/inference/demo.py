@@ -70,8 +70,10 @@ class DemoSize:
     # proposals 43 deg after 200 steps of 64 + 64, 29 after 400; the paper's method passes raw UPM
     # at 400, not at 200). 32 + 32 samples halve a CPU step (1.3 vs 2.6 s) and reached 31 deg /
     # 32.97 / 47.61 / 40.55 AP3D@0.5 at 400 steps (64 + 64: 38.84 / 41.20 / 35.60), so the demo
-    # trains 400 steps of 32 + 32 (ours; VS3D samples 64 + 64 over 160k steps).
-    student_steps: int = 400
+    # trains 32 + 32 (ours; VS3D samples 64 + 64 over 160k steps). 600 steps (fourteenth session, fresh
+    # demos, seeds 0 / 1 / 2, with the mirror): the paper's method above raw UPM in 9 of 9 cells (400: 8 of 9),
+    # the student's yaw on the teacher's true positives 1.43x / 1.2x / 1.6x the teacher's (400: 1.57x / 1.31x / 2.06x).
+    student_steps: int = 600
     # Adam 3e-4 (ours; VS3D 1e-4 over 160k steps): 400 steps are 1/400 of VS3D's schedule. Seed 0
     # (docs/results.md, issue 13, seventh session): 1e-4 -> 3e-4 took the student's yaw median on
     # the train proposals from 53 to 31 deg and the paper's method from 1.67 / 5.64 / 3.94 to
