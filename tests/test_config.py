@@ -120,6 +120,7 @@ def test_crop_jitter_must_be_a_share_below_one_half():
 
 def test_uvpm_candidate_and_rotation_names_are_checked_at_load():
     assert load_config("variant5", {"uvpm.candidates": "clusters"}).uvpm.candidates == "clusters"
+    assert load_config("variant5", {"uvpm.candidates": "anchors"}).uvpm.candidates == "anchors"
     for key, bad in (("uvpm.candidates", "seeds"), ("uvpm.rotation_source", "teacher")):
         with pytest.raises(ConfigError, match=key):
             load_config("variant5", {key: bad})

@@ -317,6 +317,7 @@ def test_proposer_returns_proposals_structure(synthetic_root):
     from wspct3d_tf.proposals.xyz_map import build_xyz_map
 
     cfg = _small_cfg()
+    cfg.uvpm.candidates = "clusters+seeds"  # the votes' own boxes (the "anchors" default: tests below)
     cfg.uvpm.objectness_threshold = 0.0  # untrained network: keep every cluster
     keras.utils.set_random_seed(0)
     proposer = make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
@@ -412,7 +413,7 @@ def test_uvpm_boxes_are_rotated_and_aligned():
     """A voted centre 0.6 m off the car with a rotation head 45 degrees wrong comes out on the car,
     along it: the rotate-and-align step ran (without it the box keeps the offset and the yaw)."""
     cfg, calib, xyz_map, plane = _car_scene()  # car along x (ry = 0), bottom centre (0, 1.65, 15)
-    cfg.uvpm = tiny_uvpm_config()
+    cfg.uvpm = tiny_uvpm_config(candidates="clusters+seeds")  # boxes of the votes' own (not "anchors")
     proposer = _VotedProposer.make(cfg, (0.6, 1.65, 15.4), head_yaw=np.pi / 4)
     props = proposer.propose(xyz_map, plane, calib, (375, 1242))
     assert len(props) == 1
@@ -453,7 +454,7 @@ def test_uvpm_face_retry_replaces_weak_boxes_only_when_the_quarter_turn_is_bette
             return checks(frame, boxes, calib, image_shape)
 
     p = UVPMProposer.__new__(UVPMProposer)
-    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8), IdentityAlign()  # the default is 0 (off)
+    p.cfg, p.upm = tiny_uvpm_config(face_retry_fit=0.8, candidates="clusters+seeds"), IdentityAlign()  # default 0 (off)
     # 0: across (fit 0) -> along; 1: fits, untouched; 2: pi/4 -> 3pi/4 is no better;
     # 3: its retry fails the checks; 4: across and failed the checks -> the passing retry
     yaws = np.array([np.pi / 2, 0.0, np.pi / 4, failing_yaw - np.pi / 2, np.pi / 2])
@@ -637,5 +638,89 @@ def test_candidates_are_the_valid_clusters_then_the_valid_seeds_votes():
     np.testing.assert_allclose(c, [[1, 0, 5], [1.5, 0, 5.5], [2.5, 0, 6.5]])
     np.testing.assert_allclose(o, [0.7, 0.5, 0.75])
     np.testing.assert_allclose(r[1:], 0.25)
+    c2, o2, _ = candidates(out, "anchors")  # the evidence that re-ranks UPM's boxes: the same votes
+    np.testing.assert_allclose(c2, c)
+    np.testing.assert_allclose(o2, o)
     with pytest.raises(ValueError, match="clusters\\+seeds"):
-        candidates(out, "anchors")
+        candidates(out, "seeds")
+
+
+def test_vote_evidence_is_the_best_objectness_within_the_radius_in_bev():
+    """Hand case: BEV (x, z) distance only (height ignored), the radius inclusive, 0 without a vote."""
+    from wspct3d_tf.proposals.uvpm_module import vote_evidence
+
+    boxes = np.zeros((3, 7))
+    boxes[:, 0], boxes[:, 2] = [0.0, 10.0, 30.0], [10.0, 20.0, 40.0]
+    centers = np.array([[0.6, 5.0, 10.7], [0.0, -3.0, 10.5], [10.0, 0.0, 21.0], [10.0, 0.0, 18.5]])
+    obj = np.array([0.9, 0.4, 0.7, 0.8])
+    # box 0: votes at 0.92 m (0.9) and 0.5 m (0.4) -> 0.9; box 1: 1.0 m (0.7) in, 1.5 m (0.8) out; box 2: none
+    np.testing.assert_allclose(vote_evidence(boxes, centers, obj, 1.0), [0.9, 0.7, 0.0])
+    np.testing.assert_allclose(vote_evidence(boxes, centers, obj, 0.6), [0.4, 0.0, 0.0])
+    np.testing.assert_allclose(vote_evidence(boxes, centers, obj, 2.0), [0.9, 0.8, 0.0])
+    assert vote_evidence(boxes, centers[:0], obj[:0], 1.0).tolist() == [0.0, 0.0, 0.0]
+
+
+def _frame(ds, fid, cfg):
+    from wspct3d_tf.proposals.plane import ground_plane
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    pts, calib = ds.points(fid), ds.calib(fid)
+    plane = ground_plane(ds, fid, cfg.plane, points=pts, calib=calib)
+    return build_xyz_map(pts, cfg.xyz_map), plane, calib, ds.image_shape(fid)
+
+
+def test_anchor_candidates_rerank_upm_boxes_by_the_vote_evidence(synthetic_root, monkeypatch):
+    """`uvpm.candidates = "anchors"`: with evidence 1 everywhere the proposals are UPM's exactly
+    (same boxes, same order); with no evidence at UPM's best box it is no longer first, and the
+    scores are votes x D_c x fit x evidence (UPM's order weighted by the network)."""
+    import wspct3d_tf.proposals.uvpm_module as um
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.upm import UPM
+
+    cfg = _small_cfg()
+    cfg.uvpm.candidates = "anchors"
+    keras.utils.set_random_seed(0)
+    proposer = um.make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
+    ds = KittiDataset(synthetic_root, split=None)
+    xyz_map, plane, calib, shape = _frame(ds, ds.frame_ids[0], cfg)
+    ref = UPM(cfg.upm, cfg.xyz_map).propose(xyz_map, plane, calib, shape)
+    assert len(ref) >= 3
+    monkeypatch.setattr(um, "vote_evidence", lambda boxes, c, o, r: np.ones(len(boxes)))
+    same = proposer.propose(xyz_map, plane, calib, shape)
+    np.testing.assert_array_equal(same.boxes, ref.boxes)
+    np.testing.assert_array_equal(same.image_boxes, ref.image_boxes)
+    assert np.all(np.diff(same.score) <= 0)  # best first
+    best = ref.boxes[0, [0, 2]]
+
+    def no_evidence_at_best(boxes, c, o, r):
+        return np.where(np.hypot(boxes[:, 0] - best[0], boxes[:, 2] - best[1]) < 1e-6, 0.0, 1.0)
+
+    monkeypatch.setattr(um, "vote_evidence", no_evidence_at_best)
+    moved = proposer.propose(xyz_map, plane, calib, shape)
+    assert not np.allclose(moved.boxes[0], ref.boxes[0])
+    np.testing.assert_array_equal(moved.boxes[0], ref.boxes[1])
+
+
+def test_anchor_candidates_use_the_real_network_evidence(synthetic_root):
+    """Unpatched: each proposal's score is votes x D_c x fit x the evidence of the network's own
+    candidates at it, in NMS order, and every box is one of UPM's aligned, checked boxes."""
+    import wspct3d_tf.proposals.uvpm_module as um
+    from wspct3d_tf.data.dataset import KittiDataset
+
+    cfg = _small_cfg()
+    cfg.uvpm.candidates = "anchors"
+    keras.utils.set_random_seed(0)
+    proposer = um.make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
+    ds = KittiDataset(synthetic_root, split=None)
+    xyz_map, plane, calib, shape = _frame(ds, ds.frame_ids[0], cfg)
+    props = proposer.propose(xyz_map, plane, calib, shape)
+    chain = proposer.upm.aligned_boxes(xyz_map, plane, calib, shape)
+    centers, obj, _ = um.candidates(proposer.forward(proposer.pseudo_cloud(xyz_map, plane, calib)))
+    assert len(props) > 0
+    for box, score in zip(props.boxes, props.score):
+        i = np.nonzero(np.all(np.abs(chain.boxes - box) < 1e-4, 1) & chain.ok)[0]
+        assert len(i) == 1
+        i = i[0]
+        ev = um.vote_evidence(chain.boxes[i:i + 1], centers, obj, cfg.uvpm.evidence_radius)[0]
+        assert score == pytest.approx(chain.votes[i] * chain.density[i] * chain.fit[i] * ev, rel=1e-5)
+    assert np.all(np.diff(props.score) <= 1e-6)

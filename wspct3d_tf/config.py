@@ -132,7 +132,9 @@ class UVPMConfig:
     objectness_threshold: float = -1.0    # keep clusters above; < 0 = the value calibrated on the training
     # ^ frames (label-free, `uvpm_trainer.calibrate_objectness`), stored beside the model (uvpm.calibration.json)
     objectness_quantile: float = 0.1      # calibration: keep 90% of the training clusters near a pseudo target (ours)
-    candidates: str = "clusters+seeds"  # box candidates: vote clusters and every seed's vote (ours, issue 14)
+    candidates: str = "anchors"           # "anchors": UPM's aligned boxes re-ranked by the vote evidence; "clusters+seeds":
+    # ^ boxes at the vote clusters and every seed's vote; "clusters" (ours, issue 14, docs/results.md)
+    evidence_radius: float = 1.0          # m; "anchors" candidates: a box's evidence = best vote within (ours)
     vote_scale: float = 4.0               # score's vote support 1 - exp(-votes / 4) (ours, issue 14)
     rotation_source: str = "geometric"    # initial yaw of the voted centres before rotate-and-align: "geometric"
     # ^ (UPM's GeometricRotation, measured better, issue 14) or "head" (the network's rotation bins)
@@ -407,7 +409,7 @@ class Config:
                                     ("rotation_decode", d.rotation_decode, ("mean", "axial"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
-        for key, value, allowed in (("candidates", self.uvpm.candidates, ("clusters", "clusters+seeds")),
+        for key, value, allowed in (("candidates", self.uvpm.candidates, ("clusters", "clusters+seeds", "anchors")),
                                     ("rotation_source", self.uvpm.rotation_source, ("geometric", "head"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: uvpm.{key} must be one of {list(allowed)}, got {value!r}")

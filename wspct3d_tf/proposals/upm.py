@@ -59,6 +59,25 @@ class AnchorSet:
     scores: np.ndarray
 
 
+@dataclasses.dataclass
+class AlignedBoxes:
+    """One frame's aligned, merged, checked boxes before ranking and NMS (`UPM.aligned_boxes`).
+
+    Attributes:
+        boxes: [P, 7] float64; scores: [P] anchor density scores; votes: [P] anchors merged
+        onto each box (`UPM.dedupe`); density: [P] D_c; fit: [P] face fit; ok: [P] bool, the
+        box passes D_c >= delta, wholeness and lies in the image; image_boxes: [P, 4].
+    """
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    votes: np.ndarray
+    density: np.ndarray
+    fit: np.ndarray
+    ok: np.ndarray
+    image_boxes: np.ndarray
+
+
 def nms_2d(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_out: int) -> np.ndarray:
     """Greedy NMS on [P, 4] x1, y1, x2, y2 boxes; returns kept indices, best first.
 
@@ -230,6 +249,49 @@ class UPM:
                        self.cfg.ground_margin)
 
     # ------------------------------------------------------------------ proposals
+    def aligned_boxes(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
+                      image=None, rotation_provider=None, training: bool = False,
+                      rng: np.random.Generator | None = None, max_anchors: int = 1024,
+                      lap=lambda name: None, anchors: AnchorSet | None = None) -> "AlignedBoxes":
+        """Steps 1-6 of the module doc (everything before the NMS) for one frame; `propose`
+        ranks and suppresses these, UVPM's "anchors" candidates re-rank them (shared).
+
+        `lap(name)` is called after the "score", "rotation" and "align" stages (timings);
+        `anchors`: this frame's `score_anchors`, when the caller has them already.
+        """
+        cfg = self.cfg
+        anchors = anchors if anchors is not None else self.score_anchors(xyz_map, plane, calib)
+        thr = cfg.train_score_threshold if training else cfg.test_score_threshold
+        passed = anchors.scores > thr
+        stride = max(int(cfg.test_anchor_stride), 1)
+        if not training and stride > 1:  # keep every stride-th grid anchor along x and z (speed)
+            n_z = len(np.arange(cfg.z_range[0], cfg.z_range[1] - 1e-9, cfg.grid_step))
+            i_x, i_z = np.divmod(np.arange(len(passed)), n_z)
+            passed &= (i_x % stride == 0) & (i_z % stride == 0)
+        keep = np.nonzero(passed)[0]
+        if training and len(keep) > max_anchors:
+            if rng is not None:
+                keep = np.sort(rng.choice(keep, max_anchors, replace=False))
+            else:
+                keep = keep[np.argsort(-anchors.scores[keep], kind="stable")[:max_anchors]]
+        centers, scores = anchors.centers[keep], anchors.scores[keep]
+        lap("score")
+        frame = self.frame_map(xyz_map, calib)
+        first = self.initial_boxes(centers, cfg.first_crop_size)
+        first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
+        provider = rotation_provider if rotation_provider is not None else GeometricRotation(frame, cfg)
+        local = np.asarray(provider(image, first_img.astype(np.float32), first), np.float64).reshape(-1)
+        boxes = self.initial_boxes(centers, cfg.box_size)
+        boxes[:, Box3D.RY] = local_to_rotation_y(local, centers[:, 0], centers[:, 2])
+        lap("rotation")
+        boxes = self.point_align(frame, boxes, plane)
+        sel, votes = self.dedupe(boxes, scores)
+        boxes, scores = boxes[sel], scores[sel]
+        boxes = self.rotation_align(frame, boxes)
+        lap("align")
+        dens, fit, ok, img_boxes = self.box_checks(frame, boxes, calib, image_shape)
+        return AlignedBoxes(boxes, scores, votes, dens, fit, ok, img_boxes)
+
     def propose(self, xyz_map: np.ndarray, plane: np.ndarray, calib, image_shape: tuple[int, int],
                 image: np.ndarray | None = None, rotation_provider=None, training: bool = False,
                 rng: np.random.Generator | None = None, max_anchors: int = 1024,
@@ -264,38 +326,11 @@ class UPM:
             stamp[name] = now - tick
             tick = now
 
-        anchors = self.score_anchors(xyz_map, plane, calib)
-        thr = cfg.train_score_threshold if training else cfg.test_score_threshold
-        passed = anchors.scores > thr
-        stride = max(int(cfg.test_anchor_stride), 1)
-        if not training and stride > 1:  # keep every stride-th grid anchor along x and z (speed)
-            n_z = len(np.arange(cfg.z_range[0], cfg.z_range[1] - 1e-9, cfg.grid_step))
-            i_x, i_z = np.divmod(np.arange(len(passed)), n_z)
-            passed &= (i_x % stride == 0) & (i_z % stride == 0)
-        keep = np.nonzero(passed)[0]
-        if training and len(keep) > max_anchors:
-            if rng is not None:
-                keep = np.sort(rng.choice(keep, max_anchors, replace=False))
-            else:
-                keep = keep[np.argsort(-anchors.scores[keep], kind="stable")[:max_anchors]]
-        centers, scores = anchors.centers[keep], anchors.scores[keep]
-        lap("score")
-        frame = self.frame_map(xyz_map, calib)
-        first = self.initial_boxes(centers, cfg.first_crop_size)
-        first_img, _ = project_boxes_to_image(first, calib.P2, image_shape)
-        provider = rotation_provider if rotation_provider is not None else GeometricRotation(frame, cfg)
-        local = np.asarray(provider(image, first_img.astype(np.float32), first), np.float64).reshape(-1)
-        boxes = self.initial_boxes(centers, cfg.box_size)
-        boxes[:, Box3D.RY] = local_to_rotation_y(local, centers[:, 0], centers[:, 2])
-        lap("rotation")
-        boxes = self.point_align(frame, boxes, plane)
-        sel, votes = self.dedupe(boxes, scores)
-        boxes, scores = boxes[sel], scores[sel]
-        boxes = self.rotation_align(frame, boxes)
-        lap("align")
-        dens, fit, ok, img_boxes = self.box_checks(frame, boxes, calib, image_shape)
-        rank = (votes * dens * fit)[ok]
-        boxes, scores, dens, img_boxes = boxes[ok], scores[ok], dens[ok], img_boxes[ok]
+        chain = self.aligned_boxes(xyz_map, plane, calib, image_shape, image, rotation_provider, training,
+                                   rng, max_anchors, lap)
+        ok = chain.ok
+        rank = (chain.votes * chain.density * chain.fit)[ok]
+        boxes, scores, dens, img_boxes = chain.boxes[ok], chain.scores[ok], chain.density[ok], chain.image_boxes[ok]
         lap("density")
         if not training and len(boxes):
             sel = nms_2d(img_boxes, rank, cfg.nms_iou, cfg.max_proposals)

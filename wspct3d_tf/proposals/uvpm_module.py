@@ -23,6 +23,15 @@ Pipeline for one frame (DESIGN.md 4.2):
    the rotation alignment searches only +-0.12 rad. At 0.8 it moved recall at 20
    proposals by +2, +2 and -2 cars on three synthetic frame sets (issue 14,
    docs/results.md), so it is not the default.
+3'. `uvpm.candidates = "anchors"` (ours, issue 14; the paper: UVPM "selects preset anchors of
+   the highest quality"): the boxes are UPM's own, every anchor above the threshold rotated,
+   aligned, merged and checked (`UPM.aligned_boxes`, shared), and the network only re-ranks
+   them: score = votes x D_c x fit (UPM's NMS order) x the vote evidence at the box (the
+   largest objectness of the clusters and seeds' votes within `uvpm.evidence_radius` m,
+   `vote_evidence`), then the image-box NMS. Steps 4-5 below do not apply. With evidence 1
+   everywhere it is UPM exactly; the product was picked on the demo folders' *training* frames
+   against (evidence x D_c x fit x vote support)^(1/4) and square-root / floored weights
+   (docs/results.md, issue 14).
 5. Score (label-free, `proposal_score`) = (objectness x D_c x face fit x vote support)^(1/4),
    vote support = 1 - exp(-votes / 4), votes = candidates merged onto the box: the network's
    evidence that it is a car, UPM's evidence that the box is well aligned, and how many
@@ -60,6 +69,8 @@ def candidates(out: dict, which: str = "clusters+seeds") -> tuple[np.ndarray, np
     at 20 proposals 0.62 on synthetic val, issue 14), the votes cover every object with
     seeds, and rotate-and-align plus the merge of boxes aligned onto the same spot
     reduce them again.
+    "anchors": the same candidates as "clusters+seeds"; there they give the vote evidence
+    that re-ranks UPM's boxes (module doc, step 3') instead of boxes of their own.
 
     Returns:
         centres [P, 3] float64, objectness [P] float64, rotation_prob [P, n].
@@ -68,14 +79,14 @@ def candidates(out: dict, which: str = "clusters+seeds") -> tuple[np.ndarray, np
     centers = [out["center"][cm]]
     obj = [out["objectness"][cm]]
     rot = [out["rotation_prob"][cm]]
-    if which == "clusters+seeds":
+    if which in ("clusters+seeds", "anchors"):
         sm = out["seed_mask"] > 0.5
         n = out["rotation_prob"].shape[-1]
         centers.append(out["vote_xyz"][sm])
         obj.append(1.0 / (1.0 + np.exp(-out["vote_score_logits"][sm].astype(np.float64))))
         rot.append(np.full((int(sm.sum()), n), 1.0 / n, np.float32))
     elif which != "clusters":
-        raise ValueError(f"uvpm.candidates must be 'clusters' or 'clusters+seeds', got {which!r}")
+        raise ValueError(f"uvpm.candidates must be 'anchors', 'clusters' or 'clusters+seeds', got {which!r}")
     return (np.concatenate(centers).astype(np.float64), np.concatenate(obj).astype(np.float64),
             np.concatenate(rot))
 
@@ -87,6 +98,25 @@ def proposal_score(objectness, density, fit, votes, vote_scale: float = 4.0) -> 
     [0, 1] number comparable across frames (AP ranks by it) and each factor counts alike."""
     support = 1.0 - np.exp(-np.asarray(votes, np.float64) / vote_scale)
     return (np.asarray(objectness, np.float64) * density * fit * support) ** 0.25
+
+
+def vote_evidence(boxes: np.ndarray, centers: np.ndarray, objectness: np.ndarray, radius: float) -> np.ndarray:
+    """[P] the network's evidence for each box: the largest objectness of the candidate centres
+    (vote clusters and seeds' votes) within `radius` m of the box's bottom centre in BEV (x, z),
+    0 where none is: how strongly the Hough votes say a car is centred there."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 7)
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    if len(b) == 0 or len(c) == 0:
+        return np.zeros(len(b), np.float64)
+    d2 = (b[:, None, Box3D.X] - c[None, :, 0]) ** 2 + (b[:, None, Box3D.Z] - c[None, :, 2]) ** 2
+    near = d2 <= float(radius) ** 2
+    return np.where(near, np.asarray(objectness, np.float64)[None, :], 0.0).max(1)
+
+
+def anchor_score(evidence, density, fit, votes) -> np.ndarray:
+    """Score of UPM's aligned anchor boxes under `uvpm.candidates = "anchors"` (module doc, step
+    3'): UPM's own NMS order votes x D_c x fit, weighted by the network's vote evidence (0-1)."""
+    return np.asarray(votes, np.float64) * density * fit * np.asarray(evidence, np.float64)
 
 
 class UVPMProposer:
@@ -117,9 +147,11 @@ class UVPMProposer:
 
         self._forward = tf.function(run, input_signature=[spec])
 
-    def pseudo_cloud(self, xyz_map: np.ndarray, plane: np.ndarray, calib, training: bool = False) -> PseudoCloud:
-        """The frame's padded anchor pseudo cloud (step 1)."""
-        anchors = self.upm.score_anchors(xyz_map, plane, calib)
+    def pseudo_cloud(self, xyz_map: np.ndarray, plane: np.ndarray, calib, training: bool = False,
+                     anchors=None) -> PseudoCloud:
+        """The frame's padded anchor pseudo cloud (step 1); `anchors`: its `UPM.score_anchors`
+        when already computed."""
+        anchors = anchors if anchors is not None else self.upm.score_anchors(xyz_map, plane, calib)
         return build_pseudo_cloud(xyz_map, anchors.centers, anchors.scores, plane, calib,
                                   self.upm.map_cfg, self.upm.cfg, self.cfg, training=training)
 
@@ -209,7 +241,8 @@ class UVPMProposer:
         ucfg = self.upm.cfg
         t0 = time.perf_counter()
         stamp: dict = {}
-        cloud = self.pseudo_cloud(xyz_map, plane, calib, training)
+        anchors = self.upm.score_anchors(xyz_map, plane, calib)
+        cloud = self.pseudo_cloud(xyz_map, plane, calib, training, anchors=anchors)
         stamp["features"] = time.perf_counter() - t0
         if cloud.mask.sum() == 0:
             return Proposals.empty()
@@ -217,6 +250,9 @@ class UVPMProposer:
         out = self.forward(cloud)
         stamp["network"] = time.perf_counter() - t
         t = time.perf_counter()
+        if self.cfg.candidates == "anchors":
+            return self._propose_anchors(out, anchors, xyz_map, plane, calib, image_shape, image,
+                                         rotation_provider, training, stamp, t, timings)
         centers, obj, rot_prob = candidates(out, self.cfg.candidates)
         keep = obj > self.objectness_threshold
         centers, obj, rot_prob = centers[keep], obj[keep], rot_prob[keep]
@@ -238,6 +274,11 @@ class UVPMProposer:
         stamp["postprocess"] = time.perf_counter() - t
         if timings is not None:
             timings.update(stamp)
+        return self._proposals(boxes, score, dens, img_boxes, calib)
+
+    def _proposals(self, boxes, score, dens, img_boxes, calib) -> Proposals:
+        from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
+
         if len(boxes) == 0:
             return Proposals.empty()
         f = np.float32
@@ -245,6 +286,27 @@ class UVPMProposer:
             boxes=boxes.astype(f), score=score.astype(f), density=dens.astype(f),
             image_boxes=img_boxes.astype(f), map_boxes=boxes_to_map_boxes(boxes, calib, self.upm.map_cfg),
             bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
+
+    def _propose_anchors(self, out, anchors, xyz_map, plane, calib, image_shape, image, rotation_provider,
+                         training, stamp, t, timings) -> Proposals:
+        """`uvpm.candidates = "anchors"` (module doc, step 3'): UPM's own aligned anchor boxes,
+        each scored by the network's vote evidence at its centre."""
+        from wspct3d_tf.proposals.upm import nms_2d
+
+        centers, obj, _ = candidates(out, "anchors")
+        chain = self.upm.aligned_boxes(xyz_map, plane, calib, image_shape, image, rotation_provider, training,
+                                       anchors=anchors)
+        ok = chain.ok
+        evidence = vote_evidence(chain.boxes[ok], centers, obj, self.cfg.evidence_radius)
+        score = anchor_score(evidence, chain.density[ok], chain.fit[ok], chain.votes[ok])
+        boxes, dens, img_boxes = chain.boxes[ok], chain.density[ok], chain.image_boxes[ok]
+        if not training and len(boxes):
+            sel = nms_2d(img_boxes, score, self.upm.cfg.nms_iou, self.upm.cfg.max_proposals)
+            boxes, score, dens, img_boxes = boxes[sel], score[sel], dens[sel], img_boxes[sel]
+        stamp["postprocess"] = time.perf_counter() - t
+        if timings is not None:
+            timings.update(stamp)
+        return self._proposals(boxes, score, dens, img_boxes, calib)
 
 
 CALIBRATION_SUFFIX = ".calibration.json"  # uvpm.keras -> uvpm.calibration.json (tools/train_uvpm.py)
