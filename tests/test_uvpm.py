@@ -317,7 +317,7 @@ def test_proposer_returns_proposals_structure(synthetic_root):
     from wspct3d_tf.proposals.xyz_map import build_xyz_map
 
     cfg = _small_cfg()
-    cfg.uvpm.candidates = "clusters+seeds"  # the votes' own boxes (the "anchors" default: tests below)
+    cfg.uvpm.candidates = "clusters+seeds"  # the default, named: the votes' own boxes ("anchors": tests below)
     cfg.uvpm.objectness_threshold = 0.0  # untrained network: keep every cluster
     keras.utils.set_random_seed(0)
     proposer = make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
@@ -413,7 +413,7 @@ def test_uvpm_boxes_are_rotated_and_aligned():
     """A voted centre 0.6 m off the car with a rotation head 45 degrees wrong comes out on the car,
     along it: the rotate-and-align step ran (without it the box keeps the offset and the yaw)."""
     cfg, calib, xyz_map, plane = _car_scene()  # car along x (ry = 0), bottom centre (0, 1.65, 15)
-    cfg.uvpm = tiny_uvpm_config(candidates="clusters+seeds")  # boxes of the votes' own (not "anchors")
+    cfg.uvpm = tiny_uvpm_config(candidates="clusters+seeds")  # boxes of the votes' own (named: not "anchors")
     proposer = _VotedProposer.make(cfg, (0.6, 1.65, 15.4), head_yaw=np.pi / 4)
     props = proposer.propose(xyz_map, plane, calib, (375, 1242))
     assert len(props) == 1

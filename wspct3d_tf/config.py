@@ -132,8 +132,9 @@ class UVPMConfig:
     objectness_threshold: float = -1.0    # keep clusters above; < 0 = the value calibrated on the training
     # ^ frames (label-free, `uvpm_trainer.calibrate_objectness`), stored beside the model (uvpm.calibration.json)
     objectness_quantile: float = 0.1      # calibration: keep 90% of the training clusters near a pseudo target (ours)
-    candidates: str = "anchors"           # "anchors": UPM's aligned boxes re-ranked by the vote evidence; "clusters+seeds":
-    # ^ boxes at the vote clusters and every seed's vote; "clusters" (ours, issue 14, docs/results.md)
+    candidates: str = "clusters+seeds"    # boxes at the vote clusters and every seed's vote; "anchors": UPM's aligned
+    # ^ boxes re-ranked by the vote evidence (better raw proposals, the student no better in one 3-seed round);
+    # ^ "clusters" (ours, issue 14, docs/results.md)
     evidence_radius: float = 1.0          # m; "anchors" candidates: a box's evidence = best vote within (ours)
     vote_scale: float = 4.0               # score's vote support 1 - exp(-votes / 4) (ours, issue 14)
     rotation_source: str = "geometric"    # initial yaw of the voted centres before rotate-and-align: "geometric"

@@ -163,11 +163,15 @@ def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir:
     return rows
 
 
+UVPM_RANKS = {"anchors": "votes x D_c x fit x vote evidence", "clusters+seeds": "objectness, D_c, fit and votes",
+              "clusters": "objectness, D_c, fit and votes"}  # uvpm.candidates -> its label-free order
+
+
 def nms_rank_scores(count: int) -> np.ndarray:
     """Scores [count] that keep the cached NMS order: 1 for the first, down to 0.1 for the last.
 
     Test proposals are cached in the order of their module's own NMS (UPM: votes x D_c x
-    face fit; UVPM: its score (objectness x D_c x fit x vote support)^(1/4)), the best
+    face fit; UVPM: its score, `UVPM_RANKS`), the best
     label-free ranking we have; the values stay above the detector's `min_score` (0.05) so
     that no proposal is dropped for its rank.
     """
@@ -199,7 +203,7 @@ def ranked_proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config
 def proposals_row(name: str, cfg: Config, val: KittiDataset, cache_dir: Path, module: str) -> Row:
     """Raw cached test proposals as detections, ranked by their module's own NMS order (label-free)."""
     dets = {fid: ranked_proposal_detections(val, fid, cfg, cache_dir, module) for fid in val.frame_ids}
-    rank = "votes x D_c x fit" if module == "upm" else "objectness, D_c, fit and votes"
+    rank = "votes x D_c x fit" if module == "upm" else UVPM_RANKS[cfg.uvpm.candidates]
     return Row(f"{name} (ranked by {rank})", row_values(evaluate_labels(val, dets, cfg), cfg.eval.metrics))
 
 

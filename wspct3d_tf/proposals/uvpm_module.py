@@ -23,7 +23,7 @@ Pipeline for one frame (DESIGN.md 4.2):
    the rotation alignment searches only +-0.12 rad. At 0.8 it moved recall at 20
    proposals by +2, +2 and -2 cars on three synthetic frame sets (issue 14,
    docs/results.md), so it is not the default.
-3'. `uvpm.candidates = "anchors"` (ours, issue 14; the paper: UVPM "selects preset anchors of
+3'. `uvpm.candidates = "anchors"` (ours, an option, issue 14; the paper: UVPM "selects preset anchors of
    the highest quality"): the boxes are UPM's own, every anchor above the threshold rotated,
    aligned, merged and checked (`UPM.aligned_boxes`, shared), and the network only re-ranks
    them: score = votes x D_c x fit (UPM's NMS order) x the vote evidence at the box (the
