@@ -669,20 +669,28 @@ def _frame(ds, fid, cfg):
     return build_xyz_map(pts, cfg.xyz_map), plane, calib, ds.image_shape(fid)
 
 
+def _anchor_proposer(synthetic_root):
+    """An untrained tiny network with `uvpm.candidates = "anchors"` and one synthetic frame's inputs."""
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.proposals.uvpm_module import make_uvpm_proposer
+
+    cfg = _small_cfg()
+    cfg.uvpm.candidates = "anchors"
+    keras.utils.set_random_seed(0)
+    proposer = make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
+    ds = KittiDataset(synthetic_root, split=None)
+    xyz_map, plane, calib, shape = _frame(ds, ds.frame_ids[0], cfg)
+    return cfg, proposer, (xyz_map, plane, calib, shape)
+
+
 def test_anchor_candidates_rerank_upm_boxes_by_the_vote_evidence(synthetic_root, monkeypatch):
     """`uvpm.candidates = "anchors"`: with evidence 1 everywhere the proposals are UPM's exactly
     (same boxes, same order); with no evidence at UPM's best box it is no longer first, and the
     scores are votes x D_c x fit x evidence (UPM's order weighted by the network)."""
     import wspct3d_tf.proposals.uvpm_module as um
-    from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.proposals.upm import UPM
 
-    cfg = _small_cfg()
-    cfg.uvpm.candidates = "anchors"
-    keras.utils.set_random_seed(0)
-    proposer = um.make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
-    ds = KittiDataset(synthetic_root, split=None)
-    xyz_map, plane, calib, shape = _frame(ds, ds.frame_ids[0], cfg)
+    cfg, proposer, (xyz_map, plane, calib, shape) = _anchor_proposer(synthetic_root)
     ref = UPM(cfg.upm, cfg.xyz_map).propose(xyz_map, plane, calib, shape)
     assert len(ref) >= 3
     monkeypatch.setattr(um, "vote_evidence", lambda boxes, c, o, r: np.ones(len(boxes)))
@@ -705,14 +713,8 @@ def test_anchor_candidates_use_the_real_network_evidence(synthetic_root):
     """Unpatched: each proposal's score is votes x D_c x fit x the evidence of the network's own
     candidates at it, in NMS order, and every box is one of UPM's aligned, checked boxes."""
     import wspct3d_tf.proposals.uvpm_module as um
-    from wspct3d_tf.data.dataset import KittiDataset
 
-    cfg = _small_cfg()
-    cfg.uvpm.candidates = "anchors"
-    keras.utils.set_random_seed(0)
-    proposer = um.make_uvpm_proposer(build_uvpm(cfg.uvpm), cfg)
-    ds = KittiDataset(synthetic_root, split=None)
-    xyz_map, plane, calib, shape = _frame(ds, ds.frame_ids[0], cfg)
+    cfg, proposer, (xyz_map, plane, calib, shape) = _anchor_proposer(synthetic_root)
     props = proposer.propose(xyz_map, plane, calib, shape)
     chain = proposer.upm.aligned_boxes(xyz_map, plane, calib, shape)
     centers, obj, _ = um.candidates(proposer.forward(proposer.pseudo_cloud(xyz_map, plane, calib)))
