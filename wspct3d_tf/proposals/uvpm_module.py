@@ -236,7 +236,6 @@ class UVPMProposer:
         """
         from wspct3d_tf.proposals.plane import plane_height_at
         from wspct3d_tf.proposals.upm import nms_2d
-        from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
 
         ucfg = self.upm.cfg
         t0 = time.perf_counter()
