@@ -234,10 +234,6 @@ class UVPMProposer:
         Returns:
             `Proposals` (possibly empty), best first; `score` as in the module doc (step 5).
         """
-        from wspct3d_tf.proposals.plane import plane_height_at
-        from wspct3d_tf.proposals.upm import nms_2d
-
-        ucfg = self.upm.cfg
         t0 = time.perf_counter()
         stamp: dict = {}
         anchors = self.upm.score_anchors(xyz_map, plane, calib)
@@ -250,8 +246,22 @@ class UVPMProposer:
         stamp["network"] = time.perf_counter() - t
         t = time.perf_counter()
         if self.cfg.candidates == "anchors":
-            return self._propose_anchors(out, anchors, xyz_map, plane, calib, image_shape, image,
-                                         rotation_provider, training, stamp, t, timings)
+            proposals = self._propose_anchors(out, anchors, xyz_map, plane, calib, image_shape, image,
+                                              rotation_provider, training)
+        else:
+            proposals = self._propose_votes(out, xyz_map, plane, calib, image_shape, image, rotation_provider,
+                                            training)
+        stamp["postprocess"] = time.perf_counter() - t
+        if timings is not None:
+            timings.update(stamp)
+        return proposals
+
+    def _propose_votes(self, out, xyz_map, plane, calib, image_shape, image, rotation_provider,
+                       training) -> Proposals:
+        """`uvpm.candidates = "clusters+seeds"` / "clusters" (module doc, steps 3-5): a box at every
+        candidate above the objectness threshold, rotated, aligned and checked."""
+        from wspct3d_tf.proposals.plane import plane_height_at
+
         centers, obj, rot_prob = candidates(out, self.cfg.candidates)
         keep = obj > self.objectness_threshold
         centers, obj, rot_prob = centers[keep], obj[keep], rot_prob[keep]
@@ -266,18 +276,16 @@ class UVPMProposer:
             boxes, checked = self.retry_faces(frame, boxes, checked, plane, calib, image_shape)
         dens, fit, ok, img_boxes = checked
         score = proposal_score(obj, dens, fit, votes, self.cfg.vote_scale)
-        boxes, score, dens, img_boxes = boxes[ok], score[ok], dens[ok], img_boxes[ok]
-        if not training and len(boxes):
-            sel = nms_2d(img_boxes, score, ucfg.nms_iou, ucfg.max_proposals)
-            boxes, score, dens, img_boxes = boxes[sel], score[sel], dens[sel], img_boxes[sel]
-        stamp["postprocess"] = time.perf_counter() - t
-        if timings is not None:
-            timings.update(stamp)
-        return self._proposals(boxes, score, dens, img_boxes, calib)
+        return self._proposals(boxes[ok], score[ok], dens[ok], img_boxes[ok], calib, training)
 
-    def _proposals(self, boxes, score, dens, img_boxes, calib) -> Proposals:
+    def _proposals(self, boxes, score, dens, img_boxes, calib, training: bool) -> Proposals:
+        """Checked boxes -> `Proposals`, best first; test mode: image-box NMS by `score` (UPM's IoU, cap)."""
+        from wspct3d_tf.proposals.upm import nms_2d
         from wspct3d_tf.proposals.xyz_map import boxes_to_map_boxes
 
+        if not training and len(boxes):
+            sel = nms_2d(img_boxes, score, self.upm.cfg.nms_iou, self.upm.cfg.max_proposals)
+            boxes, score, dens, img_boxes = boxes[sel], score[sel], dens[sel], img_boxes[sel]
         if len(boxes) == 0:
             return Proposals.empty()
         f = np.float32
@@ -287,25 +295,16 @@ class UVPMProposer:
             bottom_centers_velo=calib.rect_to_velo_points(boxes[:, Box3D.CENTER]).astype(f))
 
     def _propose_anchors(self, out, anchors, xyz_map, plane, calib, image_shape, image, rotation_provider,
-                         training, stamp, t, timings) -> Proposals:
+                         training) -> Proposals:
         """`uvpm.candidates = "anchors"` (module doc, step 3'): UPM's own aligned anchor boxes,
         each scored by the network's vote evidence at its centre."""
-        from wspct3d_tf.proposals.upm import nms_2d
-
         centers, obj, _ = candidates(out, "anchors")
         chain = self.upm.aligned_boxes(xyz_map, plane, calib, image_shape, image, rotation_provider, training,
                                        anchors=anchors)
         ok = chain.ok
         evidence = vote_evidence(chain.boxes[ok], centers, obj, self.cfg.evidence_radius)
         score = anchor_score(evidence, chain.density[ok], chain.fit[ok], chain.votes[ok])
-        boxes, dens, img_boxes = chain.boxes[ok], chain.density[ok], chain.image_boxes[ok]
-        if not training and len(boxes):
-            sel = nms_2d(img_boxes, score, self.upm.cfg.nms_iou, self.upm.cfg.max_proposals)
-            boxes, score, dens, img_boxes = boxes[sel], score[sel], dens[sel], img_boxes[sel]
-        stamp["postprocess"] = time.perf_counter() - t
-        if timings is not None:
-            timings.update(stamp)
-        return self._proposals(boxes, score, dens, img_boxes, calib)
+        return self._proposals(chain.boxes[ok], score, chain.density[ok], chain.image_boxes[ok], calib, training)
 
 
 CALIBRATION_SUFFIX = ".calibration.json"  # uvpm.keras -> uvpm.calibration.json (tools/train_uvpm.py)
