@@ -154,6 +154,31 @@ def test_pseudo_targets_teacher_and_standalone():
     pad = s.padded(4)
     assert pad["mask"].tolist() == [1, 1, 0, 0]
     np.testing.assert_allclose(pad["rotation_bins"][:2].sum(1), 1.0, rtol=1e-6)
+    assert len(s.ignore_centers) == 0 and pad["ignore_mask"].tolist() == [0, 0, 0, 0]  # stand-alone: no band
+
+
+def test_pseudo_targets_ignore_the_teachers_ambiguous_proposals():
+    """Teacher mode: proposals with s >= ignore_low that are not targets become ignore centres."""
+    cfg = tiny_uvpm_config()
+    boxes = np.zeros((4, 7), np.float32)
+    boxes[:, 0] = [0, 5, 10, 15]
+    boxes[:, 2] = [10, 20, 30, 40]
+    props = Proposals(boxes, np.ones(4, np.float32), np.array([0.5, 0.1, 0.35, 0.5], np.float32),
+                      np.zeros((4, 4), np.float32), np.zeros((4, 4), np.float32), np.zeros((4, 3), np.float32))
+    s = [0.9, 0.95, 0.5, 0.39]  # a target; confident but thin (D_c 0.1); in the band; below it
+    assert cfg.ignore_low == pytest.approx(0.4)  # VS3D's ambiguous band starts at 0.4
+    t = pseudo_targets(props, cfg, teacher_scores=s)
+    np.testing.assert_array_equal(t.centers[:, 0], [0])
+    np.testing.assert_array_equal(t.ignore_centers[:, 0], [5, 10])
+    pad = t.padded(3)
+    assert pad["ignore_mask"].tolist() == [1, 1, 0]
+    np.testing.assert_array_equal(pad["ignore_center"][:2], boxes[1:3, :3])
+    cfg.ignore_low = 0.5  # inclusive
+    np.testing.assert_array_equal(pseudo_targets(props, cfg, teacher_scores=s).ignore_centers[:, 0], [5, 10])
+    cfg.ignore_low = 0.6
+    np.testing.assert_array_equal(pseudo_targets(props, cfg, teacher_scores=s).ignore_centers[:, 0], [5])
+    cfg.ignore_low = 1.0  # off: every non-target is a negative
+    assert len(pseudo_targets(props, cfg, teacher_scores=s).ignore_centers) == 0
 
 
 def test_losses_hand_case():
@@ -177,6 +202,35 @@ def test_losses_hand_case():
     np.testing.assert_allclose(terms["center"], 0.5 * 0.4 ** 2, rtol=1e-4)
     np.testing.assert_allclose(terms["rotation"], np.log(16), rtol=1e-5)
     np.testing.assert_allclose(terms["total"], terms["vote"], rtol=1e-6)
+
+
+def test_losses_ignore_clusters_and_seeds_near_ambiguous_proposals():
+    """A far cluster and a seed next to an ignore centre get no objectness / vote-score loss;
+    a positive near one keeps its loss; with the ignore mask 0 nothing changes."""
+    cfg = tiny_uvpm_config(positive_distance=1.0, near_distance=1.0, far_distance=2.0)
+    f = np.float32
+    y = {"center": np.array([[[0, 0, 10], [0, 0, 0]]], f), "rotation_bins": np.full((1, 2, 16), 1 / 16, f),
+         "score": np.array([[1, 0]], f), "mask": np.array([[1, 0]], f),
+         "ignore_center": np.array([[[0, 0, 20], [0, 0, 10.5]]], f), "ignore_mask": np.array([[1, 1]], f)}
+    # seed 0 on the target (positive, also near the 2nd ignore centre), seed 1 at the 1st ignore centre,
+    # seed 2 far from everything; clusters likewise
+    pts = np.array([[[0.5, 0, 10], [0.3, 0, 20.2], [30, 0, 0]]], f)
+    vlog = np.array([[2.0, 3.0, -1.0]], f)
+    olog = np.array([[1.0, 4.0, -0.5]], f)
+    pred = {"seed_xyz": pts, "seed_mask": np.ones((1, 3), f), "vote_xyz": pts, "vote_score_logits": vlog,
+            "cluster_xyz": pts, "cluster_mask": np.ones((1, 3), f), "center": pts,
+            "objectness_logits": olog, "rotation_logits": np.zeros((1, 3, 16), f)}
+
+    def bce(label, logit):
+        return np.log1p(np.exp(-logit)) if label else np.log1p(np.exp(logit))
+
+    terms = {k: float(v) for k, v in uvpm_losses(pred, y, cfg).items()}
+    np.testing.assert_allclose(terms["vote_score"], (bce(1, 2.0) + bce(0, -1.0)) / 2, rtol=1e-5)
+    np.testing.assert_allclose(terms["objectness"], (bce(1, 1.0) + bce(0, -0.5)) / 2, rtol=1e-5)
+    y["ignore_mask"] = np.zeros((1, 2), f)  # no ambiguous proposal: the middle ones are negatives again
+    terms = {k: float(v) for k, v in uvpm_losses(pred, y, cfg).items()}
+    np.testing.assert_allclose(terms["vote_score"], (bce(1, 2.0) + bce(0, 3.0) + bce(0, -1.0)) / 3, rtol=1e-5)
+    np.testing.assert_allclose(terms["objectness"], (bce(1, 1.0) + bce(0, 4.0) + bce(0, -0.5)) / 3, rtol=1e-5)
 
 
 def test_trainer_fit_reduces_loss(rng):
@@ -378,6 +432,33 @@ def test_prepare_frame_teacher_mode(synthetic_root):
     c = ex["t_center"][0]
     ry = local_to_rotation_y(0.25, c[0], c[2])
     np.testing.assert_allclose(ex["t_rotation_bins"][0], soft_bin_target(ry), rtol=1e-5, atol=1e-6)
+    # the unsure proposals (score 0.5 >= ignore_low) are ignore centres, the partial car (0.3) is not
+    from wspct3d_tf.proposals.recall import frame_inputs
+    from wspct3d_tf.proposals.upm import UPM
+
+    image = ds.image(fid)
+    n = len(UPM(cfg.upm, cfg.xyz_map).propose(*frame_inputs(ds, fid, cfg), image.shape[:2], image=image,
+                                               rotation_provider=_FakeTeacher(), training=False))
+    assert n > 2 and int(ex["t_ignore_mask"].sum()) == min(n - 2, cfg.uvpm.max_targets)
+
+
+def test_prepare_frame_cache_is_rebuilt_for_an_older_format_or_another_ignore_band(synthetic_root, tmp_path):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.training.uvpm_trainer import prepare_frame
+
+    cfg = _small_cfg()
+    ds = KittiDataset(synthetic_root, split=None)
+    fid = ds.frame_ids[0]
+    ex = prepare_frame(ds, fid, cfg, teacher=_FakeTeacher(), cache_dir=tmp_path)
+    path = next(tmp_path.rglob(f"{fid}.npz"))
+    assert int(ex["t_ignore_mask"].sum()) > 0
+    cfg.uvpm.ignore_low = 1.0  # another band: rebuilt, not read back
+    assert int(prepare_frame(ds, fid, cfg, teacher=_FakeTeacher(), cache_dir=tmp_path)["t_ignore_mask"].sum()) == 0
+    with np.load(path) as z:  # an example cached before the ignore band existed
+        old = {k: z[k] for k in z.files if k not in ("t_ignore_center", "t_ignore_mask", "ignore_low")}
+    np.savez(path, **old)
+    again = prepare_frame(ds, fid, cfg, teacher=_FakeTeacher(), cache_dir=tmp_path)
+    assert "t_ignore_mask" in again and "t_ignore_mask" in np.load(path).files
 
 
 # --------------------------------------------------------------------------- issue 14: rotate-and-align, tracing,

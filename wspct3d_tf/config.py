@@ -132,9 +132,9 @@ class UVPMConfig:
     objectness_threshold: float = -1.0    # keep clusters above; < 0 = the value calibrated on the training
     # ^ frames (label-free, `uvpm_trainer.calibrate_objectness`), stored beside the model (uvpm.calibration.json)
     objectness_quantile: float = 0.1      # calibration: keep 90% of the training clusters near a pseudo target (ours)
-    candidates: str = "clusters+seeds"    # boxes at the vote clusters and every seed's vote; "anchors": UPM's aligned
-    # ^ boxes re-ranked by the vote evidence (better raw proposals, the student no better in one 3-seed round);
-    # ^ "clusters" (ours, issue 14, docs/results.md)
+    candidates: str = "anchors"           # UPM's aligned boxes re-ranked by the vote evidence (raw AP >= UPM's,
+    # ^ fifteenth session); "clusters+seeds": boxes at the vote clusters and every seed's vote (the default until
+    # ^ then); "clusters": the clusters only (ours, issue 14, docs/results.md)
     evidence_radius: float = 1.0          # m; "anchors" candidates: a box's evidence = best vote within (ours)
     vote_scale: float = 4.0               # score's vote support 1 - exp(-votes / 4) (ours, issue 14)
     rotation_source: str = "geometric"    # initial yaw of the voted centres before rotate-and-align: "geometric"
@@ -148,6 +148,9 @@ class UVPMConfig:
     teacher_threshold: float = 0.7        # teacher score s > 0.7 = confident car (VS3D positives)
     standalone_density: float = 0.3       # no teacher: UPM proposals with D_c >= 0.3 are targets (ours)
     teacher_min_density: float = 0.3      # teacher mode: targets also need D_c >= 0.3 (precision 0.58 -> 0.76, issue 14)
+    ignore_low: float = 0.4               # teacher mode: proposals with s >= 0.4 that are not targets are ignored (no
+    # ^ objectness / vote-score loss near them), not negatives: VS3D's ambiguous band 0.4-0.7; 1.0 = off (ours, issue 14:
+    # ^ 62% of the near cars of 40 train frames lay > 2 m from every target, 46 of their 68 proposals at s 0.4-0.7)
     score_mu: float = 0.70                # objectness target = rectified teacher score (VS3D mu)
     score_sigma: float = 0.15             # (VS3D sigma)
     vote_weight: float = 1.0              # VoteNet loss weights: vote 1, objectness 0.5, box 1

@@ -5,8 +5,8 @@ Reads `label_2` (evaluation only; no training path imports this module).
 * `compare_modules`: both modules on the same frames in the same run (interleaved):
   recall of near cars at BEV IoU 0.3 within the top k proposals of each frame (both
   return proposals best first: UPM in its NMS order votes x D_c x fit, UVPM by its score:
-  with `uvpm.candidates: clusters+seeds` (default) (objectness x D_c x fit x vote support)^(1/4),
-  with `anchors` UPM's order x the vote evidence), raw AP (the proposals as detections,
+  with `uvpm.candidates: anchors` (default) UPM's order x the vote evidence, with
+  `clusters+seeds` (objectness x D_c x fit x vote support)^(1/4)), raw AP (the proposals as detections,
   each ranked by its own label-free `score`, as `inference.ablation.proposals_row`) and the
   seconds of `propose` per frame (wall and process CPU).
 * `pseudo_target_precision`: share of each pseudo-target source's targets within 1 m

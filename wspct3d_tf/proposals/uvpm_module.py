@@ -23,15 +23,15 @@ Pipeline for one frame (DESIGN.md 4.2):
    the rotation alignment searches only +-0.12 rad. At 0.8 it moved recall at 20
    proposals by +2, +2 and -2 cars on three synthetic frame sets (issue 14,
    docs/results.md), so it is not the default.
-3'. `uvpm.candidates = "anchors"` (ours, an option, issue 14; the paper: UVPM "selects preset anchors of
-   the highest quality"): the boxes are UPM's own, every anchor above the threshold rotated,
+3'. `uvpm.candidates = "anchors"` (ours, the default since the fifteenth session, issue 14; the
+   paper: UVPM "selects preset anchors of the highest quality"): the boxes are UPM's own, every anchor above the threshold rotated,
    aligned, merged and checked (`UPM.aligned_boxes`, shared), and the network only re-ranks
    them: score = votes x D_c x fit (UPM's NMS order) x the vote evidence at the box (the
    largest objectness of the clusters and seeds' votes within `uvpm.evidence_radius` m,
    `vote_evidence`), then the image-box NMS. Steps 4-5 below do not apply. With evidence 1
    everywhere it is UPM exactly; the product was picked on the demo folders' *training* frames
    against (evidence x D_c x fit x vote support)^(1/4) and square-root / floored weights
-   (docs/results.md, issue 14).
+   (docs/results.md, issue 14). Steps 3-5 are `clusters+seeds` / `clusters`, an option.
 5. Score (label-free, `proposal_score`) = (objectness x D_c x face fit x vote support)^(1/4),
    vote support = 1 - exp(-votes / 4), votes = candidates merged onto the box: the network's
    evidence that it is a car, UPM's evidence that the box is well aligned, and how many
@@ -63,7 +63,7 @@ def candidates(out: dict, which: str = "clusters+seeds") -> tuple[np.ndarray, np
     """Box candidates from one frame's network outputs (batch axis removed).
 
     "clusters": the K vote clusters' centres with their objectness and rotation bins.
-    "clusters+seeds" (default, ours): also every valid seed's vote (the anchor moved to
+    "clusters+seeds" (ours): also every valid seed's vote (the anchor moved to
     the centre it votes for) with its vote score (the 4th voting channel, sigmoid) and a
     uniform rotation distribution: the 64 clusters alone left near cars uncovered (recall
     at 20 proposals 0.62 on synthetic val, issue 14), the votes cover every object with

@@ -21,6 +21,12 @@ rules are ours and all thresholds are `UVPMConfig` values):
   `positive_distance` of a target.
 * Objectness: clusters whose (vote) centre lies within `near_distance` of a target are
   positive with target s', beyond `far_distance` negative (target 0), between: ignored.
+* Ambiguous proposals (teacher mode, ours): proposals the teacher scores s >= `ignore_low`
+  (0.4, VS3D's ambiguous band 0.4-0.7) that are not targets are neither: clusters within
+  `far_distance` of one and seeds within `positive_distance` of one get no objectness /
+  vote-score loss (unless positive). Without it every car the teacher is unsure of was a
+  negative: 62% of the near cars of 40 synthetic train frames lay > 2 m from every target,
+  and 46 of the 68 with a proposal had s in 0.4-0.7 (labels read for that count only).
 * Centre: positive clusters regress the predicted centre to the nearest target (Huber).
 * Rotation: positive clusters, cross-entropy against the soft 16-bin target of the
   target's rotation (geometry.angles.soft_bin_target, exp(-d^2 / (2 * 0.1)); ours: VS3D's rot_to_prob
@@ -49,7 +55,7 @@ from wspct3d_tf.proposals.types import Proposals
 
 log = logging.getLogger(__name__)
 
-TARGET_KEYS = ("center", "rotation_bins", "score", "mask")
+TARGET_KEYS = ("center", "rotation_bins", "score", "mask", "ignore_center", "ignore_mask")
 INPUT_KEYS = ("xyz", "features", "mask")
 
 
@@ -70,18 +76,22 @@ class PseudoTargets:
         centers: [T, 3] float32 aligned bottom centres (camera frame).
         rotations: [T] float32 rotation_y.
         scores: [T] float32 objectness targets in [0, 1].
+        ignore_centers: [I, 3] float32 centres of ambiguous proposals (neither positive nor
+            negative; module doc), empty by default.
     """
 
     centers: np.ndarray
     rotations: np.ndarray
     scores: np.ndarray
+    ignore_centers: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
     def __len__(self) -> int:
         return len(self.centers)
 
     def padded(self, max_targets: int, bins: int = 16, variance: float = 0.1) -> dict:
         """Fixed-shape arrays {"center" [T', 3], "rotation_bins" [T', n], "score" [T'],
-        "mask" [T']} with T' = max_targets (the highest-scoring targets if more)."""
+        "mask" [T'], "ignore_center" [T', 3], "ignore_mask" [T']} with T' = max_targets (the
+        highest-scoring targets if more; the first T' ambiguous centres)."""
         order = np.argsort(-self.scores, kind="stable")[:max_targets]
         k = len(order)
         out = {"center": np.zeros((max_targets, 3), np.float32),
@@ -91,6 +101,10 @@ class PseudoTargets:
         out["rotation_bins"][:k] = soft_bin_target(self.rotations[order], bins, variance)
         out["score"][:k] = self.scores[order]
         out["mask"][:k] = 1.0
+        ign = np.asarray(self.ignore_centers, np.float32).reshape(-1, 3)[:max_targets]
+        out["ignore_center"] = np.zeros((max_targets, 3), np.float32)
+        out["ignore_center"][:len(ign)] = ign
+        out["ignore_mask"] = (np.arange(max_targets) < len(ign)).astype(np.float32)
         return out
 
 
@@ -119,16 +133,18 @@ def pseudo_targets(proposals: Proposals, cfg: UVPMConfig, teacher_scores=None,
         # 58% of its confident proposals, together with D_c >= 0.3 for 76% (issue 14)
         keep = (s > cfg.teacher_threshold) & (np.asarray(proposals.density, np.float64) >= cfg.teacher_min_density)
         score = rectify_score(s, cfg.score_mu, cfg.score_sigma)
+        ignore = ~keep & (s >= cfg.ignore_low)
     else:
         keep = np.asarray(proposals.density, np.float64) >= cfg.standalone_density
         score = np.ones(len(boxes))
+        ignore = np.zeros(len(boxes), bool)
     rot = boxes[:, Box3D.RY].copy()
     if teacher_local is not None:
         loc = np.asarray(teacher_local, np.float64).reshape(-1)
         rot = local_to_rotation_y(loc, boxes[:, Box3D.X], boxes[:, Box3D.Z])
     f = np.float32
     return PseudoTargets(boxes[keep][:, Box3D.CENTER].astype(f), rot[keep].astype(f),
-                         np.clip(score[keep], 0, 1).astype(f))
+                         np.clip(score[keep], 0, 1).astype(f), boxes[ignore][:, Box3D.CENTER].astype(f))
 
 
 # --------------------------------------------------------------------------- losses
@@ -162,7 +178,8 @@ def uvpm_losses(y_pred: dict, y: dict, cfg: UVPMConfig) -> dict:
     Args:
         y_pred: the network's output dict (models/uvpm.py).
         y: padded targets {"center" [B, T, 3], "rotation_bins" [B, T, n], "score" [B, T],
-            "mask" [B, T]}.
+            "mask" [B, T]}, optionally "ignore_center" [B, I, 3] / "ignore_mask" [B, I]
+            (ambiguous proposals: no objectness / vote-score loss near them unless positive).
         cfg: weights and distances.
 
     Returns:
@@ -178,14 +195,22 @@ def uvpm_losses(y_pred: dict, y: dict, cfg: UVPMConfig) -> dict:
     seed_target = ops.einsum("bmt,btc->bmc", oh_seed, tc)  # [B, M, 3]
     vote_l1 = ops.sum(ops.abs(y_pred["vote_xyz"] - seed_target), axis=-1)  # [B, M]
     vote = ops.sum(vote_l1 * pos_seed) / ops.maximum(ops.sum(pos_seed), 1.0)
+    if "ignore_mask" in y:
+        ic, im = ops.cast(y["ignore_center"], "float32"), ops.cast(y["ignore_mask"], "float32")
+        seed_w = seed_mask * ops.maximum(pos_seed, ops.cast(_nearest_target(seed_xyz, ic, im)[0]
+                                                            >= cfg.positive_distance, "float32"))
+    else:
+        seed_w = seed_mask
     vs = _bce(pos_seed, y_pred["vote_score_logits"])
-    vote_score = ops.sum(vs * seed_mask) / ops.maximum(ops.sum(seed_mask), 1.0)
+    vote_score = ops.sum(vs * seed_w) / ops.maximum(ops.sum(seed_w), 1.0)
 
     # clusters
     cxyz, cmask = y_pred["cluster_xyz"], y_pred["cluster_mask"]  # [B, K, 3], [B, K]
     d_cl, oh_cl = _nearest_target(cxyz, tc, tmask)
     pos = ops.cast(d_cl < cfg.near_distance, "float32") * cmask
     neg = ops.cast(d_cl > cfg.far_distance, "float32") * cmask
+    if "ignore_mask" in y:
+        neg = neg * ops.cast(_nearest_target(cxyz, ic, im)[0] > cfg.far_distance, "float32")
     cl_score = ops.einsum("bkt,bt->bk", oh_cl, tscore)  # [B, K]
     obj = _bce(pos * cl_score, y_pred["objectness_logits"])
     objectness = ops.sum(obj * (pos + neg)) / ops.maximum(ops.sum(pos + neg), 1.0)
@@ -278,8 +303,8 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
 
     Returns:
         {"xyz" [N, 3], "features" [N, 58], "mask" [N], "t_center" [T, 3],
-         "t_rotation_bins" [T, n], "t_score" [T], "t_mask" [T]} float32, plus
-        "num_targets" (int).
+         "t_rotation_bins" [T, n], "t_score" [T], "t_mask" [T], "t_ignore_center" [T, 3],
+        "t_ignore_mask" [T]} float32, plus "num_targets" (int).
     """
     from wspct3d_tf.proposals.plane import ground_plane
     from wspct3d_tf.proposals.upm import UPM
@@ -292,9 +317,12 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
     if path is not None and path.is_file():
         try:
             with np.load(path, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
+                ex = {k: z[k] for k in z.files}
         except (OSError, ValueError) as e:
             raise DataFormatError(path, f"corrupt UVPM frame cache ({e}); delete it to rebuild") from None
+        if all(f"t_{k}" in ex for k in TARGET_KEYS) and float(ex.get("ignore_low", -1)) == _ignore_low_tag(cfg):
+            return ex
+        log.info("rebuilding the UVPM frame cache of %s (older target format or uvpm.ignore_low)", frame_id)
     upm = upm or UPM(cfg.upm, cfg.xyz_map)
     u = cfg.uvpm
     calib = dataset.calib(frame_id)
@@ -325,10 +353,16 @@ def prepare_frame(dataset, frame_id: str, cfg: Config, upm=None, teacher=None,
     pad = targets.padded(u.max_targets, u.rotation_bins, u.rotation_variance)
     ex = {"xyz": cloud.xyz, "features": cloud.features, "mask": cloud.mask,
           "t_center": pad["center"], "t_rotation_bins": pad["rotation_bins"], "t_score": pad["score"],
-          "t_mask": pad["mask"], "num_targets": np.int64(len(targets))}
+          "t_mask": pad["mask"], "t_ignore_center": pad["ignore_center"], "t_ignore_mask": pad["ignore_mask"],
+          "num_targets": np.int64(len(targets)), "ignore_low": np.float32(_ignore_low_tag(cfg))}
     if path is not None:
         atomic_save_npz(path, **ex)
     return ex
+
+
+def _ignore_low_tag(cfg: Config) -> float:
+    """The `uvpm.ignore_low` a cached example was made with (float32, as stored)."""
+    return float(np.float32(cfg.uvpm.ignore_low))
 
 
 KITTI_IMAGE_SHAPE = (375, 1242)  # (H, W) of KITTI's colour images, used when image_2 is absent
