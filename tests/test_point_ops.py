@@ -41,13 +41,15 @@ def test_fps_hand_case():
     assert idx.tolist() == [[0, 4, 2]]
 
 
+@pytest.mark.parametrize("jit", [True, False])
 @pytest.mark.parametrize("n,s", [(64, 16), (37, 37)])
-def test_fps_matches_numpy_with_mask(rng, n, s):
+def test_fps_matches_numpy_with_mask(rng, n, s, jit):
+    """The XLA loop (the default) and the plain graph loop pick the same points as NumPy."""
     xyz = rng.normal(size=(2, n, 3)).astype(np.float32)
     mask = np.ones((2, n), np.float32)
     mask[1, : n // 3] = 0  # first valid point is not index 0
     mask[1, -5:] = 0
-    got = farthest_point_sample(xyz, s, mask).numpy()
+    got = farthest_point_sample(xyz, s, mask, jit=jit).numpy()
     for b in range(2):
         np.testing.assert_array_equal(got[b], np_fps(xyz[b], s, mask[b]))
     assert mask[1][got[1]].all()  # never a padded point (enough valid points)

@@ -3,7 +3,8 @@
 No custom compiled ops (unlike the CUDA kernels of PointNet++ / VoteNet): everything is
 `tf.while_loop`, `tf.map_fn`, `tf.math.top_k` and `tf.gather(..., batch_dims=1)`, so the
 ops run on CPU, inside `tf.function` and in a saved Keras model, with static or dynamic
-point counts. Every op is batched: points are [B, N, 3].
+point counts. Every op is batched: points are [B, N, 3]. FPS's sequential loop runs as an
+XLA cluster (`jit_compile`, part of every TensorFlow build, CPU and GPU).
 
 Padding: a `mask` [B, N] (1 = valid point, 0 = padding) keeps padded points out of every
 result: FPS never picks them while a valid point is unpicked, ball query never returns
@@ -36,7 +37,7 @@ def _valid_mask(xyz: tf.Tensor, mask) -> tf.Tensor:
     return mask
 
 
-def farthest_point_sample(xyz, npoint: int, mask=None) -> tf.Tensor:
+def farthest_point_sample(xyz, npoint: int, mask=None, jit: bool = True) -> tf.Tensor:
     """Farthest point sampling (PointNet++), starting from the first valid point.
 
     Each step picks the point with the largest squared distance to the set picked so far
@@ -47,12 +48,20 @@ def farthest_point_sample(xyz, npoint: int, mask=None) -> tf.Tensor:
         xyz: [B, N, 3] float32 points.
         npoint: S, number of samples (a Python int).
         mask: optional [B, N] (bool or 0/1 float), 1 = valid.
+        jit: run the sequential loop as one XLA cluster (the same indices, tested): in
+            plain graph mode each of the S steps costs about 50 us of op dispatch, so the
+            UVPM network's ~1000 FPS steps were 2/3 of its CPU forward (ours, issue 14).
 
     Returns:
         [B, S] int32 indices into N.
     """
     xyz = tf.convert_to_tensor(xyz, tf.float32)  # [B, N, 3]
     valid = _valid_mask(xyz, mask)  # [B, N]
+    return (_fps_loop_xla if jit else _fps_loop)(xyz, valid, int(npoint))
+
+
+def _fps_loop(xyz: tf.Tensor, valid: tf.Tensor, npoint: int) -> tf.Tensor:
+    """The FPS loop of `farthest_point_sample` on [B, N, 3] points and their [B, N] bool mask."""
     start = tf.argmax(tf.cast(valid, tf.int32), axis=1, output_type=tf.int32)  # [B]
     # invalid points get -1 so argmax never prefers them over a valid one (distances >= 0)
     min_d = tf.where(valid, tf.fill(tf.shape(valid), _BIG), -tf.ones(tf.shape(valid)))  # [B, N]
@@ -68,6 +77,9 @@ def farthest_point_sample(xyz, npoint: int, mask=None) -> tf.Tensor:
 
     _, _, _, out = tf.while_loop(lambda i, *_: i < npoint, body, (tf.constant(0), start, min_d, out))
     return tf.transpose(out.stack())  # [B, S]
+
+
+_fps_loop_xla = tf.function(_fps_loop, jit_compile=True)
 
 
 def gather_points(values, idx) -> tf.Tensor:
