@@ -149,6 +149,19 @@ def pseudo_targets(proposals: Proposals, cfg: UVPMConfig, teacher_scores=None,
 
 # --------------------------------------------------------------------------- losses
 
+def _bev_sq_dist(points, centers, tmask):
+    """[B, P, T] squared BEV distances of points [B, P, 3] to centres [B, T, 3]; 1e10 where
+    tmask [B, T] is 0 (padding)."""
+    dx = points[:, :, None, 0] - centers[:, None, :, 0]
+    dz = points[:, :, None, 2] - centers[:, None, :, 2]
+    return ops.where(tmask[:, None, :] > 0.5, dx * dx + dz * dz, 1e10)
+
+
+def _nearest_distance(points, centers, tmask):
+    """[B, P] BEV distance of each point to its nearest centre (1e5 when there is none)."""
+    return ops.sqrt(ops.min(_bev_sq_dist(points, centers, tmask), axis=-1))
+
+
 def _nearest_target(points, centers, tmask):
     """BEV nearest target of each point.
 
@@ -158,10 +171,7 @@ def _nearest_target(points, centers, tmask):
     Returns:
         dist [B, P] BEV distance (1e5 when the frame has no target), onehot [B, P, T].
     """
-    dx = points[:, :, None, 0] - centers[:, None, :, 0]
-    dz = points[:, :, None, 2] - centers[:, None, :, 2]
-    d2 = dx * dx + dz * dz  # [B, P, T]
-    d2 = ops.where(tmask[:, None, :] > 0.5, d2, 1e10)
+    d2 = _bev_sq_dist(points, centers, tmask)  # [B, P, T]
     idx = ops.argmin(d2, axis=-1)  # [B, P]
     onehot = ops.one_hot(idx, ops.shape(centers)[1])  # [B, P, T]
     return ops.sqrt(ops.min(d2, axis=-1)), onehot
@@ -195,12 +205,13 @@ def uvpm_losses(y_pred: dict, y: dict, cfg: UVPMConfig) -> dict:
     seed_target = ops.einsum("bmt,btc->bmc", oh_seed, tc)  # [B, M, 3]
     vote_l1 = ops.sum(ops.abs(y_pred["vote_xyz"] - seed_target), axis=-1)  # [B, M]
     vote = ops.sum(vote_l1 * pos_seed) / ops.maximum(ops.sum(pos_seed), 1.0)
-    if "ignore_mask" in y:
-        ic, im = ops.cast(y["ignore_center"], "float32"), ops.cast(y["ignore_mask"], "float32")
-        seed_w = seed_mask * ops.maximum(pos_seed, ops.cast(_nearest_target(seed_xyz, ic, im)[0]
-                                                            >= cfg.positive_distance, "float32"))
-    else:
-        seed_w = seed_mask
+    # ambiguous proposals (module doc): [B, I, 3] centres and their mask, or None
+    ignore = ((ops.cast(y["ignore_center"], "float32"), ops.cast(y["ignore_mask"], "float32"))
+              if "ignore_mask" in y else None)
+    seed_w = seed_mask
+    if ignore is not None:
+        far_from_ignored = ops.cast(_nearest_distance(seed_xyz, *ignore) >= cfg.positive_distance, "float32")
+        seed_w = seed_mask * ops.maximum(pos_seed, far_from_ignored)
     vs = _bce(pos_seed, y_pred["vote_score_logits"])
     vote_score = ops.sum(vs * seed_w) / ops.maximum(ops.sum(seed_w), 1.0)
 
@@ -209,8 +220,8 @@ def uvpm_losses(y_pred: dict, y: dict, cfg: UVPMConfig) -> dict:
     d_cl, oh_cl = _nearest_target(cxyz, tc, tmask)
     pos = ops.cast(d_cl < cfg.near_distance, "float32") * cmask
     neg = ops.cast(d_cl > cfg.far_distance, "float32") * cmask
-    if "ignore_mask" in y:
-        neg = neg * ops.cast(_nearest_target(cxyz, ic, im)[0] > cfg.far_distance, "float32")
+    if ignore is not None:
+        neg = neg * ops.cast(_nearest_distance(cxyz, *ignore) > cfg.far_distance, "float32")
     cl_score = ops.einsum("bkt,bt->bk", oh_cl, tscore)  # [B, K]
     obj = _bce(pos * cl_score, y_pred["objectness_logits"])
     objectness = ops.sum(obj * (pos + neg)) / ops.maximum(ops.sum(pos + neg), 1.0)
