@@ -22,7 +22,7 @@ from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import read_image, read_labels, write_image
 from wspct3d_tf.errors import CheckpointError, ConfigError, MissingDataError
-from wspct3d_tf.inference.detect_tool import detect_frames
+from wspct3d_tf.inference.detect_tool import RawFrameSource, detect_frames
 from wspct3d_tf.inference.detector import Detector, load_student
 
 FRAME = "000003"  # one car at 13 m
@@ -383,6 +383,51 @@ def test_damaged_cache_entries_are_rebuilt_with_a_warning(syn_root, student, tmp
     assert "rebuilding" in text
     np.testing.assert_allclose(got.score, want.score, atol=1e-6)
     assert fc.plane_path(fid).is_file()  # rebuilt
+
+
+# --- a cache folder used with another data root whose frame ids collide is an error, not stale maps
+
+def test_cache_of_other_data_with_the_same_frame_ids_is_an_error_naming_both(syn_root, student, tmp_path, capsys):
+    from distill_stubs import prepare_cache
+    from wspct3d_tf.errors import DataFormatError
+    from wspct3d_tf.proposals.cache import FrameCache
+
+    cfg = _cfg()
+    cache_dir = tmp_path / "cache"
+    ids = prepare_cache(syn_root, cache_dir, cfg, split="val", modes=("test",))
+    fid = ids[0]
+    assert FrameCache(cache_dir).source_path(fid).is_file()  # recorded on the first write
+    copy = tmp_path / "copy"  # the same files under another path: the cache stays valid
+    shutil.copytree(syn_root, copy)
+    ds_copy = KittiDataset(copy, split="val")
+    want = Detector(student, cfg, cache_dir=cache_dir).detect_frame(ds_copy, fid)
+    other = tmp_path / "other"  # other data, the same frame ids (the KITTI sample against the demo's cache)
+    shutil.copytree(syn_root, other)
+    velo = other / "training" / "velodyne"
+    src = sorted(velo.glob("*.bin"))
+    a, b = velo / f"{fid}.bin", next(p for p in src if p.stem != fid)
+    a.write_bytes(b.read_bytes())
+    ds_other = KittiDataset(other, split="val")
+    with pytest.raises(DataFormatError, match=rf"{fid}.*other data.*data.cache_dir"):
+        Detector(student, cfg, cache_dir=cache_dir).detect_frame(ds_other, fid)
+    raw = RawFrameSource(a, other / "training" / "calib" / f"{fid}.txt")  # a loose .bin whose stem collides
+    with pytest.raises(DataFormatError, match="other data"):
+        Detector(student, cfg, cache_dir=cache_dir).detect_frame(raw, fid)
+    args = ["prepare-data", "--data-root", str(other), "--split", "val", "--modes", "test",
+            "--cache-dir", str(cache_dir), "--quiet"]
+    from wspct3d_tf.cli import main as main_cli
+
+    assert main_cli.main(args) == 1
+    line = _one_line(capsys.readouterr().err)
+    assert str(FrameCache(cache_dir).source_path(fid)) in line and "data.cache_dir" in line
+    # nothing was lost: the cache still serves its own data, and a fresh folder serves the other
+    got = Detector(student, cfg, cache_dir=cache_dir).detect_frame(ds_copy, fid)
+    np.testing.assert_array_equal(got.score, want.score)
+    Detector(student, cfg, cache_dir=tmp_path / "fresh").detect_frame(ds_other, fid)
+    # a cache written before fingerprints existed (no sources/) is read as before
+    shutil.rmtree(cache_dir / "sources")
+    old = Detector(student, cfg, cache_dir=cache_dir).detect_frame(ds_other, fid)
+    np.testing.assert_array_equal(old.score, want.score)  # its (stale) entries, unchecked
 
 
 # --- item 4: export stages inside the target (no cross-device rename); write errors are one line

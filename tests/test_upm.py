@@ -375,8 +375,8 @@ def test_prepare_data_resumes_and_never_reads_labels(kitti_sample, tmp_path, mon
     files = sorted(p for p in cache.rglob("*") if p.is_file())
     names = {p.relative_to(cache).as_posix() for p in files}
     assert {"xyz_map/000003.npy", "planes/000004.txt", "proposals_upm_train/000003.npz",
-            "proposals_upm_test/000004.npz"} <= names
-    assert len(files) == 8 and not list(cache.rglob("*.tmp"))
+            "proposals_upm_test/000004.npz", "sources/000003.txt", "sources/000004.txt"} <= names
+    assert len(files) == 10 and not list(cache.rglob("*.tmp"))  # map, plane, 2 proposals, source: x 2 frames
     stamps = {p: p.stat().st_mtime_ns for p in files}
     assert main(args) == 0  # second run: everything skipped, nothing rewritten
     assert {p: p.stat().st_mtime_ns for p in files} == stamps

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         cache = None
         if not args.no_cache:
             cdir = default_cache_dir(args.data_root, args.cache_dir or cfg.data.cache_dir)
-            cache = FrameCache(cdir) if (args.cache_dir or cdir.is_dir()) else None
+            cache = FrameCache(cdir, source=ds) if (args.cache_dir or cdir.is_dir()) else None
         ids = ds.frame_ids[: args.max_frames] if args.max_frames else ds.frame_ids
         res = proposal_recall(ds, cfg, args.module, cache, args.mode, ids, args.near_distance, args.near_points,
                               show_progress=True)

@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
             from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
             from wspct3d_tf.proposals.uvpm_module import cache_uvpm_proposals, make_uvpm_proposer
 
-            cache = FrameCache(default_cache_dir(args.data_root, args.proposal_cache or cfg.data.cache_dir))
+            cache = FrameCache(default_cache_dir(args.data_root, args.proposal_cache or cfg.data.cache_dir),
+                               source=KittiDataset(args.data_root, split=None))
             proposer = make_uvpm_proposer(res["model_path"], cfg)
             for split in args.write_proposals.split(","):
                 ds = KittiDataset(args.data_root, split=split.strip())

@@ -717,7 +717,7 @@ def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: st
         labels = ds.labels(fid)
         if style == "proposals":
             boxes, c, f, a = proposal_crop_boxes(labels, image.shape[:2], rng, pcfg,
-                                                 _cached_proposal_boxes(proposal_cache, proposal_module, fid),
+                                                 _cached_proposal_boxes(proposal_cache, proposal_module, fid, ds),
                                                  classes)
         else:
             is_car = np.isin(labels.type, list(classes))
@@ -746,13 +746,13 @@ def generate_crops_from_scenes(data_root: str | Path, out: str | Path, split: st
     return load_crop_index(out)
 
 
-def _cached_proposal_boxes(cache, module: str, frame_id: str):
-    """Image boxes of a frame's cached training-mode proposals (None without a cache)."""
+def _cached_proposal_boxes(cache, module: str, frame_id: str, dataset):
+    """Image boxes of a frame's cached training-mode proposals of `dataset` (None without a cache)."""
     if cache is None:
         return None
     from wspct3d_tf.proposals.cache import FrameCache
 
-    props = FrameCache(cache).load_proposals(module, "train", frame_id)
+    props = FrameCache(cache, source=dataset).load_proposals(module, "train", frame_id)
     if props is None:
         raise MissingDataError(f"proposals not cached: {FrameCache(cache).proposals_path(module, 'train', frame_id)} "
                                "(run tools/prepare_data.py before cutting crops at proposals)")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from wspct3d_tf.errors import DataFormatError, MissingDataError
 log = logging.getLogger(__name__)
 
 REQUIRED_FOLDERS = ("velodyne", "calib")
+FINGERPRINT_BYTES = 1 << 18  # 256 KiB of the cloud: ~16k points, enough to tell two scans apart
 
 
 class KittiDataset:
@@ -120,9 +122,29 @@ class KittiDataset:
         p = self.path("planes", frame_id, ".txt")
         return read_plane(p) if p.is_file() else None
 
+    def source_fingerprint(self, frame_id: str) -> str:
+        """What the frame's derived data were built from (`frame_fingerprint`)."""
+        return frame_fingerprint(self.path("velodyne", frame_id, ".bin"), self.path("calib", frame_id, ".txt"))
+
     def labels(self, frame_id: str) -> ObjectLabels:
         """Ground-truth objects. Evaluation and diagnostics only; never training."""
         return read_labels(self.path("label_2", frame_id, ".txt"), allow_score=False)
+
+
+def frame_fingerprint(velodyne_path: str | Path, calib_path: str | Path) -> str:
+    """What a frame's derived data (XYZ map, plane, proposals) were built from, in a short string:
+    the velodyne file's size and CRC-32 of its first `FINGERPRINT_BYTES`, and the calib file's CRC-32.
+    Content, not paths: a copied data root keeps its cache; another root's frame of the same id does not
+    (`proposals.cache.FrameCache` compares it). Well under a millisecond a frame."""
+    velo, calib = Path(velodyne_path), Path(calib_path)
+    try:
+        with open(velo, "rb") as f:
+            head = f.read(FINGERPRINT_BYTES)
+        size = velo.stat().st_size
+        calib_crc = zlib.crc32(calib.read_bytes())
+    except FileNotFoundError as e:
+        raise MissingDataError(f"file not found: {e.filename}") from None
+    return f"velodyne {size} {zlib.crc32(head):08x} calib {calib_crc:08x}"
 
 
 def read_split(path: str | Path) -> list[str]:

@@ -280,8 +280,10 @@ def diagnose(dataset, cache: str | Path, cfg: Config, module: str | None = None,
         from wspct3d_tf.inference.detector import Detector
 
         det = Detector(student, cfg, cache_dir=cache)
+    from wspct3d_tf.proposals.cache import FrameCache
     from wspct3d_tf.training.pipeline import ensure_train_anchors, uses_all_anchors
 
+    FrameCache(cache, source=dataset).check_sources(dataset.frame_ids)  # the labels must match the cached frames
     if mode == "train" and uses_all_anchors(cfg, module):
         ensure_train_anchors(dataset, cache, cfg)  # derived from the cached maps; no labels
     recs = frame_records(dataset, Path(cache), cfg, module, mode,

@@ -20,6 +20,7 @@ import numpy as np
 
 from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.data.calibration import Calibration, read_calibration
+from wspct3d_tf.data.dataset import frame_fingerprint
 from wspct3d_tf.data.kitti import ObjectLabels, read_image, read_velodyne, validate_frame_id
 from wspct3d_tf.errors import CheckpointError, DataFormatError, MissingDataError
 
@@ -170,6 +171,10 @@ class RawFrameSource:
             self._image_shape = tuple(self.image(frame_id).shape[:2])
         return self._image_shape
 
+    def source_fingerprint(self, frame_id: str) -> str:
+        self._check(frame_id)
+        return frame_fingerprint(self.bin_path, self.calib_path)
+
     def plane(self, frame_id: str) -> None:
         return None  # estimated by RANSAC (fallback y = 1.73 m)
 
@@ -298,7 +303,7 @@ def frame_proposals(source, frame_id: str, cfg: Config, cache_dir: str | Path | 
     """
     from wspct3d_tf.proposals.cache import FrameCache
 
-    cache = FrameCache(cache_dir) if cache_dir is not None else None
+    cache = FrameCache(cache_dir, source=source) if cache_dir is not None else None
     if cache is not None:
         props = cache.load_proposals(module, "test", frame_id)
         if props is not None:

@@ -276,7 +276,7 @@ class Detector:
             m = self.cfg.xyz_map
             from wspct3d_tf.proposals.xyz_map import stored_channels
 
-            cached = self._frame_cache().load_xyz_map(frame_id, (m.height, m.width, len(stored_channels(m))))
+            cached = self._frame_cache(dataset).load_xyz_map(frame_id, (m.height, m.width, len(stored_channels(m))))
             if cached is not None:  # None: absent, or damaged (removed with a warning) and rebuilt below
                 return cached
         from wspct3d_tf.proposals.xyz_map import build_xyz_map
@@ -286,18 +286,18 @@ class Detector:
     def plane(self, dataset: KittiDataset, frame_id: str) -> np.ndarray:
         from wspct3d_tf.proposals.plane import ground_plane
 
-        return ground_plane(dataset, frame_id, self.cfg.plane, cache=self._frame_cache())
+        return ground_plane(dataset, frame_id, self.cfg.plane, cache=self._frame_cache(dataset))
 
-    def _frame_cache(self):
+    def _frame_cache(self, dataset: KittiDataset):
         from wspct3d_tf.proposals.cache import FrameCache
 
-        return FrameCache(self.cache_dir) if self.cache_dir is not None else None
+        return FrameCache(self.cache_dir, source=dataset) if self.cache_dir is not None else None
 
     def proposals(self, dataset: KittiDataset, frame_id: str, xyz_map: np.ndarray, calib,
                   image_shape) -> Proposals:
         """Test-mode proposals: cached, else from the proposer."""
         if self.cache_dir is not None:
-            cached = self._frame_cache().load_proposals(self.module, "test", frame_id)
+            cached = self._frame_cache(dataset).load_proposals(self.module, "test", frame_id)
             if cached is not None:  # None: absent, or damaged (removed with a warning)
                 return cached
         plane = self.plane(dataset, frame_id)

@@ -6,8 +6,15 @@ Layout::
     CACHE/xyz_map/ID.npy                   [H, W, C] float32 map (np.save, no pickle)
     CACHE/planes/ID.txt                    fitted ground plane (AVOD format, 17 significant digits)
     CACHE/proposals_{module}_{mode}/ID.npz `Proposals.save` (mode "train" or "test")
+    CACHE/sources/ID.txt                   what the frame's entries were built from
+                                           (`KittiDataset.source_fingerprint`)
 
-Every write is atomic (utils.io), so an interrupted run leaves only complete files
+A cache opened with its data (`FrameCache(root, source=dataset)`) records each frame's
+fingerprint on its first write and compares it on every read: a cache used with another
+data root whose frame ids collide (a run folder's `data.cache_dir` passed with another
+`--data-root`) raises a `DataFormatError` naming both, instead of serving the other
+root's maps. Entries written before fingerprints existed (no `sources/ID.txt`) are read
+as before. Every write is atomic (utils.io), so an interrupted run leaves only complete files
 and a re-run resumes by skipping frames whose files exist. An unreadable entry (e.g.
 damaged by another tool) is removed with a warning naming it and rebuilt; a map of the
 wrong shape (another config) raises a `DataFormatError` naming the file.
@@ -47,10 +54,43 @@ class FrameCache:
 
     Args:
         root: the cache folder (created on first write).
+        source: the `KittiDataset` the entries derive from (or anything with
+            `source_fingerprint(frame_id)`); None = no source check (callers that read a
+            cache another entry point already checked).
     """
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, source=None):
         self.root = Path(root)
+        self.source = source
+        self._checked: set[str] = set()
+
+    # ------------------------------------------------------------------ source check
+    def source_path(self, frame_id: str) -> Path:
+        return self.root / "sources" / f"{validate_frame_id(frame_id)}.txt"
+
+    def check_source(self, frame_id: str) -> None:
+        """Raise `DataFormatError` when the frame's cached entries came from other data (module doc)."""
+        if self.source is None or frame_id in self._checked:
+            return
+        p = self.source_path(frame_id)
+        if p.is_file():
+            recorded = p.read_text().strip()
+            current = self.source.source_fingerprint(frame_id)
+            if recorded != current:
+                raise DataFormatError(
+                    p, f"the cache's frame {frame_id} was built from other data ({recorded}) than "
+                       f"{getattr(self.source, 'root', 'this data root')} has ({current}); pass another cache folder "
+                       "(--set data.cache_dir=DIR) or delete this one to rebuild")
+        self._checked.add(frame_id)
+
+    def _record_source(self, frame_id: str) -> None:
+        """Write the frame's fingerprint on its first cached entry (kept: later writes are the same data)."""
+        if self.source is None:
+            return
+        p = self.source_path(frame_id)
+        if not p.is_file():
+            atomic_write_text(p, self.source.source_fingerprint(frame_id) + "\n")
+        self._checked.add(frame_id)
 
     # ------------------------------------------------------------------ paths
     def xyz_map_path(self, frame_id: str) -> Path:
@@ -74,6 +114,7 @@ class FrameCache:
         p = self.xyz_map_path(frame_id)
         if not p.is_file():
             return None
+        self.check_source(frame_id)
         try:
             m = np.load(p, allow_pickle=False)
         except Exception as e:  # any unreadable entry (truncated, not .npy, ...) is rebuilt
@@ -84,6 +125,8 @@ class FrameCache:
         return m.astype(np.float32, copy=False)
 
     def save_xyz_map(self, frame_id: str, xyz_map: np.ndarray) -> None:
+        self.check_source(frame_id)
+        self._record_source(frame_id)
         atomic_save_npy(self.xyz_map_path(frame_id), np.asarray(xyz_map, np.float32))
 
     # ------------------------------------------------------------------ planes
@@ -92,6 +135,7 @@ class FrameCache:
         p = self.plane_path(frame_id)
         if not p.is_file():
             return None
+        self.check_source(frame_id)
         try:
             return parse_plane(p.read_text(), p)
         except (UnicodeDecodeError, PlaneFormatError, OSError) as e:
@@ -100,6 +144,8 @@ class FrameCache:
     def save_plane(self, frame_id: str, plane: np.ndarray) -> np.ndarray:
         """Cache a fitted plane at full precision; returns the plane exactly as `load_plane` will read it
         (parse_plane normalises), so a fresh run and a rerun from the cache give the same results."""
+        self.check_source(frame_id)
+        self._record_source(frame_id)
         text = plane_to_text(np.asarray(plane, np.float64), full_precision=True)
         path = self.plane_path(frame_id)
         atomic_write_text(path, text)
@@ -111,10 +157,18 @@ class FrameCache:
         p = self.proposals_path(module, mode, frame_id)
         if not p.is_file():
             return None
+        self.check_source(frame_id)
         try:
             return Proposals.load(p)
         except Exception as e:  # zipfile.BadZipFile, KeyError, ValueError, EOFError, ...
             return _discard(p, "proposals", e)
 
+    def check_sources(self, frame_ids) -> None:
+        """`check_source` for every frame (an entry point's one-off check before reading the cache)."""
+        for fid in frame_ids:
+            self.check_source(fid)
+
     def save_proposals(self, module: str, mode: str, frame_id: str, proposals: Proposals) -> None:
+        self.check_source(frame_id)
+        self._record_source(frame_id)
         proposals.save(self.proposals_path(module, mode, frame_id))

@@ -103,7 +103,8 @@ _WORKER: dict = {}
 
 def _init_worker(root: str, split, subset: str, frame_ids, cfg: Config, cache_root: str, modes) -> None:
     _WORKER.update(dataset=KittiDataset(root, split=split, subset=subset, frame_ids=frame_ids), cfg=cfg,
-                   cache=FrameCache(cache_root), modes=tuple(modes), upm=UPM(cfg.upm, cfg.xyz_map))
+                   cache=None, modes=tuple(modes), upm=UPM(cfg.upm, cfg.xyz_map))
+    _WORKER["cache"] = FrameCache(cache_root, source=_WORKER["dataset"])
 
 
 def _work(frame_id: str) -> tuple[str, bool]:
@@ -137,8 +138,9 @@ def prepare_dataset(dataset: KittiDataset, cfg: Config, cache_dir: str | Path, m
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise ValueError(f"unknown proposal mode(s) {bad}; known: {MODES}")
-    cache = FrameCache(cache_dir)
+    cache = FrameCache(cache_dir, source=dataset)
     ids = list(dataset.frame_ids)
+    cache.check_sources(ids)  # a cache of other data with the same frame ids: an error, not stale maps
     todo = [f for f in ids if not frame_done(dataset, cache, f, modes)]
     stream = None if show_progress else _Null()
     computed = 0

@@ -223,7 +223,8 @@ def main(argv=None) -> int:
 
     cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
     cdir = default_cache_dir(args.data_root, cfg.data.cache_dir)
-    cache = FrameCache(cdir) if (cdir.is_dir() and not args.no_cache) else None
+    source = KittiDataset(args.data_root, split=None)  # the frames' fingerprints (any split: same files)
+    cache = FrameCache(cdir, source=source) if (cdir.is_dir() and not args.no_cache) else None
     res = {}
     if args.precision_split:
         ds = KittiDataset(args.data_root, split=args.precision_split)

@@ -164,7 +164,7 @@ def ensure_train_anchors(dataset: KittiDataset, cache: str | Path, cfg: Config, 
     from wspct3d_tf.proposals.prepare import frame_rng
 
     cache = Path(cache)
-    fc = FrameCache(cache)
+    fc = FrameCache(cache, source=dataset)
     done = 0
     for fid in progress(list(dataset.frame_ids), desc="train anchors",
                         stream=None if show_progress else _NullStream()):
@@ -273,7 +273,7 @@ def aligned_target_boxes(dataset: KittiDataset, cache: Path, cfg: Config, frame_
     calib = dataset.calib(frame_id)
     upm = UPM(cfg.upm, cfg.xyz_map)
     xyz = load_xyz_map(cache, frame_id, cfg)
-    plane = ground_plane(dataset, frame_id, cfg.plane, cache=FrameCache(cache), calib=calib)
+    plane = ground_plane(dataset, frame_id, cfg.plane, cache=FrameCache(cache, source=dataset), calib=calib)
     return upm.point_align(upm.frame_map(xyz, calib), anchor_boxes(centers, cfg.upm.box_size, rotation_y), plane)
 
 
@@ -370,7 +370,8 @@ def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
 
 def check_train_cache(dataset: KittiDataset, cache: Path, cfg: Config, module: str,
                       teacher_mode: str = "cached") -> None:
-    """Fail early, naming the first missing file, instead of inside a tf.data worker."""
+    """Fail early, naming the first missing file or a cache of other data, instead of inside a tf.data worker."""
+    FrameCache(cache, source=dataset).check_sources(dataset.frame_ids)
     if uses_all_anchors(cfg, module):
         ensure_train_anchors(dataset, cache, cfg)
     for fid in dataset.frame_ids:
@@ -474,7 +475,7 @@ def cache_proposals(dataset: KittiDataset, cfg: Config, cache: str | Path, propo
     """
     from wspct3d_tf.proposals.plane import ground_plane
 
-    fc = FrameCache(cache)
+    fc = FrameCache(cache, source=dataset)
     done = 0
     ids = list(dataset.frame_ids)
     for fid in progress(ids, desc=f"{module} proposals", stream=None if show_progress else _NullStream()):

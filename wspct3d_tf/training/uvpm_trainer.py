@@ -489,7 +489,7 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
     from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
 
     pdir = default_cache_dir(data_root, proposal_cache or cfg.data.cache_dir)
-    frame_cache = FrameCache(pdir) if (proposal_cache or pdir.is_dir()) else None
+    frame_cache = FrameCache(pdir, source=ds) if (proposal_cache or pdir.is_dir()) else None
     examples = [prepare_frame(ds, fid, cfg, upm, teacher, cache, frame_cache)
                 for fid in progress(ds.frame_ids, desc="uvpm frames")]
     n_targets = [int(e["num_targets"]) for e in examples]
