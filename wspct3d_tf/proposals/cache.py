@@ -74,7 +74,7 @@ class FrameCache:
             return
         p = self.source_path(frame_id)
         if p.is_file():
-            recorded = p.read_text().strip()
+            recorded = p.read_text(errors="replace").strip()  # damaged: a mismatch, named
             current = self.source.source_fingerprint(frame_id)
             if recorded != current:
                 raise DataFormatError(
