@@ -605,6 +605,36 @@ def test_target_precision_hand_case():
     assert np.isnan(target_precision([np.zeros((0, 3))], [cars[0]])["precision"])
 
 
+def test_recall_at_k_leaves_out_the_cars_kitti_does_not_count_only_when_asked(monkeypatch):
+    """`max_truncation` drops the near cars truncated beyond it (KITTI's AP counts none of them);
+    without it every near car counts (the headline figure)."""
+    import types
+
+    import wspct3d_tf.proposals.recall as recall_mod
+    from wspct3d_tf.proposals.uvpm_eval import EVALUATED_MAX_TRUNCATION, recall_at_k
+
+    cars = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0], [6.0, 1.6, 12.0, 1.5, 1.6, 3.9, 0.0],
+                     [-6.0, 1.6, 14.0, 1.5, 1.6, 3.9, 0.0]])
+    # label order: a pedestrian between the cars, so the truncation must be read in car order
+    lab = types.SimpleNamespace(type=np.array(["Car", "Pedestrian", "Car", "Car"]),
+                                truncated=np.array([0.0, 0.9, 0.8, 0.5]))
+    ds = types.SimpleNamespace(labels=lambda fid: lab, frame_ids=["000000"])
+    monkeypatch.setattr(recall_mod, "car_labels",
+                        lambda d, f: (cars, np.array([500, 500, 500]), np.array([10.0, 13.4, 15.2])))
+
+    class P:  # the proposals, best first: the first and the third car (the second one is missed)
+        boxes = cars[[0, 2]].astype(np.float32)
+
+        def __len__(self):
+            return 2
+
+    all_near = recall_at_k(ds, None, lambda d, f: P(), ks=(1, 2))
+    assert all_near["near_cars"] == 3 and all_near["recall_at_k"][2] == pytest.approx(2 / 3)
+    counted = recall_at_k(ds, None, lambda d, f: P(), ks=(1, 2), max_truncation=EVALUATED_MAX_TRUNCATION)
+    assert counted["near_cars"] == 2  # the 0.8-truncated car (the second Car) left out; 0.5 kept
+    assert counted["recall_at_k"] == {1: pytest.approx(0.5), 2: pytest.approx(1.0)}
+
+
 class _StubNetwork:
     """Network stand-in: two clusters per frame at fixed places with fixed objectness."""
 

@@ -30,9 +30,16 @@ from wspct3d_tf.config import Config
 DEFAULT_KS = (1, 2, 3, 5, 8, 10, 15, 20, 30, 50, 128)
 
 
+EVALUATED_MAX_TRUNCATION = 0.5  # KITTI's Hard: cars truncated more count in no difficulty
+
+
 def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS, iou: float = 0.3,
-                near_max_distance: float = 40.0, near_min_points: int = 50) -> dict:
+                near_max_distance: float = 40.0, near_min_points: int = 50,
+                max_truncation: float | None = None) -> dict:
     """Recall of "near" cars (within 40 m, >= 50 points) at BEV IoU >= `iou` by the top-k proposals.
+
+    `max_truncation` (e.g. `EVALUATED_MAX_TRUNCATION`) also leaves out the cars truncated more (by
+    the image border), which KITTI's AP does not count; None keeps every near car (the headline).
 
     Args:
         dataset: `KittiDataset` with label_2.
@@ -55,6 +62,9 @@ def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS
         props = proposal_fn(dataset, fid)
         gt, npts, dist = car_labels(dataset, fid)
         near = (dist <= near_max_distance) & (npts >= near_min_points)
+        if max_truncation is not None and len(gt):
+            lab = dataset.labels(fid)
+            near &= np.asarray(lab.truncated, np.float64)[lab.type == "Car"] <= max_truncation  # car_labels' order
         gt = gt[near]
         counts.append(len(props))
         if len(gt) == 0:
@@ -196,6 +206,10 @@ def compare_modules(dataset, cfg: Config, proposer, frame_ids=None, cache=None, 
     res = {"frames": len(ids)}
     for name in fns:
         r = recall_at_k(dataset, cfg, lambda d, f, n=name: props[n][f], ids, ks)
+        ev = recall_at_k(dataset, cfg, lambda d, f, n=name: props[n][f], ids, ks,
+                         max_truncation=EVALUATED_MAX_TRUNCATION)
+        r["evaluated"] = {"max_truncation": EVALUATED_MAX_TRUNCATION, "near_cars": ev["near_cars"],
+                          "recall_at_k": ev["recall_at_k"]}
         r["ap"] = raw_ap(dataset, cfg, props[name])
         r["propose_ms"] = float(np.median(wall[name]))
         r["propose_cpu_ms"] = float(np.median(cpu[name]))
@@ -254,6 +268,10 @@ def main(argv=None) -> int:
             print(f"{name}: {r['proposals_per_frame']:.1f} proposals/frame, near cars n={r['near_cars']} "
                   f"(BEV IoU 0.3) top-k {ks}; raw AP3D@0.5 R11 E/M/H {ap}; propose {r['propose_ms']:.0f} ms wall, "
                   f"{r['propose_cpu_ms']:.0f} ms CPU (median per frame)")
+            ev = r["evaluated"]
+            ks = " ".join(f"@{k}:{v:.3f}" for k, v in ev["recall_at_k"].items())
+            print(f"{name}: near cars truncated <= {ev['max_truncation']} (those KITTI's AP counts) "
+                  f"n={ev['near_cars']} top-k {ks}")
     if args.json:
         atomic_write_json(args.json, res)
     return 0
