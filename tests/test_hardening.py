@@ -420,6 +420,11 @@ def test_cache_of_other_data_with_the_same_frame_ids_is_an_error_naming_both(syn
     assert main_cli.main(args) == 1
     line = _one_line(capsys.readouterr().err)
     assert str(FrameCache(cache_dir).source_path(fid)) in line and "data.cache_dir" in line
+    from wspct3d_tf.proposals import uvpm_eval  # the diagnostics tool too, one line
+
+    assert uvpm_eval.main(["--data-root", str(other), "--precision-split", "val",
+                           "--set", f"data.cache_dir={cache_dir}"]) == 1
+    assert "other data" in _one_line(capsys.readouterr().err)
     # nothing was lost: the cache still serves its own data, and a fresh folder serves the other
     got = Detector(student, cfg, cache_dir=cache_dir).detect_frame(ds_copy, fid)
     np.testing.assert_array_equal(got.score, want.score)

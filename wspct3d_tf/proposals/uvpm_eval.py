@@ -230,6 +230,12 @@ def main(argv=None) -> int:
     p.add_argument("--config")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
+    from wspct3d_tf.cli.common import run_tool
+
+    return run_tool(p.prog, lambda: _run(args))  # bad input: one line naming the file, exit 1
+
+
+def _run(args) -> int:
     from wspct3d_tf.config import load_config, parse_override
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
