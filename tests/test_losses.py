@@ -159,6 +159,22 @@ def test_lr_schedule_default_is_continuous():
     assert float(make_lr_schedule(cfg)(5)) == pytest.approx(1e-4 * 0.2 ** 0.5)
 
 
+def test_lr_schedule_cosine_runs_to_zero_over_the_runs_steps():
+    import math
+
+    from wspct3d_tf.errors import ConfigError
+
+    cfg = DistillConfig(learning_rate=3e-4, lr_schedule="cosine", steps=160000)
+    sched = make_lr_schedule(cfg, total_steps=600)  # the run's steps, not distill.steps
+    assert float(sched(0)) == pytest.approx(3e-4)
+    assert float(sched(150)) == pytest.approx(3e-4 * (1 + math.cos(math.pi / 4)) / 2)
+    assert float(sched(300)) == pytest.approx(1.5e-4)
+    assert float(sched(600)) == pytest.approx(0.0, abs=1e-12) and float(sched(900)) == pytest.approx(0.0, abs=1e-12)
+    assert float(make_lr_schedule(cfg)(80000)) == pytest.approx(1.5e-4)  # default T: distill.steps
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        make_lr_schedule(DistillConfig(lr_schedule="linear"))
+
+
 def test_lr_schedule_staircase():
     cfg = DistillConfig(learning_rate=1e-4, decay_steps=10, decay_rate=0.2, lr_staircase=True)
     sched = make_lr_schedule(cfg)

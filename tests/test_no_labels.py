@@ -89,11 +89,13 @@ class _CrashAt(keras.callbacks.Callback):
             raise RuntimeError("killed")
 
 
-def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path):
+@pytest.mark.parametrize("schedule", ["exponential", "cosine"])
+def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path, schedule):
     from wspct3d_tf.training.student_trainer import train_student
 
     cfg = _small_cfg(unlabelled_root)
     cfg.distill.decay_steps = 2  # the LR moves, so a reset schedule would show
+    cfg.distill.lr_schedule = schedule  # cosine: over the run's 6 steps, not distill.steps
     cache = tmp_path / "cache"
     prepare_cache(unlabelled_root, cache, cfg, modes=("train",))
     teacher = _saturated_teacher()
@@ -106,7 +108,10 @@ def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path):
     assert result.steps == 6  # resumed at the epoch-1 backup (step 2), not from 0 (would be 6 too, but:)
     lr = result.history["learning_rate"]
     assert len(lr) == 2  # only epochs 2 and 3 ran in the resumed call
-    assert lr[-1] == pytest.approx(1e-4 * 0.2 ** 3)  # step 6 // 2 = 3 decays
+    if schedule == "exponential":
+        assert lr[-1] == pytest.approx(1e-4 * 0.2 ** 3)  # step 6 // 2 = 3 decays
+    else:
+        assert lr[0] == pytest.approx(1e-4 * 0.25) and lr[-1] == pytest.approx(0.0, abs=1e-12)  # steps 4 and 6 of 6
     assert not (run / "backup").exists()  # removed after a finished run
 
 

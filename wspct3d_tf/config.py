@@ -22,6 +22,7 @@ from wspct3d_tf.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
+LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
 
 
 @dataclasses.dataclass
@@ -245,6 +246,8 @@ class DistillConfig:
     eval_every_epochs: int = 1            # KITTI val AP every N epochs (0 = never; needs label_2)
     steps_per_epoch: int = 1000
     lr_staircase: bool = False            # continuous decay (VS3D exponential_decay staircase=False)
+    lr_schedule: str = "exponential"      # "exponential": VS3D's decay above; "cosine": from learning_rate to 0
+    # ^ over the run's steps (ours, for short runs: the last steps move the weights less)
     ema_momentum: float = 0.0             # > 0: the saved student is the moving average of its weights
     # ^ (Keras' optimizer EMA, ours; 0 = VS3D: the last weights)
     teacher_mode: str = "cached"          # "cached": teacher outputs precomputed once (frozen); "online"
@@ -408,6 +411,7 @@ class Config:
             raise ConfigError(f"{source}: xyz_map.channels: unknown channel(s) {sorted(unknown_ch)}")
         d = self.distill
         for key, value, allowed in (("rotation_loss", d.rotation_loss, ("vs3d", "categorical")),
+                                    ("lr_schedule", d.lr_schedule, LR_SCHEDULES),
                                     ("train_anchors", d.train_anchors, ("all", "proposals")),
                                     ("detect_anchors", d.detect_anchors, ("all", "proposals")),
                                     ("rotation_decode", d.rotation_decode, ("mean", "axial"))):

@@ -56,20 +56,21 @@ def resolve_for_xla(cfg: Config) -> Config:
     return cfg
 
 
-def make_training_optimizer(cfg: Config):
-    """Adam on the VS3D schedule (training.schedule), loss-scaled under mixed_float16."""
+def make_training_optimizer(cfg: Config, total_steps: int | None = None):
+    """Adam on the configured schedule (training.schedule; VS3D's by default), loss-scaled under mixed_float16."""
     from wspct3d_tf.training.schedule import make_optimizer
 
-    opt = make_optimizer(cfg.distill)
+    opt = make_optimizer(cfg.distill, total_steps)
     if check_precision(cfg.performance.precision) == "mixed_float16":
         opt = keras.optimizers.LossScaleOptimizer(opt)
     return opt
 
 
-def compile_distillation(model, cfg: Config) -> None:
-    """`model.compile` with the config's optimizer, XLA and steps-per-execution choices."""
+def compile_distillation(model, cfg: Config, total_steps: int | None = None) -> None:
+    """`model.compile` with the config's optimizer (its schedule over `total_steps`, default
+    `distill.steps`), XLA and steps-per-execution choices."""
     p = cfg.performance
     if p.steps_per_execution < 1:
         raise ConfigError(f"performance.steps_per_execution must be >= 1, got {p.steps_per_execution}")
-    model.compile(optimizer=make_training_optimizer(cfg), jit_compile=bool(p.jit_compile),
+    model.compile(optimizer=make_training_optimizer(cfg, total_steps), jit_compile=bool(p.jit_compile),
                   steps_per_execution=int(p.steps_per_execution))

@@ -225,14 +225,14 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
             with student_policy(cfg.performance.precision):  # dtype policy before the student is built
                 student = student_builder() if student_builder is not None else build_student_model(cfg)
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
-        compile_distillation(model, cfg)  # optimizer (loss-scaled if mixed_float16), XLA, steps/execution
+        n_epochs, spe = plan_epochs(cfg, steps, epochs)
+        compile_distillation(model, cfg, n_epochs * spe)  # optimizer (loss-scaled if mixed_float16), XLA, ...
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")  # only now: the config is valid and builds a model
 
     if not is_chief(strat):  # other workers write their own copies, never over the chief's files
         out = out / f"worker_{strat.cluster_resolver.task_id}"
         out.mkdir(parents=True, exist_ok=True)
-    n_epochs, spe = plan_epochs(cfg, steps, epochs)
     backup = ResumableBackup(out / BACKUP_DIR, log_file=out / LOG_FILE)
     callbacks = [
         backup,
