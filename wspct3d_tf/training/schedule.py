@@ -8,7 +8,8 @@ from wspct3d_tf.config import LR_SCHEDULES, DistillConfig
 from wspct3d_tf.errors import ConfigError
 
 
-def make_lr_schedule(cfg: DistillConfig, total_steps: int | None = None) -> keras.optimizers.schedules.LearningRateSchedule:
+def make_lr_schedule(cfg: DistillConfig,
+                     total_steps: int | None = None) -> keras.optimizers.schedules.LearningRateSchedule:
     """`distill.lr_schedule`: "exponential" (VS3D) `lr(step) = learning_rate * decay_rate ** (step /
     decay_steps)`, floor()ed when staircase; "cosine" (ours) `learning_rate * (1 + cos(pi * step / T)) / 2`
     over the run's `total_steps` T (default `distill.steps`), 0 from T on.
