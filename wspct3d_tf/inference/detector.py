@@ -238,6 +238,7 @@ class Detector:
         self.cfg = cfg
         self.module = cfg.student.proposals
         self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._cache = None  # the FrameCache bound to the last dataset (its source checks done once a frame)
         self._proposer = proposer
         self.realign = realign
         self.chunk = int(chunk or cfg.upm.max_proposals)
@@ -291,7 +292,11 @@ class Detector:
     def _frame_cache(self, dataset: KittiDataset):
         from wspct3d_tf.proposals.cache import FrameCache
 
-        return FrameCache(self.cache_dir, source=dataset) if self.cache_dir is not None else None
+        if self.cache_dir is None:
+            return None
+        if self._cache is None or self._cache.source is not dataset:  # map, plane, proposals: one check a frame
+            self._cache = FrameCache(self.cache_dir, source=dataset)
+        return self._cache
 
     def proposals(self, dataset: KittiDataset, frame_id: str, xyz_map: np.ndarray, calib,
                   image_shape) -> Proposals:

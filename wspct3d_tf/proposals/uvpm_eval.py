@@ -26,15 +26,17 @@ import sys
 import numpy as np
 
 from wspct3d_tf.config import Config
+from wspct3d_tf.proposals.recall import NEAR_MAX_DISTANCE, NEAR_MIN_POINTS
 
 DEFAULT_KS = (1, 2, 3, 5, 8, 10, 15, 20, 30, 50, 128)
 
 
 EVALUATED_MAX_TRUNCATION = 0.5  # KITTI's Hard: cars truncated more count in no difficulty
+RECALL_IOU = 0.3                # BEV IoU of a hit (the paper's Car 0.3)
 
 
-def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS, iou: float = 0.3,
-                near_max_distance: float = 40.0, near_min_points: int = 50,
+def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS, iou: float = RECALL_IOU,
+                near_max_distance: float = NEAR_MAX_DISTANCE, near_min_points: int = NEAR_MIN_POINTS,
                 max_truncation: float | None = None) -> dict:
     """Recall of "near" cars (within 40 m, >= 50 points) at BEV IoU >= `iou` by the top-k proposals.
 
@@ -53,22 +55,28 @@ def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS
         {"recall_at_k": {k: recall}, "proposals_per_frame" (all returned), "recall" (all
          returned), "near_cars", "frames"}.
     """
+    hits = _near_car_hits(dataset, proposal_fn, frame_ids, ks, iou, near_max_distance, near_min_points)
+    return _recall_summary(hits, ks, max_truncation)
+
+
+def _near_car_hits(dataset, proposal_fn, frame_ids, ks, iou, near_max_distance, near_min_points) -> dict:
+    """One pass over the frames: per near car, whether the top k proposals hit it (for each k) and
+    whether any does, and its truncation (labels in `car_labels`' order); proposals per frame."""
     from wspct3d_tf.proposals.recall import _bev_iou, car_labels
 
     ids = list(frame_ids if frame_ids is not None else dataset.frame_ids)
     best = {k: [] for k in ks}  # per near car, hit within top k
-    full, counts = [], []
+    full, trunc, counts = [], [], []
     for fid in ids:
         props = proposal_fn(dataset, fid)
         gt, npts, dist = car_labels(dataset, fid)
         near = (dist <= near_max_distance) & (npts >= near_min_points)
-        if max_truncation is not None and len(gt):
-            lab = dataset.labels(fid)
-            near &= np.asarray(lab.truncated, np.float64)[lab.type == "Car"] <= max_truncation  # car_labels' order
         gt = gt[near]
         counts.append(len(props))
         if len(gt) == 0:
             continue
+        lab = dataset.labels(fid)
+        trunc.append(np.asarray(lab.truncated, np.float64)[lab.type == "Car"][near])
         if len(props) == 0:
             ov = np.zeros((len(gt), 0))
         else:
@@ -77,11 +85,21 @@ def recall_at_k(dataset, cfg: Config, proposal_fn, frame_ids=None, ks=DEFAULT_KS
             sub = ov[:, :k]
             best[k].append(sub.max(1) >= iou if sub.shape[1] else np.zeros(len(gt), bool))
         full.append(ov.max(1) >= iou if ov.shape[1] else np.zeros(len(gt), bool))
-    n = int(sum(len(b) for b in full))
-    return {"frames": len(ids), "near_cars": n,
+    cat = lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype)  # noqa: E731
+    return {"frames": len(ids), "counts": counts, "full": cat(full, bool), "truncation": cat(trunc, np.float64),
+            "best": {k: cat(v, bool) for k, v in best.items()}}
+
+
+def _recall_summary(hits: dict, ks, max_truncation: float | None = None) -> dict:
+    """`recall_at_k`'s figures from `_near_car_hits`, over the near cars truncated <= `max_truncation`."""
+    keep = (hits["truncation"] <= max_truncation if max_truncation is not None
+            else np.ones(len(hits["full"]), bool))
+    n = int(keep.sum())
+    counts = hits["counts"]
+    return {"frames": hits["frames"], "near_cars": n,
             "proposals_per_frame": float(np.mean(counts)) if counts else 0.0,
-            "recall": float(np.concatenate(full).mean()) if n else float("nan"),
-            "recall_at_k": {int(k): (float(np.concatenate(best[k]).mean()) if n else float("nan")) for k in ks}}
+            "recall": float(hits["full"][keep].mean()) if n else float("nan"),
+            "recall_at_k": {int(k): (float(hits["best"][k][keep].mean()) if n else float("nan")) for k in ks}}
 
 
 def target_precision(targets: list, cars: list, max_distance: float = 1.0) -> dict:
@@ -205,9 +223,10 @@ def compare_modules(dataset, cfg: Config, proposer, frame_ids=None, cache=None, 
             cpu[name].append(1e3 * (time.process_time() - c))
     res = {"frames": len(ids)}
     for name in fns:
-        r = recall_at_k(dataset, cfg, lambda d, f, n=name: props[n][f], ids, ks)
-        ev = recall_at_k(dataset, cfg, lambda d, f, n=name: props[n][f], ids, ks,
-                         max_truncation=EVALUATED_MAX_TRUNCATION)
+        hits = _near_car_hits(dataset, lambda d, f, n=name: props[n][f], ids, ks, RECALL_IOU, NEAR_MAX_DISTANCE,
+                              NEAR_MIN_POINTS)
+        r = _recall_summary(hits, ks)
+        ev = _recall_summary(hits, ks, EVALUATED_MAX_TRUNCATION)  # the same pass, the cars KITTI counts
         r["evaluated"] = {"max_truncation": EVALUATED_MAX_TRUNCATION, "near_cars": ev["near_cars"],
                           "recall_at_k": ev["recall_at_k"]}
         r["ap"] = raw_ap(dataset, cfg, props[name])
