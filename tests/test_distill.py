@@ -385,3 +385,117 @@ def test_mirror_augment_is_training_on_the_mirrored_scene(rng):
     assert DistillationModel.from_config(half.get_config()).mirror_augment == 0.5
     with pytest.raises(ValueError, match="mirror_augment"):
         DistillationModel(tiny_student(), mirror_augment=1.5)
+
+
+def _turned_batch(batch: dict, shifts, h_res: float) -> dict:
+    """The batch's scenes turned about the velodyne z axis by shifts[b] * h_res, built by hand (numpy):
+    map cells moved shifts[b] columns to the left (zeros entering), x / y turned, boxes x -> x - k / (W - 1),
+    bottom centres turned, the camera boxes turned about the camera's y axis (synthetic_batch's velo_to_rect:
+    camera x = -velodyne y, z = velodyne x) with rotation_y - angle; the local angle unchanged."""
+    out = {k: np.array(v) for k, v in batch.items()}
+    w = out["xyz_map"].shape[2]
+    for b, k in enumerate(shifts):
+        a = k * h_res
+        src = out["xyz_map"][b].copy()
+        turned = np.zeros_like(src)
+        for j in range(w):
+            if 0 <= j + k < w:
+                turned[:, j] = src[:, j + k]
+        x, y = turned[..., 0].copy(), turned[..., 1].copy()
+        turned[..., 0], turned[..., 1] = x * np.cos(a) - y * np.sin(a), x * np.sin(a) + y * np.cos(a)
+        out["xyz_map"][b] = turned
+        out["map_boxes"][b][:, [1, 3]] -= k / (w - 1)
+        cx, cy = out["bottom_centers"][b][:, 0].copy(), out["bottom_centers"][b][:, 1].copy()
+        out["bottom_centers"][b][:, 0], out["bottom_centers"][b][:, 1] = cx * np.cos(a) - cy * np.sin(a), \
+            cx * np.sin(a) + cy * np.cos(a)
+        bx, bz = out["boxes"][b][:, 0].copy(), out["boxes"][b][:, 2].copy()
+        out["boxes"][b][:, 0], out["boxes"][b][:, 2] = bx * np.cos(a) - bz * np.sin(a), bx * np.sin(a) + bz * np.cos(a)
+        out["boxes"][b][:, 6] -= a
+    return {k: tf.constant(v.astype(np.float32)) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("frame", ["local", "rotation_y"])
+def test_world_rotation_is_training_on_the_turned_scene(rng, frame):
+    """distill.world_rotation trains each frame on its scene turned about the velodyne z axis by whole map
+    columns: the same losses as the plain model on the batch turned by hand (map cells and x / y, boxes,
+    centres, the mask target, the rotation target: the local angle unchanged, rotation_y minus the angle);
+    evaluation never turns; the drawn angles are seeded, within the bound and of both signs."""
+    from wspct3d_tf.models.student_layers import rotate_maps
+
+    batch = synthetic_batch(rng, frames=3, anchors=12)
+    batch["map_boxes"][..., 1] = rng.uniform(0.15, 0.65, size=batch["map_boxes"].shape[:2])  # inside after
+    batch["map_boxes"][..., 3] = batch["map_boxes"][..., 1] + 0.2  # a turn of up to 3 of the 32 columns
+    batch["boxes"][..., 6] = rng.uniform(-3, 3, size=batch["boxes"].shape[:2])
+    tensors = {k: tf.constant(v) for k, v in batch.items()}
+    cfg = Config()
+    h_res = cfg.xyz_map.h_res
+    cfg.distill.world_rotation = 3.4 * h_res  # shifts in -3..3 columns
+    turn, plain = _model(cfg, num=6), _model(num=6)
+    for m in (turn, plain):
+        m.student.rotation_frame = frame
+        m.rotation_frame = frame
+    turn.student.set_weights(plain.student.get_weights())
+    angles = np.asarray(turn._rotate_some(tensors["xyz_map"], tf.zeros((3, 4)), tf.zeros((3, 3)), tf.range(3), 3)[3])
+    shifts = np.round(angles / h_res).astype(int)
+    np.testing.assert_allclose(angles, shifts * h_res, atol=1e-7)  # whole columns
+    assert np.any(shifts != 0) and np.all(np.abs(shifts) <= 3)
+    got = turn.compute_losses(tensors, training=True)
+    want = plain.compute_losses(_turned_batch(batch, shifts, h_res), training=True)
+    unturned = plain.compute_losses(tensors, training=True)
+    for name in ("class_loss", "rotation_loss", "mask_loss", "loss"):
+        assert float(got[name]) == pytest.approx(float(want[name]), rel=1e-4, abs=1e-6), name
+    assert abs(float(got["class_loss"]) - float(unturned["class_loss"])) > 1e-6  # it did turn
+    assert float(turn.compute_losses(tensors)["loss"]) == pytest.approx(float(unturned["loss"]))
+    # the map, boxes and centres of the draw, against the hand-turned batch
+    hand = _turned_batch(batch, shifts, h_res)
+    m, bx, c, _ = turn._rotate_some(tensors["xyz_map"], tf.reshape(tensors["map_boxes"], (-1, 4)),
+                                    tf.reshape(tensors["bottom_centers"], (-1, 3)), tf.repeat(tf.range(3), 12), 3)
+    np.testing.assert_allclose(np.asarray(m), np.asarray(hand["xyz_map"]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(bx), np.asarray(hand["map_boxes"]).reshape(-1, 4), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c), np.asarray(hand["bottom_centers"]).reshape(-1, 3), atol=1e-5)
+    # many frames: seeded, bounded, both signs; a map without x / y only moves its cells
+    many = np.asarray(turn._rotate_some(tf.zeros((64, 2, 32, 5)), tf.zeros((64, 4)), tf.zeros((64, 3)),
+                                        tf.range(64), 64)[3]) / h_res
+    assert np.all(np.abs(many) <= 3.5) and (many < -0.5).sum() > 8 and (many > 0.5).sum() > 8
+    again = turn._rotate_some(tf.zeros((64, 2, 32, 5)), tf.zeros((64, 4)), tf.zeros((64, 3)), tf.range(64), 64)[3]
+    np.testing.assert_array_equal(np.asarray(again) / h_res, many)
+    plain_map = rng.normal(size=(1, 2, 32, 3)).astype(np.float32)
+    moved = np.asarray(rotate_maps(tf.constant(plain_map), tf.constant([2]), tf.constant([2 * h_res]), None))
+    np.testing.assert_array_equal(moved[0, :, :30], plain_map[0, :, 2:])
+    assert np.all(moved[0, :, 30:] == 0)
+    assert DistillationModel.from_config(turn.get_config()).world_rotation == pytest.approx(3.4 * h_res)
+    with pytest.raises(ValueError, match="world_rotation"):
+        DistillationModel(tiny_student(), world_rotation=2.0)
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="world_rotation"):
+        load_config("variant5", {"distill.world_rotation": -0.1})
+
+
+def test_turning_a_map_is_the_map_of_the_turned_cloud(rng):
+    """rotate_maps against the map builder itself: the map of a cloud turned by k columns' angle about z
+    is the cloud's map with its cells moved k columns (x / y turned, empty columns at the edge)."""
+    from wspct3d_tf.config import XYZMapConfig
+    from wspct3d_tf.models.student_layers import rotate_maps
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    cfg = XYZMapConfig()
+    cfg.dense_fill = False
+    n = 60000
+    r, az = rng.uniform(3, 60, n), rng.uniform(-0.6, 0.6, n)
+    el = rng.uniform(-0.4, 0.05, n)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el),
+                    rng.uniform(0, 1, n)], -1).astype(np.float32)
+    for k in (5, -7):
+        a = k * cfg.h_res
+        turned = pts.copy()
+        turned[:, 0] = pts[:, 0] * np.cos(a) - pts[:, 1] * np.sin(a)
+        turned[:, 1] = pts[:, 0] * np.sin(a) + pts[:, 1] * np.cos(a)
+        want = build_xyz_map(turned, cfg)
+        got = np.asarray(rotate_maps(tf.constant(build_xyz_map(pts, cfg)[None]), tf.constant([k]),
+                                     tf.constant([a], tf.float32), (0, 1)))[0]
+        inner = slice(max(0, -k) + 20, cfg.width - max(0, k) - 20)  # away from the edges (azimuth 0.6 < 0.64)
+        same = np.isclose(got[:, inner], want[:, inner], atol=1e-3).all(-1)
+        assert same.mean() > 0.99  # cells on a column boundary may round either way
+        assert np.all(got[:, cfg.width - k:] == 0) if k > 0 else np.all(got[:, :-k] == 0)

@@ -11,6 +11,7 @@ comment. Models never see config objects: builders unpack them into arguments.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -238,6 +239,9 @@ class DistillConfig:
     # ^ (ours; 0 = VS3D: fixed crops; measured in docs/results.md, issue 13, eighth session)
     mirror_augment: float = 0.0           # share of training frames the student sees mirrored (map columns
     # ^ reversed, lateral y negated, boxes and mask mirrored, rotation target pi - a; ours; 0 = VS3D: never)
+    world_rotation: float = 0.0           # rad: each training frame's scene turned about the velodyne z axis by
+    # ^ U(-this, this), in whole map columns (cells shifted, x / y turned; the local angle unchanged; ours, the
+    # ^ map-view form of the global-rotation augmentation of LiDAR detectors; 0 = VS3D: never)
     learning_rate: float = 1e-4           # Adam (VS3D)
     decay_rate: float = 0.2               # x0.2 ... (VS3D)
     decay_steps: int = 120000             # ... per 120k steps (VS3D)
@@ -425,6 +429,8 @@ class Config:
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
         if not 0.0 <= float(d.mirror_augment) <= 1.0:
             raise ConfigError(f"{source}: distill.mirror_augment must be in [0, 1], got {d.mirror_augment}")
+        if not 0.0 <= float(d.world_rotation) < math.pi / 2:
+            raise ConfigError(f"{source}: distill.world_rotation must be in [0, pi/2) rad, got {d.world_rotation}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
             raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
         if not 0.0 <= float(d.ema_momentum) < 1.0:

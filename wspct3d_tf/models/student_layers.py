@@ -530,6 +530,49 @@ def mirror_bottom_centers(bottom_centers):
     return bottom_centers * ops.convert_to_tensor([1.0, -1.0, 1.0], "float32")
 
 
+def rotate_maps(xyz_map, shifts, angles, xy_channels):
+    """[B, H, W, C] XYZ maps of the scene turned about the velodyne z axis by whole map columns.
+
+    The map's column is `center_col - azimuth / h_res` (`proposals.xyz_map`), so turning the
+    scene by `angles[b] = shifts[b] * h_res` (+ = to the left) moves every cell `shifts[b]`
+    columns to the left: output column j holds input column j + shift, zero (an empty column)
+    where that lies outside the map. Rows (elevation), range, reflectance and height do not
+    change; the velodyne x, y channels (`xy_channels`, None when the map has neither) turn with
+    the scene. Used by the distillation's `world_rotation` (ours).
+
+    Args:
+        xyz_map: [B, H, W, C]; shifts: [B] int32 columns; angles: [B] float32 radians.
+        xy_channels: (x index, y index) in the map, or None.
+    """
+    w = int(xyz_map.shape[2])
+    cols = ops.arange(w, dtype="int32")[None, :] + ops.cast(shifts, "int32")[:, None]  # [B, W]
+    inside = ops.cast((cols >= 0) & (cols < w), xyz_map.dtype)
+    m = tf.gather(xyz_map, ops.clip(cols, 0, w - 1), axis=2, batch_dims=1) * inside[:, None, :, None]
+    if xy_channels is None:
+        return m
+    ix, iy = (int(c) for c in xy_channels)
+    cos, sin = ops.cos(angles)[:, None, None], ops.sin(angles)[:, None, None]
+    x, y = m[..., ix], m[..., iy]
+    chans = [m[..., k] for k in range(int(m.shape[-1]))]
+    chans[ix], chans[iy] = x * cos - y * sin, x * sin + y * cos
+    return ops.stack(chans, axis=-1)
+
+
+def shift_map_boxes(map_boxes, shifts, width: int):
+    """[N, 4] normalised (y1, x1, y2, x2) -> the boxes of a map whose cells moved `shifts` [N]
+    columns to the left (`rotate_maps`): x -> x - shift / (W - 1) (0 and 1 are the first and
+    last cell centres)."""
+    dx = ops.cast(shifts, "float32") / float(int(width) - 1)
+    return ops.stack([map_boxes[:, 0], map_boxes[:, 1] - dx, map_boxes[:, 2], map_boxes[:, 3] - dx], axis=-1)
+
+
+def rotate_bottom_centers(bottom_centers, angles):
+    """[N, 3] velodyne bottom centres turned about z by `angles` [N] radians (+ = to the left)."""
+    cos, sin = ops.cos(angles), ops.sin(angles)
+    x, y = bottom_centers[:, 0], bottom_centers[:, 1]
+    return ops.stack([x * cos - y * sin, x * sin + y * cos, bottom_centers[:, 2]], axis=-1)
+
+
 def check_rotation_frame(frame: str, who: str) -> str:
     """`frame` if it is one of config.ROTATION_FRAMES, else ValueError naming `who`."""
     from wspct3d_tf.config import ROTATION_FRAMES

@@ -28,6 +28,12 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
    its lateral y negated, the crop boxes x -> 1 - x, the bottom centres' y negated, the mask
    target mirrored with its crop, the rotation target a -> pi - a. The teacher's score is
    unchanged (a mirrored car is a car).
+7. World rotation (`distill.world_rotation`, ours; 0 = VS3D): in training, each frame's scene is
+   turned about the velodyne z axis by an angle drawn uniformly within +-that many radians,
+   rounded to whole map columns (h_res each): the map's cells move by as many columns (empty
+   columns enter at the edge), its x, y channels and the bottom centres turn with it, the crop
+   boxes shift. The local angle (the teacher's viewpoint, the default target) does not change;
+   a rotation_y target turns by minus the angle. The mask target is the unturned crop's.
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
@@ -52,6 +58,7 @@ from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.models.student_layers import (mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
+                                              rotate_bottom_centers, rotate_maps, shift_map_boxes,
                                               student_rotation_frame)
 from wspct3d_tf.models.teacher import teacher_forward
 from wspct3d_tf.training import losses
@@ -208,7 +215,8 @@ class DistillationModel(keras.Model):
                  ambiguous_high: float = 0.7, class_weight: float = 1.0, rotation_weight: float = 5.0,
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
                  num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
-                 teacher_flip: bool = False, mirror_augment: float = 0.0, **kwargs):
+                 teacher_flip: bool = False, mirror_augment: float = 0.0, world_rotation: float = 0.0,
+                 azimuth_resolution: float = 1.0 / 400.0, **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -238,6 +246,10 @@ class DistillationModel(keras.Model):
         if not 0.0 <= float(mirror_augment) <= 1.0:
             raise ValueError(f"mirror_augment must be in [0, 1], got {mirror_augment!r}")
         self.mirror_augment = float(mirror_augment)  # share of training frames mirrored (ours)
+        if not 0.0 <= float(world_rotation) < math.pi / 2:
+            raise ValueError(f"world_rotation must be in [0, pi/2) rad, got {world_rotation!r}")
+        self.world_rotation = float(world_rotation)  # +- max turn of a training frame's scene (ours)
+        self.azimuth_resolution = float(azimuth_resolution)  # rad per map column (xyz_map.h_res)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
         self.positives_tracker = keras.metrics.Mean(name="positives")
@@ -256,7 +268,8 @@ class DistillationModel(keras.Model):
                    rotation_weight=d.rotation_weight, mask_weight=d.mask_weight, l2=d.l2,
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
                    num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip,
-                   mirror_augment=d.mirror_augment)
+                   mirror_augment=d.mirror_augment, world_rotation=d.world_rotation,
+                   azimuth_resolution=cfg.xyz_map.h_res)
 
     # ------------------------------------------------------------------ keras API
 
@@ -281,7 +294,8 @@ class DistillationModel(keras.Model):
             "rotation_weight": self.rotation_weight, "mask_weight": self.mask_weight, "l2": self.l2,
             "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
             "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
-            "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment})
+            "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment,
+            "world_rotation": self.world_rotation, "azimuth_resolution": self.azimuth_resolution})
         return config
 
     @classmethod
@@ -344,6 +358,10 @@ class DistillationModel(keras.Model):
         if training and self.mirror_augment > 0:  # ours: some frames seen in a mirror (module doc)
             student_map, student_boxes, student_centers, mirrored = self._mirror_some(
                 student_map, map_boxes, centers_velo, box_indices, b)
+        turned = None
+        if training and self.world_rotation > 0:  # ours: each frame's scene turned about z (module doc)
+            student_map, student_boxes, student_centers, turned = self._rotate_some(
+                student_map, student_boxes, student_centers, box_indices, b)
         out = self.student({"xyz_map": student_map, "boxes": student_boxes, "box_indices": box_indices,
                             "bottom_centers": student_centers}, training=training)
 
@@ -362,6 +380,8 @@ class DistillationModel(keras.Model):
             losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
         if mirrored is not None:  # a heading a is pi - a in the mirror (camera and local frame alike)
             rot_target = ops.where(mirrored, math.pi - rot_target, rot_target)
+        if turned is not None and self.rotation_frame != "local":  # the local angle does not turn
+            rot_target = ops.arctan2(ops.sin(rot_target - turned), ops.cos(rot_target - turned))
         rot = losses.rotation_loss(out["rotation_prob"], rot_target, weight, counted, self.rotation_variance,
                                    self.rotation_loss)
         msk = losses.mask_loss(out["mask_prob"], target, weight, counted)
@@ -382,6 +402,28 @@ class DistillationModel(keras.Model):
         boxes = ops.where(mirrored[:, None], mirror_map_boxes(map_boxes), map_boxes)
         centers = ops.where(mirrored[:, None], mirror_bottom_centers(centers_velo), centers_velo)
         return student_map, boxes, centers, mirrored
+
+    def _rotate_some(self, student_map, map_boxes, centers_velo, box_indices, frames):
+        """Turn each frame's scene about the velodyne z axis by a seeded angle within +-`world_rotation`,
+        in whole map columns -> the student's map, boxes and bottom centres, and [N] each slot's angle."""
+        seed = ops.cast(self._seed(), "int64") + ops.convert_to_tensor([0x68E31DA4, 0], "int64")
+        u = hash_uniform(ops.reshape(frames, (1,)), seed)  # [B] in [0, 1)
+        shifts = ops.cast(ops.round((2.0 * u - 1.0) * self.world_rotation / self.azimuth_resolution), "int32")
+        angles = ops.cast(shifts, "float32") * self.azimuth_resolution  # [B]
+        student_map = rotate_maps(student_map, shifts, angles, self._student_xy(int(student_map.shape[-1])))
+        box_angles = ops.take(angles, box_indices, axis=0)  # [N]
+        boxes = shift_map_boxes(map_boxes, ops.take(shifts, box_indices, axis=0), int(student_map.shape[2]))
+        return student_map, boxes, rotate_bottom_centers(centers_velo, box_angles), box_angles
+
+    def _student_xy(self, channels: int):
+        """(x, y) channel indices in the student's map, None when it has neither (the paper's
+        [height, range, reflectance]: nothing in it turns with the scene)."""
+        ix, iy = self.xyz_channels[0], self.xyz_channels[1]
+        if ix < channels and iy < channels:
+            return ix, iy
+        if ix < channels or iy < channels:
+            raise ValueError("world_rotation: the student's map holds only one of the velodyne x, y channels")
+        return None
 
     def _update_metrics(self, terms):
         for name in LOSS_NAMES:
