@@ -152,3 +152,8 @@ def test_demo_config_carries_the_students_mirror_settings(tmp_path):
     assert base.distill.mirror_augment == 0.0 and base.distill.student_flip is False  # configs: VS3D
     with pytest.raises(ConfigError, match="mirror_augment"):
         load_config("variant5", {"distill.mirror_augment": 1.5})
+    turned = demo_config(5, DemoSize(student_world_rotation=0.25), tmp_path / "turned")
+    assert turned.distill.world_rotation == pytest.approx(0.25)
+    assert base.distill.world_rotation == 0.0  # configs: VS3D never turns a scene
+    with pytest.raises(ConfigError, match="world_rotation"):
+        load_config("variant5", {"distill.world_rotation": 2.0})

@@ -88,6 +88,7 @@ class DemoSize:
     # The student read on the map and its mirror at test time (distill.student_flip, ours): measured
     # no better on the same folder (30.06 / 40.60 / 35.21, and its training yaw 27 -> 49 deg), so off.
     student_flip: bool = False
+    student_world_rotation: float = 0.0  # distill.world_rotation, rad (ours; 0 = VS3D: never turned)
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -115,6 +116,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,
+        "distill.world_rotation": size.student_world_rotation,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it
