@@ -267,7 +267,10 @@ def test_sa_block_attention_equals_keras_mha_with_gradients(rng):
                 loss = tf.reduce_sum(y * tf.sin(3.0 * y))
             got.append([y] + tape.gradient(loss, [h] + weights))
         for a, b in zip(got[0], got[1]):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+            # float32 sums in another order: the tolerance scales with the array (gradients reach ~8;
+            # a wrong attention formula differs by O(1))
+            b = np.asarray(b)
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * max(1.0, float(np.abs(b).max())))
 
 
 # --------------------------------------------------------------------------- heads
