@@ -551,11 +551,15 @@ def rotate_maps(xyz_map, shifts, angles, xy_channels):
     if xy_channels is None:
         return m
     ix, iy = (int(c) for c in xy_channels)
-    cos, sin = ops.cos(angles)[:, None, None], ops.sin(angles)[:, None, None]
-    x, y = m[..., ix], m[..., iy]
     chans = [m[..., k] for k in range(int(m.shape[-1]))]
-    chans[ix], chans[iy] = x * cos - y * sin, x * sin + y * cos
+    chans[ix], chans[iy] = _turn_xy(chans[ix], chans[iy], angles[:, None, None])
     return ops.stack(chans, axis=-1)
+
+
+def _turn_xy(x, y, angles):
+    """x, y turned about z by `angles` (broadcast against them; + = to the left)."""
+    cos, sin = ops.cos(angles), ops.sin(angles)
+    return x * cos - y * sin, x * sin + y * cos
 
 
 def shift_map_boxes(map_boxes, shifts, width: int):
@@ -568,9 +572,8 @@ def shift_map_boxes(map_boxes, shifts, width: int):
 
 def rotate_bottom_centers(bottom_centers, angles):
     """[N, 3] velodyne bottom centres turned about z by `angles` [N] radians (+ = to the left)."""
-    cos, sin = ops.cos(angles), ops.sin(angles)
-    x, y = bottom_centers[:, 0], bottom_centers[:, 1]
-    return ops.stack([x * cos - y * sin, x * sin + y * cos, bottom_centers[:, 2]], axis=-1)
+    x, y = _turn_xy(bottom_centers[:, 0], bottom_centers[:, 1], angles)
+    return ops.stack([x, y, bottom_centers[:, 2]], axis=-1)
 
 
 def check_rotation_frame(frame: str, who: str) -> str:

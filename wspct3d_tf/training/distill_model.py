@@ -60,7 +60,7 @@ from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.models.student_layers import (mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
                                               rotate_bottom_centers, rotate_maps, shift_map_boxes,
                                               student_rotation_frame)
-from wspct3d_tf.models.teacher import teacher_forward
+from wspct3d_tf.models.teacher import teacher_forward, wrap_angle_tf
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
@@ -381,7 +381,7 @@ class DistillationModel(keras.Model):
         if mirrored is not None:  # a heading a is pi - a in the mirror (camera and local frame alike)
             rot_target = ops.where(mirrored, math.pi - rot_target, rot_target)
         if turned is not None and self.rotation_frame != "local":  # the local angle does not turn
-            rot_target = ops.arctan2(ops.sin(rot_target - turned), ops.cos(rot_target - turned))
+            rot_target = wrap_angle_tf(rot_target - turned)
         rot = losses.rotation_loss(out["rotation_prob"], rot_target, weight, counted, self.rotation_variance,
                                    self.rotation_loss)
         msk = losses.mask_loss(out["mask_prob"], target, weight, counted)
