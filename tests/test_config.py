@@ -157,3 +157,7 @@ def test_demo_config_carries_the_students_mirror_settings(tmp_path):
     assert base.distill.world_rotation == 0.0  # configs: VS3D never turns a scene
     with pytest.raises(ConfigError, match="world_rotation"):
         load_config("variant5", {"distill.world_rotation": 2.0})
+    placed = DemoSize(student_position_input=True)
+    assert demo_config(5, placed, tmp_path / "placed").student.position_input is True
+    assert demo_config(0, placed, tmp_path / "placed0").student.position_input is False  # VS3D's student has none
+    assert demo_config(5, DemoSize(student_position_input=False), tmp_path / "unplaced").student.position_input is False

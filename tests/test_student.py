@@ -313,3 +313,33 @@ def test_fusion_is_a_validated_config_value():
     assert load_config("variant5").student.fusion == "gap"
     with pytest.raises(ConfigError, match="student.fusion"):
         load_config("variant5", {"student.fusion": "max"})
+
+
+def test_position_input_feeds_the_bottom_centre_to_the_heads_and_round_trips(batch, tmp_path):
+    """`student.position_input` (ours, off): the proposal's bottom centre / 20 m is appended to the fused
+    features the FC heads read (the crops are centred on it, so nothing else tells the heads where a car
+    stands); off, the heads' input is the paper's two pooled branches only."""
+    from wspct3d_tf.models.student import POSITION_SCALE
+
+    assert load_config("variant5").student.position_input is False
+    keras.utils.set_random_seed(0)
+    off = build_student(load_config("variant4", TINY).student, MAP_SHAPE)
+    on = build_student(load_config("variant4", {**TINY, "student.position_input": True}).student, MAP_SHAPE)
+    d = TINY["student.sa_channels"]
+    assert off.get_layer("branch_concat").output.shape[-1] == 2 * d + 2048
+    assert on.get_layer("branch_concat").output.shape[-1] == 2 * d + 2048 + 3
+    with pytest.raises(ValueError):
+        off.get_layer("position_scale")
+    fused = keras.Model(on.inputs, on.get_layer("branch_concat").output)(batch, training=False)
+    np.testing.assert_allclose(np.asarray(fused)[:, -3:], batch["bottom_centers"] * POSITION_SCALE, rtol=1e-6)
+    out = on(batch, training=False)
+    path = tmp_path / "pos.keras"
+    on.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["position_input"] is True
+    np.testing.assert_allclose(np.asarray(loaded(batch, training=False)["rotation_prob"]),
+                               np.asarray(out["rotation_prob"]), atol=1e-6)
+    old = {k: v for k, v in on.get_config().items() if k != "position_input"}
+    assert type(on).from_config(old).position_input is False  # students saved before the option: the paper's
+    with pytest.raises(ConfigError, match="position_input"):
+        load_config("variant0", {"student.position_input": True})  # VS3D's student has no such input

@@ -213,6 +213,9 @@ class StudentConfig:
     # ^ (KITTI alpha; ours: measured better than VS3D's at the demo's 400 steps, 3 seeds, docs/results.md);
     # ^ "rotation_y": the camera-frame yaw (VS3D: filt_image turns the teacher's local angle into rotation_y,
     # ^ the student's target and output)
+    position_input: bool = False          # variants 1-5: the proposal's bottom centre (velodyne x, y, z / 20 m) joins
+    # ^ the fused features before the FC heads (ours; False = the paper: the crop is centred on it, so the heads
+    # ^ never see where a car stands; where it stands on the street says which way it faces)
 
 
 @dataclasses.dataclass
@@ -404,6 +407,9 @@ class Config:
             raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
         if s.fusion not in ("gap", "flatten"):
             raise ConfigError(f"{source}: student.fusion must be one of ['gap', 'flatten'], got {s.fusion!r}")
+        if s.position_input and s.backbone == "vs3d":
+            raise ConfigError(f"{source}: student.position_input is for variants 1-5; VS3D's student (variant 0) "
+                              "has no position input")
         if s.rotation_frame not in ROTATION_FRAMES:
             raise ConfigError(f"{source}: student.rotation_frame must be one of {list(ROTATION_FRAMES)}, "
                               f"got {s.rotation_frame!r}")

@@ -89,6 +89,9 @@ class DemoSize:
     # no better on the same folder (30.06 / 40.60 / 35.21, and its training yaw 27 -> 49 deg), so off.
     student_flip: bool = False
     student_world_rotation: float = 0.0  # distill.world_rotation, rad (ours; 0 = VS3D: never turned)
+    # student.position_input (ours; the paper: off): the heads also read where the car stands
+    # (docs/results.md, issue 13, nineteenth session). Variant 0 (VS3D's student) has no such input.
+    student_position_input: bool = False
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
@@ -117,6 +120,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,
         "distill.world_rotation": size.student_world_rotation,
+        "student.position_input": bool(size.student_position_input) and int(variant) != 0,
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it

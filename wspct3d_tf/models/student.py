@@ -47,6 +47,9 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    feature in the crop); concatenation; two FC
                    layers (`fc_units` then n) to the rotation bins and two (`fc_units`
                    then 2) to the class (paper: "two fully connected layers").
+    position       `position_input=True` (ours, off = the paper): the proposal's bottom
+                   centre / 20 m joins the concatenation, so the heads know where on the
+                   street a car stands (the crops are centred on it).
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ from wspct3d_tf.models.student_layers import (
 )
 
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
+POSITION_SCALE = 1.0 / 20.0  # bottom centre metres -> the heads' input (`position_input`, ours): O(1) within 20-60 m
 FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)
 OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
                 "class_logits", "rotation_logits", "mask_logits")
@@ -154,7 +158,8 @@ class StudentNet(keras.Model):
                  attention_heads: int = 1, attention_dropout: float = 0.5, ffn_filters: int = 4,
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
-                 fusion: str = "gap", rotation_frame: str = "local", name: str = "student", **kwargs):
+                 fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
+                 name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         map_filters = tuple(int(f) for f in map_filters)
@@ -229,6 +234,8 @@ class StudentNet(keras.Model):
         else:  # "flatten": keeps where in the crop a feature lies (front / back of a car; VS3D's fusion)
             pooled = [keras.layers.Flatten(name="global_flatten")(global_feat),  # [N, g * g * 2D]
                       keras.layers.Flatten(name="local_flatten")(local)]  # [N, (s/32)^2 * 2048]
+        if position_input:  # where the car stands (ours): the crops are centred on it, so nothing else says
+            pooled.append(keras.layers.Rescaling(POSITION_SCALE, name="position_scale")(inputs["bottom_centers"]))
         fused = keras.layers.Concatenate(name="branch_concat")(pooled)
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units])
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
@@ -251,6 +258,7 @@ class StudentNet(keras.Model):
         self.crop_impl = crop_impl
         self.rotation_frame = rotation_frame
         self.fusion = fusion
+        self.position_input = bool(position_input)
 
     def get_config(self):
         return {
@@ -262,7 +270,7 @@ class StudentNet(keras.Model):
             "map_filters": list(self.map_filters), "map_groups": self.map_groups,
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
-            "rotation_frame": self.rotation_frame,
+            "rotation_frame": self.rotation_frame, "position_input": self.position_input,
             "name": self.name, "trainable": self.trainable,
         }
 
