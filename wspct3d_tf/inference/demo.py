@@ -84,8 +84,8 @@ class DemoSize:
     # No mirrored frames (distill.mirror_augment 0, VS3D): a mirror turns right-hand traffic into
     # left-hand traffic, against the position input below. Thirteenth session (no position input), seed 0:
     # mirror 0.5 lifted the paper's method from 30.12 / 39.92 / 32.61 to 37.50 / 46.69 / 39.93 AP3D@0.5;
-    # nineteenth session, seed 2: mirror 0 alone 27.72 / 31.97 / 30.61 and 1.51x, with the position
-    # input 37.90 / 52.04 / 44.51 and 1.38x (mirror 0.5 without: 36.17 / 48.44 / 42.18, 1.93x).
+    # nineteenth session, seed 2: mirror 0 alone 27.72 / 31.97 / 30.61 and 1.48x, with the position
+    # input 37.90 / 52.04 / 44.51 and 1.41x (mirror 0.5 without: 36.17 / 48.44 / 42.18, 1.93x).
     student_mirror: float = 0.0
     # The student read on the map and its mirror at test time (distill.student_flip, ours): measured
     # no better on the same folder (30.06 / 40.60 / 35.21, and its training yaw 27 -> 49 deg), so off.
@@ -93,7 +93,7 @@ class DemoSize:
     student_world_rotation: float = 0.0  # distill.world_rotation, rad (ours; 0 = VS3D: never turned)
     # student.position_input (ours; the paper: off): the heads also read where the car stands, which
     # on a street says much about which way it faces. Nineteenth session (docs/results.md, issue 13),
-    # with mirror 0: the student's yaw on the teacher's train TPs 1.38x (seed 2, was 1.93x) and 1.18x
+    # with mirror 0: the student's yaw on the teacher's train TPs 1.41x (seed 2, was 1.93x) and 1.14x
     # (seed 1, was 1.29x). Variant 0 (VS3D's student) has no such input.
     student_position_input: bool = True
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
