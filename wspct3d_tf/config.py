@@ -215,7 +215,7 @@ class StudentConfig:
     # ^ the student's target and output)
     position_input: bool = False          # variants 1-5: the proposal's bottom centre (velodyne x, y, z / 20 m) joins
     # ^ the fused features before the FC heads (ours; False = the paper: the crop is centred on it, so the heads
-    # ^ never see where a car stands; where it stands on the street says which way it faces)
+    # ^ never see where a car stands, which on a street says much about which way it faces)
 
 
 @dataclasses.dataclass
