@@ -36,6 +36,7 @@ import numpy as np
 
 from wspct3d_tf.config import Config, load_config, save_config
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
+from wspct3d_tf.variants import variant_spec
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +125,8 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,
         "distill.world_rotation": size.student_world_rotation,
-        "student.position_input": bool(size.student_position_input) and int(variant) != 0,
+        # VS3D's student has no position input (the config rejects one for its backbone)
+        "student.position_input": bool(size.student_position_input) and variant_spec(variant).backbone != "vs3d",
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
         "synthetic.frames": size.frames})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it
