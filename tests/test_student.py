@@ -343,3 +343,33 @@ def test_position_input_feeds_the_bottom_centre_to_the_heads_and_round_trips(bat
     assert type(on).from_config(old).position_input is False  # students saved before the option: the paper's
     with pytest.raises(ConfigError, match="position_input"):
         load_config("variant0", {"student.position_input": True})  # VS3D's student has no such input
+
+
+def test_map_roi_off_reads_only_the_centred_crop_and_round_trips(batch, tmp_path):
+    """`student.map_roi: false` (ours, a probe; on = the paper): no RoIAlign of the map backbone (whose
+    features carry the map's absolute coordinates) in either branch, so the outputs depend on the map only
+    through the proposals' crops: changing the map far from every crop changes nothing; on, it does."""
+    assert load_config("variant5").student.map_roi is True
+    keras.utils.set_random_seed(0)
+    on = build_student(load_config("variant4", TINY).student, MAP_SHAPE)
+    off = build_student(load_config("variant4", {**TINY, "student.map_roi": False}).student, MAP_SHAPE)
+    assert not any(layer.name.startswith(("map_stage", "global_roi", "local_roi")) for layer in off.layers)
+    assert any(layer.name == "global_roi_align" for layer in on.layers)
+    # a copy of the batch whose map differs only in the columns right of every crop box (x2 < 0.5)
+    narrow = dict(batch, boxes=np.asarray(batch["boxes"], np.float32) * np.array([1, 0.45, 1, 0.45], np.float32))
+    changed = dict(narrow, xyz_map=np.asarray(narrow["xyz_map"]).copy())
+    changed["xyz_map"][:, :, MAP_SHAPE[1] * 3 // 4:, :] += 3.0
+    for model, same in ((off, True), (on, False)):
+        a, b = (model(x, training=False) for x in (narrow, changed))
+        a, b = (np.concatenate([np.asarray(o["rotation_logits"]), np.asarray(o["class_logits"])], -1) for o in (a, b))
+        assert np.allclose(a, b, rtol=1e-5, atol=1e-5) is same, model.name
+    path = tmp_path / "noroi.keras"
+    off.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["map_roi"] is False
+    np.testing.assert_allclose(np.asarray(loaded(narrow, training=False)["rotation_prob"]),
+                               np.asarray(off(narrow, training=False)["rotation_prob"]), atol=1e-6)
+    old = {k: v for k, v in on.get_config().items() if k != "map_roi"}
+    assert type(on).from_config(old).map_roi is True  # students saved before the option: the paper's
+    with pytest.raises(ConfigError, match="map_roi"):
+        load_config("variant0", {"student.map_roi": False})  # VS3D's student always reads its map features

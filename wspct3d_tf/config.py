@@ -216,6 +216,9 @@ class StudentConfig:
     position_input: bool = False          # variants 1-5: the proposal's bottom centre (velodyne x, y, z / 20 m) joins
     # ^ the fused features before the FC heads (ours; False = the paper: the crop is centred on it, so the heads
     # ^ never see where a car stands, which on a street says much about which way it faces)
+    map_roi: bool = True                  # variants 1-5: both branches read the map backbone's RoIAlign features
+    # ^ (the paper, VS3D); False (ours, a probe): only the crop centred on the bottom centre, not the map's
+    # ^ absolute coordinates, by which the heads can tell every training car apart
 
 
 @dataclasses.dataclass
@@ -407,6 +410,9 @@ class Config:
             raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
         if s.fusion not in ("gap", "flatten"):
             raise ConfigError(f"{source}: student.fusion must be one of ['gap', 'flatten'], got {s.fusion!r}")
+        if not s.map_roi and s.backbone == "vs3d":
+            raise ConfigError(f"{source}: student.map_roi false is for variants 1-5; VS3D's student (variant 0) "
+                              "always reads its map features")
         if s.position_input and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.position_input is for variants 1-5; VS3D's student (variant 0) "
                               "has no position input")

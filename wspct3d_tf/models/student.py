@@ -50,6 +50,10 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
     position       `position_input=True` (ours, off = the paper): the proposal's bottom
                    centre / 20 m joins the concatenation, so the heads know where on the
                    street a car stands (the crops are centred on it).
+    map RoI        `map_roi=False` (ours, a probe; True = the paper, VS3D): neither branch
+                   reads the map backbone's RoIAlign features, which are computed from
+                   the map's absolute coordinates (where each car is), so the heads see
+                   only the crop centred on the proposal's bottom centre.
 """
 
 from __future__ import annotations
@@ -159,6 +163,7 @@ class StudentNet(keras.Model):
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
                  fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
+                 map_roi: bool = True,
                  name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
@@ -181,7 +186,7 @@ class StudentNet(keras.Model):
 
         # Light map backbone over the whole map: [B, H, W, C] -> [B, H, W / 2^(S-1), F].
         feat = xyz_map
-        for stage, filters in enumerate(map_filters, start=1):
+        for stage, filters in enumerate(map_filters if map_roi else (), start=1):
             if stage > 1:
                 feat = keras.layers.MaxPooling2D((1, 2), name=f"map_stage{stage}_pool")(feat)
             for k in (1, 2):
@@ -196,9 +201,10 @@ class StudentNet(keras.Model):
             x = Conv2DBlock(sa_channels, strides=2, name=f"global_down{k}")(x)
         if n_down == 0:
             x = Conv2DBlock(sa_channels, name="global_down0")(x)
-        roi_global = RoIAlign(sa_grid, impl=crop_impl, name="global_roi_align")(
-            [feat, boxes, box_indices])  # [N, g, g, F]
-        x = keras.layers.Concatenate(name="global_roi_concat")([x, roi_global])
+        if map_roi:
+            roi_global = RoIAlign(sa_grid, impl=crop_impl, name="global_roi_align")(
+                [feat, boxes, box_indices])  # [N, g, g, F]
+            x = keras.layers.Concatenate(name="global_roi_concat")([x, roi_global])
         x = Conv2DBlock(sa_channels, kernel_size=1, name="global_fuse")(x)  # [N, g, g, D]
         if num_sa_blocks:
             sa, conv = x, x
@@ -223,9 +229,10 @@ class StudentNet(keras.Model):
         # Branch 2 (local): ResNet on the crop + projected RoIAlign features, added.
         local = ResNetBackbone(depth=backbone_depth, image_shape=(crop_size, crop_size, map_shape[2]),
                                name=f"resnet{backbone_depth}")(crops)  # [N, s/32, s/32, 2048]
-        roi_local = RoIAlign(crop_size // 32, impl=crop_impl, name="local_roi_align")([feat, boxes, box_indices])
-        roi_local = keras.layers.Conv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
-        local = keras.layers.Add(name="local_roi_add")([local, roi_local])
+        if map_roi:
+            roi_local = RoIAlign(crop_size // 32, impl=crop_impl, name="local_roi_align")([feat, boxes, box_indices])
+            roi_local = keras.layers.Conv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
+            local = keras.layers.Add(name="local_roi_add")([local, roi_local])
 
         # Fusion of both branches.
         if fusion == "gap":
@@ -259,6 +266,7 @@ class StudentNet(keras.Model):
         self.rotation_frame = rotation_frame
         self.fusion = fusion
         self.position_input = bool(position_input)
+        self.map_roi = bool(map_roi)
 
     def get_config(self):
         return {
@@ -271,7 +279,7 @@ class StudentNet(keras.Model):
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
             "rotation_frame": self.rotation_frame, "position_input": self.position_input,
-            "name": self.name, "trainable": self.trainable,
+            "map_roi": self.map_roi, "name": self.name, "trainable": self.trainable,
         }
 
     @classmethod
