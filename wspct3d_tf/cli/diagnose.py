@@ -3,10 +3,13 @@
     tools/diagnose.py --run runs/demo [--out diagnosis.json]
     tools/diagnose.py --data-root D --cache C [--config variant5] [--student S.keras] [--split train]
     tools/diagnose.py --run runs/demo --write-oracle-cache runs/demo/oracle_cache
+    tools/diagnose.py --run runs/demo --mode test --direction-probe val
 
 Reports proposals per frame and their recall, the teacher's precision above 0.7 and per
 score band, its viewpoint error on true positives, the distillation's sampled positives and
 padded slots, and (with a student) the student's rotation error and score calibration.
+`--direction-probe SPLIT` adds how much front / back the proposals' points hold: a linear
+probe fit on this split's positive test proposals and scored on SPLIT's.
 Labels are read here only; nothing is trained. `--write-oracle-cache` writes an ORACLE
 teacher cache (labels in place of the teacher) into a separate folder, for
 `train_student --cache-dir ORACLE` to show the student side's upper bound.
@@ -38,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--student", help="student .keras to check (default: RUN/student/student.keras if present)")
     p.add_argument("--no-student", action="store_true", help="skip the student even in a run folder")
     p.add_argument("--out", help="JSON report (default: RUN/diagnosis.json with --run)")
+    p.add_argument("--direction-probe", metavar="SPLIT",
+                   help="also fit a linear front / back probe on the split's positive test proposals and score "
+                        "it on SPLIT's (how much heading the points hold, without the student)")
     p.add_argument("--write-oracle-cache", metavar="DIR",
                    help="write an ORACLE teacher cache (labels as teacher) to DIR, a separate folder")
     return p
@@ -89,6 +95,14 @@ def run(args) -> int:
     rep = diagnose(ds, cache, cfg, args.module, args.mode, args.teacher_cache, student)
     title = "signal diagnosis" + (" [ORACLE teacher]" if rep["oracle_teacher"] else "")
     print(format_summary(rep, title), end="")
+    if args.direction_probe:
+        from wspct3d_tf.data.dataset import KittiDataset
+        from wspct3d_tf.evaluation.direction_probe import direction_probe, format_probe
+
+        held_out = KittiDataset(ds.root, split=args.direction_probe)
+        rep["direction_probe"] = direction_probe(ds, held_out, cache, args.module or cfg.student.proposals)
+        rep["direction_probe"].update(fit_split=args.split or cfg.data.train_split, score_split=args.direction_probe)
+        print(format_probe(rep["direction_probe"]), end="")
     if out is not None:
         atomic_write_json(out, rep)
         print(f"report: {out}")

@@ -1,0 +1,137 @@
+"""How much front / back a proposal's points hold: a linear probe (diagnosis only, issue 13).
+
+A student must tell a car's front from its back from the XYZ crop of its proposal. Whether
+the points hold that at all is measured here without the student: for every positive
+proposal (within `diagnosis.POSITIVE_RADIUS_M` of a labelled Car) a few hand-made features
+of the returns in the box, in the box's own length axis pointed away from the sensor, and a
+logistic regression fit on one split's positives and scored on another's. The target is
+whether the matched car's front points away from the sensor along that axis. Held-out
+accuracy well above the majority share says the cue is in what the student sees; a student
+near a coin on the same positives fails to learn it, not for want of it. Labels are read
+only here, never for training.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wspct3d_tf.geometry.boxes import Box3D, points_in_boxes
+
+# Positions along the axis are in car lengths from the box centre (+ = away from the sensor);
+# the cabin returns are those above CABIN_HEIGHT of the box height.
+FEATURE_NAMES = ("near end", "far end", "mean", "cabin near end", "cabin far end",
+                 "cabin centre - span centre", "cabin share")
+CABIN_HEIGHT = 0.62   # share of the box height above which a car's returns are its cabin
+GROW_M = 0.3          # the box is grown by this much on every side before the points are taken
+MIN_POINTS = 30
+MIN_CABIN_POINTS = 3
+
+
+def axis_away(box) -> np.ndarray:
+    """[2] unit (x, z) of the box's length axis, signed to point away from the sensor (camera origin)."""
+    b = np.asarray(box, np.float64)
+    axis = np.array([np.cos(b[Box3D.RY]), -np.sin(b[Box3D.RY])])  # KITTI: heading of rotation_y in (x, z)
+    return axis if axis @ b[[Box3D.X, Box3D.Z]] >= 0 else -axis
+
+
+def front_is_away(box, rotation_y: float) -> bool:
+    """Whether a car heading `rotation_y` faces along `axis_away(box)` (the probe's target)."""
+    heading = np.array([np.cos(rotation_y), -np.sin(rotation_y)])
+    return bool(heading @ axis_away(box) > 0)
+
+
+def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
+    """[len(FEATURE_NAMES)] features of the returns in `box` grown by GROW_M, or None (too few points).
+
+    Args:
+        points_rect: [N, 3] points in the rectified camera frame.
+        box: [7] proposal box (Box3D layout).
+    """
+    b = np.asarray(box, np.float64).copy()
+    length, height = b[Box3D.L], b[Box3D.H]
+    grown = b.copy()
+    grown[[Box3D.H, Box3D.W, Box3D.L]] += (GROW_M, 2 * GROW_M, 2 * GROW_M)
+    p = np.asarray(points_rect, np.float64).reshape(-1, 3)
+    p = p[points_in_boxes(p, grown[None])[0]]
+    if len(p) < MIN_POINTS:
+        return None
+    u = (p[:, [0, 2]] - b[[Box3D.X, Box3D.Z]]) @ axis_away(b) / length
+    cabin = (b[Box3D.Y] - p[:, 1]) > CABIN_HEIGHT * height  # camera y points down
+    f = [u.min(), u.max(), u.mean()]
+    if cabin.sum() >= MIN_CABIN_POINTS:
+        f += [u[cabin].min(), u[cabin].max(), u[cabin].mean() - 0.5 * (u.min() + u.max())]
+    else:
+        f += [0.0, 0.0, 0.0]
+    return np.array(f + [cabin.mean()], np.float64)
+
+
+class LinearProbe:
+    """L2-regularised logistic regression on standardised features (full-batch gradient descent)."""
+
+    def __init__(self, l2: float = 1e-2, steps: int = 3000, learning_rate: float = 0.1):
+        self.l2, self.steps, self.learning_rate = float(l2), int(steps), float(learning_rate)
+
+    def _design(self, x):
+        return np.c_[(np.asarray(x, np.float64) - self.mean) / self.scale, np.ones(len(x))]
+
+    def fit(self, x, y) -> "LinearProbe":
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        if len(x) == 0:
+            raise ValueError("LinearProbe.fit: no samples")
+        self.mean, self.scale = x.mean(0), x.std(0) + 1e-9
+        a = self._design(x)
+        self.weights = np.zeros(a.shape[1])
+        for _ in range(self.steps):
+            p = 1.0 / (1.0 + np.exp(-a @ self.weights))
+            self.weights -= self.learning_rate * (a.T @ (p - y) / len(y) + self.l2 * self.weights)
+        return self
+
+    def predict(self, x) -> np.ndarray:
+        return self._design(x) @ self.weights > 0
+
+
+def probe_samples(dataset, cache, module: str, mode: str = "test", types=("Car",)) -> tuple[np.ndarray, np.ndarray]:
+    """(features [M, F], front_is_away [M] bool) over the positive proposals of a labelled split."""
+    from wspct3d_tf.evaluation.diagnosis import POSITIVE_RADIUS_M, nearest_label
+    from wspct3d_tf.training.pipeline import load_proposals
+
+    feats, targets = [], []
+    for fid in dataset.frame_ids:
+        labels = dataset.labels(fid)
+        boxes = np.asarray(load_proposals(cache, module, mode, fid).boxes, np.float64).reshape(-1, 7)
+        if not len(boxes) or not len(labels):
+            continue
+        dist, idx = nearest_label(boxes, labels, types)
+        points = dataset.calib(fid).velo_to_rect_points(dataset.points(fid)[:, :3])
+        for k in np.nonzero(dist <= POSITIVE_RADIUS_M)[0]:
+            f = direction_features(points, boxes[k])
+            if f is not None:
+                feats.append(f)
+                targets.append(front_is_away(boxes[k], float(labels.rotation_y[idx[k]])))
+    return np.array(feats, np.float64).reshape(-1, len(FEATURE_NAMES)), np.array(targets, bool)
+
+
+def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = "test") -> dict:
+    """Fit the probe on `fit_dataset`'s positives, score it there and on `score_dataset`'s (JSON-ready)."""
+    xf, yf = probe_samples(fit_dataset, cache, module, mode)
+    xs, ys = probe_samples(score_dataset, cache, module, mode)
+    if len(yf) < 10 or len(np.unique(yf)) < 2:
+        return {"module": module, "mode": mode, "fit": {"positives": int(len(yf))}, "score": None,
+                "note": "too few positives (or one direction only) to fit the probe"}
+    probe = LinearProbe().fit(xf, yf)
+    split = lambda ds, x, y: {"frames": len(ds.frame_ids), "positives": int(len(y)),  # noqa: E731
+                              "accuracy": float((probe.predict(x) == y).mean()) if len(y) else None,
+                              "away_share": float(y.mean()) if len(y) else None}
+    return {"module": module, "mode": mode, "features": list(FEATURE_NAMES),
+            "fit": split(fit_dataset, xf, yf), "score": split(score_dataset, xs, ys)}
+
+
+def format_probe(rep: dict) -> str:
+    """Two lines for the diagnosis summary."""
+    fit, score = rep["fit"], rep.get("score")
+    if score is None:
+        return f"  direction probe  {rep.get('note')} (n {fit['positives']})\n"
+    held = (f"held-out {score['accuracy']:.0%} of {score['positives']} (majority {max(score['away_share'], 1 - score['away_share']):.0%})"
+            if score["positives"] else "held-out: no positives")
+    return (f"  direction probe  front / back from the points, linear on {len(rep['features'])} features: "
+            f"fit {fit['accuracy']:.0%} of {fit['positives']}, {held}\n")
