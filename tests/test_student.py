@@ -373,3 +373,16 @@ def test_map_roi_off_reads_only_the_centred_crop_and_round_trips(batch, tmp_path
     assert type(on).from_config(old).map_roi is True  # students saved before the option: the paper's
     with pytest.raises(ConfigError, match="map_roi"):
         load_config("variant0", {"student.map_roi": False})  # VS3D's student always reads its map features
+
+
+def test_crop_frame_is_a_validated_config_value_that_reaches_the_crop():
+    """`student.crop_frame` (ours, a probe: "ray"; "velodyne" = VS3D) sets the student's ProposalCrop frame."""
+    assert load_config("variant5").student.crop_frame == "velodyne"
+    ray = build_student(load_config("variant4", {**TINY, "student.crop_frame": "ray"}).student, MAP_SHAPE)
+    assert ray.get_layer("proposal_crop").frame == "ray" and ray.get_config()["crop_frame"] == "ray"
+    old = {k: v for k, v in ray.get_config().items() if k != "crop_frame"}
+    assert type(ray).from_config(old).get_layer("proposal_crop").frame == "velodyne"
+    with pytest.raises(ConfigError, match="crop_frame"):
+        load_config("variant4", {"student.crop_frame": "box"})
+    with pytest.raises(ConfigError, match="crop_frame"):
+        load_config("variant0", {"student.crop_frame": "ray"})

@@ -151,6 +151,38 @@ def test_proposal_crop_is_translation_invariant(rng):
                                np.asarray(layer([xyz_map, boxes, idx, c])), atol=1e-4)
 
 
+def test_proposal_crop_ray_frame_turns_x_y_by_minus_the_azimuth(rng, tmp_path):
+    """`frame="ray"` (ours, student.crop_frame): the centred x, y turned about z by minus the bottom centre's
+    azimuth (x along the line of sight); z and the other channels as in the velodyne frame; azimuth 0 is a no-op.
+    Turning the whole scene and the centre about the sensor leaves the ray-frame crop unchanged."""
+    xyz_map = rng.normal(size=(2, 8, 16, 5)).astype(np.float32)
+    boxes = np.array([[0.1, 0.1, 0.6, 0.4], [0.2, 0.5, 0.9, 0.8]], np.float32)
+    idx = np.array([1, 0], np.int32)
+    centers = np.array([[10.0, -2.0, -1.7], [30.0, 4.0, -1.5]], np.float32)
+    velo = np.asarray(ProposalCrop(4, (2, 4, 0))([xyz_map, boxes, idx, centers]))
+    ray_layer = ProposalCrop(4, (2, 4, 0), frame="ray")
+    ray = np.asarray(ray_layer([xyz_map, boxes, idx, centers]))
+    theta = np.arctan2(centers[:, 1], centers[:, 0])[:, None, None]
+    x, y = velo[..., 2], velo[..., 4]
+    np.testing.assert_allclose(ray[..., 2], np.cos(theta) * x + np.sin(theta) * y, atol=1e-4)
+    np.testing.assert_allclose(ray[..., 4], -np.sin(theta) * x + np.cos(theta) * y, atol=1e-4)
+    np.testing.assert_allclose(ray[..., [0, 1, 3]], velo[..., [0, 1, 3]], atol=1e-5)
+    ahead = centers * np.array([1, 0, 1], np.float32)  # azimuth 0: the velodyne frame
+    np.testing.assert_allclose(np.asarray(ray_layer([xyz_map, boxes, idx, ahead])),
+                               np.asarray(ProposalCrop(4, (2, 4, 0))([xyz_map, boxes, idx, ahead])), atol=1e-5)
+    a = 0.3  # the scene and the centres turned about the sensor by a: the same ray-frame crop
+    turn = lambda v, xi, yi: np.stack([np.cos(a) * v[..., xi] - np.sin(a) * v[..., yi],  # noqa: E731
+                                       np.sin(a) * v[..., xi] + np.cos(a) * v[..., yi]], -1)
+    turned = xyz_map.copy()
+    turned[..., [2, 4]] = turn(xyz_map, 2, 4)
+    c_turned = centers.copy()
+    c_turned[:, :2] = turn(centers, 0, 1)
+    np.testing.assert_allclose(np.asarray(ray_layer([turned, boxes, idx, c_turned])), ray, atol=1e-4)
+    check_layer(ray_layer, [xyz_map, boxes, idx, centers], tmp_path, trainable=False)
+    with pytest.raises(ValueError, match="frame"):
+        ProposalCrop(4, frame="box")
+
+
 def test_proposal_crop_rejects_bad_channels():
     with pytest.raises(ValueError, match="3 channels"):
         ProposalCrop(4, (0, 1))

@@ -22,6 +22,7 @@ import yaml
 from wspct3d_tf.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CROP_FRAMES = ("velodyne", "ray")  # the axes of the student's centred crop x, y (StudentConfig.crop_frame)
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
 
@@ -219,6 +220,9 @@ class StudentConfig:
     map_roi: bool = True                  # variants 1-5: both branches read the map backbone's RoIAlign features
     # ^ (the paper, VS3D); False (ours, a probe): only the crop centred on the bottom centre, not the map's
     # ^ absolute coordinates, by which the heads can tell every training car apart
+    crop_frame: str = "velodyne"          # variants 1-5: the centred crop's x, y in the sensor's axes (VS3D) or "ray"
+    # ^ (ours, a probe): turned by minus the proposal's azimuth, x along the line of sight, so a car at one local
+    # ^ angle gives the same crop values at every azimuth
 
 
 @dataclasses.dataclass
@@ -410,6 +414,11 @@ class Config:
             raise ConfigError(f"{source}: student.num_sa_blocks must be 0, 2 or 4, got {s.num_sa_blocks}")
         if s.fusion not in ("gap", "flatten"):
             raise ConfigError(f"{source}: student.fusion must be one of ['gap', 'flatten'], got {s.fusion!r}")
+        if s.crop_frame not in CROP_FRAMES:
+            raise ConfigError(f"{source}: student.crop_frame must be one of {list(CROP_FRAMES)}, got {s.crop_frame!r}")
+        if s.crop_frame != "velodyne" and s.backbone == "vs3d":
+            raise ConfigError(f"{source}: student.crop_frame {s.crop_frame!r} is for variants 1-5; VS3D's student "
+                              "(variant 0) keeps the velodyne axes")
         if not s.map_roi and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.map_roi false is for variants 1-5; VS3D's student (variant 0) "
                               "always reads its map features")

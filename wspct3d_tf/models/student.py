@@ -54,6 +54,8 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    reads the map backbone's RoIAlign features, which are computed from
                    the map's absolute coordinates (where each car is), so the heads see
                    only the crop centred on the proposal's bottom centre.
+    crop frame     `crop_frame="ray"` (ours, a probe; "velodyne" = VS3D): the centred crop's
+                   x, y turned by minus the proposal's azimuth (`ProposalCrop`).
 """
 
 from __future__ import annotations
@@ -163,7 +165,7 @@ class StudentNet(keras.Model):
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
                  fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
-                 map_roi: bool = True,
+                 map_roi: bool = True, crop_frame: str = "velodyne",
                  name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
@@ -192,7 +194,7 @@ class StudentNet(keras.Model):
             for k in (1, 2):
                 feat = Conv2DBlock(filters, norm="group", groups=map_groups, name=f"map_stage{stage}_conv{k}")(feat)
 
-        crops = ProposalCrop(crop_size, xyz_channels, impl=crop_impl, name="proposal_crop")(
+        crops = ProposalCrop(crop_size, xyz_channels, impl=crop_impl, frame=crop_frame, name="proposal_crop")(
             [xyz_map, boxes, box_indices, inputs["bottom_centers"]])  # [N, s, s, C]
 
         # Branch 1 (global): [N, s, s, C] -> [N, g, g, D] -> SA || Conv2D -> [N, g, g, 2D].
@@ -267,6 +269,7 @@ class StudentNet(keras.Model):
         self.fusion = fusion
         self.position_input = bool(position_input)
         self.map_roi = bool(map_roi)
+        self.crop_frame = crop_frame
 
     def get_config(self):
         return {
@@ -279,7 +282,7 @@ class StudentNet(keras.Model):
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
             "rotation_frame": self.rotation_frame, "position_input": self.position_input,
-            "map_roi": self.map_roi, "name": self.name, "trainable": self.trainable,
+            "map_roi": self.map_roi, "crop_frame": self.crop_frame, "name": self.name, "trainable": self.trainable,
         }
 
     @classmethod

@@ -25,6 +25,7 @@ from wspct3d_tf.geometry.angles import bin_centers
 from wspct3d_tf.models.fast_conv import FastConv2D
 
 _PACKAGE = "wspct3d"
+CROP_FRAMES = ("velodyne", "ray")  # ProposalCrop: the axes of the centred x, y (student.crop_frame)
 
 
 CROP_IMPLS = ("crop_and_resize", "gather")
@@ -156,11 +157,19 @@ class ProposalCrop(keras.layers.Layer):
         xyz_channels: indices of the velodyne x, y, z channels in the map, or an
             empty tuple when the map has none (then nothing is subtracted).
         impl: "crop_and_resize" or "gather", as in `RoIAlign`.
+        frame: "velodyne" (VS3D: the centred x, y stay in the sensor's axes) or "ray" (ours):
+            x, y turned about z by minus the bottom centre's azimuth, so that x runs along the
+            line of sight to the proposal; a car seen at the same local angle (KITTI alpha, the
+            student's default target) then gives the same values at every azimuth.
     """
 
-    def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), impl: str = "crop_and_resize", **kwargs):
+    def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), impl: str = "crop_and_resize",
+                 frame: str = "velodyne", **kwargs):
         super().__init__(**kwargs)
         self.impl = _check_impl(impl, "ProposalCrop")
+        if frame not in CROP_FRAMES:
+            raise ValueError(f"ProposalCrop: frame must be one of {CROP_FRAMES}, got {frame!r}")
+        self.frame = frame
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
         if xyz_channels and len(xyz_channels) != 3:
             raise ValueError(f"ProposalCrop: xyz_channels must name 3 channels or none, got {xyz_channels}")
@@ -182,8 +191,16 @@ class ProposalCrop(keras.layers.Layer):
         crops = _crop_and_resize(xyz_map, boxes, box_indices, self.crop_size, 0.0, self.impl)  # [N, s, s, C]
         if not self.xyz_channels:
             return crops
-        offset = ops.matmul(ops.cast(bottom_centers, "float32"), ops.convert_to_tensor(self._select))  # [N, C]
-        return crops - offset[:, None, None, :]
+        centers = ops.cast(bottom_centers, "float32")
+        select = ops.convert_to_tensor(self._select)
+        crops = crops - ops.matmul(centers, select)[:, None, None, :]
+        if self.frame == "velodyne":
+            return crops
+        theta = ops.arctan2(centers[:, 1], centers[:, 0])[:, None, None]  # [N, 1, 1] azimuth, + = left
+        c, s = ops.cos(theta), ops.sin(theta)
+        x, y = ops.sum(crops * select[0], axis=-1), ops.sum(crops * select[1], axis=-1)  # [N, s, s]
+        dx, dy = c * x + s * y - x, -s * x + c * y - y
+        return crops + dx[..., None] * select[0] + dy[..., None] * select[1]
 
     def compute_output_shape(self, input_shape):
         map_shape, boxes_shape = input_shape[0], input_shape[1]
@@ -191,7 +208,8 @@ class ProposalCrop(keras.layers.Layer):
 
     def get_config(self):
         config = super().get_config()
-        config.update(crop_size=self.crop_size, xyz_channels=list(self.xyz_channels), impl=self.impl)
+        config.update(crop_size=self.crop_size, xyz_channels=list(self.xyz_channels), impl=self.impl,
+                      frame=self.frame)
         return config
 
 
