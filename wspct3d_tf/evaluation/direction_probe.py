@@ -47,7 +47,7 @@ def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
         points_rect: [N, 3] points in the rectified camera frame.
         box: [7] proposal box (Box3D layout).
     """
-    b = np.asarray(box, np.float64).copy()
+    b = np.asarray(box, np.float64)
     length, height = b[Box3D.L], b[Box3D.H]
     grown = b.copy()
     grown[[Box3D.H, Box3D.W, Box3D.L]] += (GROW_M, 2 * GROW_M, 2 * GROW_M)
@@ -127,7 +127,7 @@ def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = 
 
 
 def format_probe(rep: dict) -> str:
-    """Two lines for the diagnosis summary."""
+    """The probe's line of the diagnosis summary."""
     fit, score = rep["fit"], rep.get("score")
     if score is None:
         return f"  direction probe  {rep.get('note')} (n {fit['positives']})\n"
