@@ -27,17 +27,21 @@ MIN_POINTS = 30
 MIN_CABIN_POINTS = 3
 
 
+def _heading(rotation_y: float) -> np.ndarray:
+    """[2] unit (x, z) a KITTI object with this rotation_y faces."""
+    return np.array([np.cos(rotation_y), -np.sin(rotation_y)])
+
+
 def axis_away(box) -> np.ndarray:
     """[2] unit (x, z) of the box's length axis, signed to point away from the sensor (camera origin)."""
     b = np.asarray(box, np.float64)
-    axis = np.array([np.cos(b[Box3D.RY]), -np.sin(b[Box3D.RY])])  # KITTI: heading of rotation_y in (x, z)
+    axis = _heading(b[Box3D.RY])
     return axis if axis @ b[[Box3D.X, Box3D.Z]] >= 0 else -axis
 
 
 def front_is_away(box, rotation_y: float) -> bool:
     """Whether a car heading `rotation_y` faces along `axis_away(box)` (the probe's target)."""
-    heading = np.array([np.cos(rotation_y), -np.sin(rotation_y)])
-    return bool(heading @ axis_away(box) > 0)
+    return bool(_heading(rotation_y) @ axis_away(box) > 0)
 
 
 def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
