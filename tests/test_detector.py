@@ -373,3 +373,49 @@ def test_student_flip_averages_the_map_and_its_mirror(synthetic_root):
     np.testing.assert_allclose(p2, 0.5 * (p1 + pm), atol=1e-5)
     np.testing.assert_allclose(r2, 0.5 * (r1 + rm[:, mirror_bin_order(r1.shape[1])]), atol=1e-5)
     np.testing.assert_allclose(r2.sum(1), 1.0, atol=1e-5)
+
+
+def test_detector_feeds_a_proposal_frame_student_the_axes_of_its_proposals(synthetic_root, tmp_path):
+    """A `crop_frame: proposal` student (ours) needs each proposal's geometric axis: the Detector measures
+    it on the map (`proposals.rotation.proposal_axes`, the rule training used), refuses to guess it
+    without the frame's calib, mirrors it (pi - a) for the flipped look, and detects end to end."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.inference.detector import mirror_student_inputs
+    from wspct3d_tf.models.factory import build_student
+    from wspct3d_tf.models.teacher import mirror_bin_order
+    from wspct3d_tf.proposals.rotation import proposal_axes
+
+    cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
+                                   "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
+                                   "student.crop_frame": "proposal", "student.map_roi": False})
+    keras.utils.set_random_seed(0)
+    student = build_student(cfg.student, (64, 512, 5))
+    ds = KittiDataset(synthetic_root, split="val")
+    fid = ds.frame_ids[0]
+    det = Detector(student, cfg)
+    xyz, calib = det.xyz_map(ds, fid), ds.calib(fid)
+    props = det.test_anchors(xyz, det.plane(ds, fid), calib, ds.image_shape(fid)).select(np.arange(6))
+    with pytest.raises(ValueError, match="calib"):
+        det.predict_distribution(xyz, props)
+    prob, rot = det.predict_distribution(xyz, props, calib)
+    axes = proposal_axes(xyz, calib, props.boxes, cfg)
+
+    def direct(m, b, c, a):
+        out = student({"xyz_map": m, "boxes": b, "box_indices": np.zeros(len(b), np.int32), "bottom_centers": c,
+                       "proposal_axes": a}, training=False)
+        return np.asarray(out["class_prob"]).reshape(-1), np.asarray(out["rotation_prob"])
+
+    m = xyz[None, ..., :5].astype(np.float32)
+    p1, r1 = direct(m, props.map_boxes, props.bottom_centers_velo, axes)
+    np.testing.assert_allclose(prob, p1, atol=1e-5)
+    np.testing.assert_allclose(rot, r1, atol=1e-5)
+    _, r_wrong = direct(m, props.map_boxes, props.bottom_centers_velo, axes + 0.7)
+    assert np.abs(r_wrong - r1).max() > 1e-3  # the axes reach the bins
+    two = Detector(student, cfg, flip=True)
+    p2, r2 = two.predict_distribution(xyz, props, calib)
+    pm, rm = direct(*mirror_student_inputs(m, props.map_boxes, props.bottom_centers_velo, cfg.xyz_map.channels),
+                    (np.pi - axes).astype(np.float32))
+    np.testing.assert_allclose(p2, 0.5 * (p1 + pm), atol=1e-5)
+    np.testing.assert_allclose(r2, 0.5 * (r1 + rm[:, mirror_bin_order(r1.shape[1])]), atol=1e-5)
+    results = det.detect(ds, ds.frame_ids[:1], out_dir=tmp_path, show_progress=False)
+    assert len(results) == 1 and (tmp_path / f"{fid}.txt").is_file()

@@ -499,3 +499,98 @@ def test_turning_a_map_is_the_map_of_the_turned_cloud(rng):
         same = np.isclose(got[:, inner], want[:, inner], atol=1e-3).all(-1)
         assert same.mean() > 0.99  # cells on a column boundary may round either way
         assert np.all(got[:, cfg.width - k:] == 0) if k > 0 else np.all(got[:, :-k] == 0)
+
+
+def _proposal_frame_model(cfg_over: dict, num: int = 6):
+    """A small real student with `student.crop_frame: proposal` (map_roi off: the crop is its only view)."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.models.factory import build_student
+
+    cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
+                                   "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
+                                   "student.crop_frame": "proposal", "student.map_roi": False,
+                                   "student.attention_dropout": 0.0,  # training-mode losses, compared exactly
+                                   "distill.num_positives": num, "distill.num_negatives": num, **cfg_over})
+    keras.utils.set_random_seed(0)
+    model = DistillationModel.from_cfg(build_student(cfg.student, (8, 32, 5)), cfg)
+    model.compile(optimizer=make_optimizer(cfg.distill), jit_compile=False)
+    return model
+
+
+def test_augmentations_carry_the_proposal_axes_with_the_scene(rng):
+    """With crop_frame "proposal" the axes input follows each augmentation as the boxes do: a mirrored
+    frame's axis a is pi - a, a frame turned by an angle has rotation_y axes minus the angle. Same losses
+    as the plain model on the hand-made batch with those axes; with the axes left as they were they differ."""
+    batch = synthetic_batch(rng, frames=2, anchors=12)
+    batch["boxes"][..., 6] = rng.uniform(-3, 3, size=batch["boxes"].shape[:2])
+    batch["proposal_axes"] = (batch["boxes"][..., 6] + rng.normal(0, 0.3, batch["boxes"].shape[:2])).astype(np.float32)
+    tensors = {k: tf.constant(v) for k, v in batch.items()}
+    plain = _proposal_frame_model({})
+    mirror = _proposal_frame_model({"distill.mirror_augment": 1.0})
+    mirror.student.set_weights(plain.student.get_weights())
+    got = mirror.compute_losses(tensors, training=True)
+    hand = _mirrored_batch(batch)
+    stale = plain.compute_losses(hand, training=True)  # the axes not mirrored
+    hand["proposal_axes"] = tf.constant((np.pi - batch["proposal_axes"]).astype(np.float32))
+    want = plain.compute_losses(hand, training=True)
+    for name in ("class_loss", "rotation_loss", "loss"):
+        assert float(got[name]) == pytest.approx(float(want[name]), rel=1e-4, abs=1e-6), name
+    assert abs(float(got["rotation_loss"]) - float(stale["rotation_loss"])) > 1e-5
+
+    h_res = Config().xyz_map.h_res
+    batch["map_boxes"][..., 1] = rng.uniform(0.15, 0.65, size=batch["map_boxes"].shape[:2])
+    batch["map_boxes"][..., 3] = batch["map_boxes"][..., 1] + 0.2
+    tensors = {k: tf.constant(v) for k, v in batch.items()}
+    turn = _proposal_frame_model({"distill.world_rotation": 3.4 * h_res})
+    turn.student.set_weights(plain.student.get_weights())
+    angles = np.asarray(turn._rotate_some(tensors["xyz_map"], tf.zeros((2, 4)), tf.zeros((2, 3)), tf.range(2), 2)[3])
+    shifts = np.round(angles / h_res).astype(int)
+    assert np.any(shifts != 0)
+    got = turn.compute_losses(tensors, training=True)
+    hand = _turned_batch(batch, shifts, h_res)
+    stale = plain.compute_losses(hand, training=True)
+    hand["proposal_axes"] = tf.constant((batch["proposal_axes"] - (shifts * h_res)[:, None]).astype(np.float32))
+    want = plain.compute_losses(hand, training=True)
+    for name in ("class_loss", "rotation_loss", "loss"):
+        assert float(got[name]) == pytest.approx(float(want[name]), rel=1e-4, abs=1e-6), name
+    assert abs(float(got["rotation_loss"]) - float(stale["rotation_loss"])) > 1e-5
+
+
+def test_frame_example_carries_the_proposal_axes_for_a_proposal_frame_student(tmp_path, synthetic_root):
+    """crop_frame "proposal": each example holds the selected anchors' geometric axes
+    (`proposals.rotation.proposal_axes` on the frame's map), zeros in the padding, in the signature."""
+    from wspct3d_tf.proposals.rotation import proposal_axes
+    from wspct3d_tf.training.pipeline import example_signature, frame_example, precompute_teacher_targets
+
+    from wspct3d_tf.proposals.cache import FrameCache
+    from wspct3d_tf.proposals.types import Proposals
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+
+    ds, cache = _fake_cache(tmp_path, synthetic_root, [0.95, 0.5, 0.99, 0.91])
+    cfg = Config()
+    fid = ds.frame_ids[0]
+    cars = ds.labels(fid).boxes3d()[:3]  # proposals on the first frame's labelled objects (a test, not training)
+    xyz = build_xyz_map(ds.points(fid), cfg.xyz_map)
+    fc = FrameCache(cache)
+    fc.save_xyz_map(fid, xyz)
+    n = len(cars)
+    fc.save_proposals("upm", "train", fid, Proposals(
+        boxes=cars.astype(np.float32), score=np.full(n, 0.95, np.float32), density=np.ones(n, np.float32),
+        image_boxes=np.tile(np.array([[10, 10, 50, 50]], np.float32), (n, 1)),
+        map_boxes=np.tile(np.array([[0.1, 0.1, 0.3, 0.2]], np.float32), (n, 1)),
+        bottom_centers_velo=np.zeros((n, 3), np.float32)))
+    cfg.distill.train_anchors = "proposals"
+    cfg.distill.max_anchors = 5
+    plain = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm", teacher_mode="online")
+    assert "proposal_axes" not in plain and "proposal_axes" not in example_signature(cfg)
+    cfg.student.crop_frame = "proposal"
+    precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
+    ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
+    assert example_signature(cfg)["proposal_axes"].shape.as_list() == [5]
+    assert int(ex["valid"].sum()) == n
+    want = proposal_axes(xyz, ds.calib(fid), ex["boxes"][:n].copy(), cfg)
+    np.testing.assert_allclose(ex["proposal_axes"][:n], want, atol=1e-6)
+    off = np.abs((want - ex["boxes"][:n, 6] + np.pi / 2) % np.pi - np.pi / 2)  # off the labels' axes, modulo pi
+    assert off.min() < np.radians(10), np.degrees(off)  # read off the frame's points (not all objects are clear)
+    assert np.all(ex["proposal_axes"][n:] == 0)
+    assert ex["proposal_axes"].dtype == np.float32

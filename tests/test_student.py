@@ -386,3 +386,56 @@ def test_crop_frame_is_a_validated_config_value_that_reaches_the_crop():
         load_config("variant4", {"student.crop_frame": "box"})
     with pytest.raises(ConfigError, match="crop_frame"):
         load_config("variant0", {"student.crop_frame": "ray"})
+
+
+def _turned_inputs(inp: dict, angle: float, channels=(0, 1)) -> dict:
+    """The inputs of the scene turned about the velodyne z axis by `angle` (+ = left): the map's x, y values
+    and the bottom centres turned, the axes' rotation_y minus the angle; the map's cells and boxes unmoved."""
+    c, s = np.cos(angle), np.sin(angle)
+    out = {k: np.array(v) for k, v in inp.items()}
+    xi, yi = channels
+    m = out["xyz_map"]
+    m[..., xi], m[..., yi] = c * inp["xyz_map"][..., xi] - s * inp["xyz_map"][..., yi], \
+        s * inp["xyz_map"][..., xi] + c * inp["xyz_map"][..., yi]
+    b = out["bottom_centers"]
+    b[:, 0], b[:, 1] = c * inp["bottom_centers"][:, 0] - s * inp["bottom_centers"][:, 1], \
+        s * inp["bottom_centers"][:, 0] + c * inp["bottom_centers"][:, 1]
+    out["proposal_axes"] = (inp["proposal_axes"] - angle).astype(np.float32)
+    return {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in out.items()}
+
+
+def test_crop_frame_proposal_student_reads_the_axes_and_predicts_relative_to_them(batch, tmp_path):
+    """`student.crop_frame: proposal` (ours, the canonical RoI frame): a fifth input (the proposals' axes);
+    the axis's sign changes nothing; with the crop the only input (map_roi off, no position), turning the
+    scene about the sensor by two bins rolls the rotation_y bins by minus two bins exactly and leaves the
+    local bins (the teacher's frame) as they are; save / load with safe_mode; variant 0 refuses it."""
+    from wspct3d_tf.models.student import AXES_INPUT, student_feed, takes_proposal_axes
+
+    rng = np.random.default_rng(3)
+    inp = dict(batch, proposal_axes=rng.uniform(-3, 3, N).astype(np.float32))
+    inp["bottom_centers"] = np.abs(np.asarray(inp["bottom_centers"])).astype(np.float32)
+    over = {**TINY, "student.crop_frame": "proposal", "student.map_roi": False}
+    keras.utils.set_random_seed(0)
+    models = {f: build_student(load_config("variant4", {**over, "student.rotation_frame": f}).student, MAP_SHAPE)
+              for f in ("rotation_y", "local")}
+    ry = models["rotation_y"]
+    assert takes_proposal_axes(ry) and set(ry.input) == set(INPUT_NAMES) | {AXES_INPUT}
+    assert not takes_proposal_axes(build_student(load_config("variant4", TINY).student, MAP_SHAPE))
+    with pytest.raises(ValueError, match="axes"):
+        student_feed(ry, *(inp[k] for k in INPUT_NAMES))
+    out = {f: np.asarray(m(inp, training=False)["rotation_prob"]) for f, m in models.items()}
+    np.testing.assert_allclose(out["rotation_y"].sum(1), 1.0, atol=1e-5)
+    flipped = dict(inp, proposal_axes=(inp["proposal_axes"] + np.pi).astype(np.float32))
+    np.testing.assert_allclose(np.asarray(ry(flipped, training=False)["rotation_prob"]), out["rotation_y"], atol=1e-4)
+    turned = _turned_inputs(inp, 2 * (2 * np.pi / 16))
+    np.testing.assert_allclose(np.asarray(ry(turned, training=False)["rotation_prob"]),
+                               np.roll(out["rotation_y"], -2, axis=1), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(models["local"](turned, training=False)["rotation_prob"]), out["local"],
+                               atol=1e-4)
+    path = tmp_path / "canonical.keras"
+    ry.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["crop_frame"] == "proposal" and takes_proposal_axes(loaded)
+    np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_prob"]), out["rotation_y"], atol=1e-6)
+    with pytest.raises(ConfigError, match="crop_frame"):
+        load_config("variant0", {"student.crop_frame": "proposal"})

@@ -17,6 +17,8 @@ from wspct3d_tf.models.student_layers import (
     RoIAlign,
     SelfAttentionBlock,
     SoftmaxChannel,
+    TurnBins,
+    away_heading,
 )
 
 
@@ -181,6 +183,78 @@ def test_proposal_crop_ray_frame_turns_x_y_by_minus_the_azimuth(rng, tmp_path):
     check_layer(ray_layer, [xyz_map, boxes, idx, centers], tmp_path, trainable=False)
     with pytest.raises(ValueError, match="frame"):
         ProposalCrop(4, frame="box")
+
+
+def test_away_heading_points_the_axis_away_from_the_sensor():
+    """`away_heading`: the velodyne heading -ry - pi/2 of a camera rotation_y axis, turned by pi when it points
+    towards the sensor; either sign of the axis gives the same heading."""
+    centers = np.array([[10.0, 0.0, -1.7], [10.0, 0.0, -1.7], [0.0, 10.0, -1.7], [10.0, -10.0, -1.7]], np.float32)
+    ry = np.array([-np.pi / 2, np.pi / 2, 0.0, 0.5 * np.pi], np.float32)
+    # ahead, axis along x (either sign) -> 0; on the left (y = 10), ry 0 is velodyne heading -pi/2 (towards
+    # the sensor) -> +pi/2; ahead right at (10, -10), ry pi/2 is heading -pi (towards) -> 0
+    want = np.array([0.0, 0.0, np.pi / 2, 0.0])
+    got = np.asarray(away_heading(ry, centers))
+    np.testing.assert_allclose(np.cos(got - want), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(away_heading(ry + np.float32(np.pi), centers)), got, atol=1e-5)
+
+
+def test_proposal_crop_proposal_frame_is_the_canonical_roi_frame(rng, tmp_path):
+    """`frame="proposal"` (ours, student.crop_frame): the centred x, y turned by minus the axis's away heading;
+    the axis's sign does not matter; turning the scene, the centres and the axes about the sensor leaves it."""
+    xyz_map = rng.normal(size=(2, 8, 16, 5)).astype(np.float32)
+    boxes = np.array([[0.1, 0.1, 0.6, 0.4], [0.2, 0.5, 0.9, 0.8]], np.float32)
+    idx = np.array([1, 0], np.int32)
+    centers = np.array([[10.0, -2.0, -1.7], [30.0, 4.0, -1.5]], np.float32)
+    axes = np.array([0.4, -1.2], np.float32)
+    velo = np.asarray(ProposalCrop(4, (2, 4, 0))([xyz_map, boxes, idx, centers]))
+    layer = ProposalCrop(4, (2, 4, 0), frame="proposal")
+    out = np.asarray(layer([xyz_map, boxes, idx, centers, axes]))
+    psi = np.asarray(away_heading(axes, centers))[:, None, None]
+    x, y = velo[..., 2], velo[..., 4]
+    np.testing.assert_allclose(out[..., 2], np.cos(psi) * x + np.sin(psi) * y, atol=1e-4)
+    np.testing.assert_allclose(out[..., 4], -np.sin(psi) * x + np.cos(psi) * y, atol=1e-4)
+    np.testing.assert_allclose(out[..., [0, 1, 3]], velo[..., [0, 1, 3]], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(layer([xyz_map, boxes, idx, centers, axes - np.float32(np.pi)])), out,
+                               atol=1e-4)
+    a = 0.3  # scene and centres turned left by a, the axes' rotation_y by -a: the same crop
+    turn = lambda v, xi, yi: np.stack([np.cos(a) * v[..., xi] - np.sin(a) * v[..., yi],  # noqa: E731
+                                       np.sin(a) * v[..., xi] + np.cos(a) * v[..., yi]], -1)
+    turned = xyz_map.copy()
+    turned[..., [2, 4]] = turn(xyz_map, 2, 4)
+    c_turned = centers.copy()
+    c_turned[:, :2] = turn(centers, 0, 1)
+    np.testing.assert_allclose(np.asarray(layer([turned, boxes, idx, c_turned, axes - np.float32(a)])), out,
+                               atol=1e-4)
+    check_layer(layer, [xyz_map, boxes, idx, centers, axes], tmp_path, trainable=False)
+
+
+def test_turn_bins_shifts_the_relative_distribution_by_the_axis(rng, tmp_path):
+    """`TurnBins`: bins relative to the axis pointed away -> the frame's bins, a circular shift by the axis's
+    angle in that frame (rotation_y: the away axis; local: minus the ray angle, atan2(x_velo, -y_velo) for the
+    camera's atan2(z, x)); whole bins roll exactly, half a bin lands halfway between two, the sum stays 1."""
+    n = 16
+    w = 2 * np.pi / n
+    rel = rng.dirichlet(np.ones(n), size=3).astype(np.float32)  # [3, n]
+    centers = np.array([[10.0, 0.0, -1.7], [10.0, -10.0, -1.7], [10.0, 0.0, -1.7]], np.float32)
+    # by hand: (1) ahead, ry -pi/2 + 3w is heading -3w, away: rotation_y offset -pi/2 + 3w = -1 bin, local the
+    # same (ray angle 0); (2) ahead right (ray angle pi/4 = 2 bins), ry -pi/2 - 5w is heading 5w, towards the
+    # sensor, so the axis turns to heading 5w - pi, rotation_y -w: -1 bin, local -w - pi/4: -3 bins;
+    # (3) ahead, ry -pi/2 + w/2: -3.5 bins, i.e. 12.5 mod 16
+    axes = np.array([-np.pi / 2 + 3 * w, -np.pi / 2 - 5 * w, -np.pi / 2 + 0.5 * w], np.float32)
+    ry_layer = TurnBins(n, "rotation_y")
+    out = np.asarray(ry_layer([rel, centers, axes]))
+    local = np.asarray(TurnBins(n, "local")([rel, centers, axes]))
+    for got, row, shift in ((out, 0, -1), (local, 0, -1), (out, 1, -1), (local, 1, -3)):
+        np.testing.assert_allclose(got[row], np.roll(rel[row], shift), atol=1e-5)
+    np.testing.assert_allclose(out[2], 0.5 * np.roll(rel[2], 12) + 0.5 * np.roll(rel[2], 13), atol=1e-5)
+    np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(TurnBins(n, "rotation_y")([rel, centers, axes + np.float32(np.pi)])), out,
+                               atol=1e-5)  # the axis's sign does not matter
+    logs = np.asarray(TurnBins(n, "rotation_y", log=True)([rel, centers, axes]))
+    np.testing.assert_allclose(np.exp(logs), out, atol=1e-5)
+    check_layer(ry_layer, [rel, centers, axes], tmp_path, trainable=False, training_arg=False)
+    with pytest.raises(ValueError, match="rotation_frame"):
+        TurnBins(n, "camera")
 
 
 def test_proposal_crop_rejects_bad_channels():

@@ -22,7 +22,7 @@ import yaml
 from wspct3d_tf.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-CROP_FRAMES = ("velodyne", "ray")  # the axes of the student's centred crop x, y (StudentConfig.crop_frame)
+CROP_FRAMES = ("velodyne", "ray", "proposal")  # the axes of the student's centred crop x, y (StudentConfig.crop_frame)
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
 
@@ -222,7 +222,10 @@ class StudentConfig:
     # ^ absolute coordinates, by which the heads can tell every training car apart
     crop_frame: str = "velodyne"          # variants 1-5: the centred crop's x, y in the sensor's axes (VS3D) or "ray"
     # ^ (ours, a probe): turned by minus the proposal's azimuth, x along the line of sight, so a car at one local
-    # ^ angle gives the same crop values at every azimuth
+    # ^ angle gives the same crop values at every azimuth; "proposal" (ours, the canonical RoI frame of PointRCNN's
+    # ^ second stage): x, y in the proposal's geometric axis pointed away from the sensor (UPM's GeometricRotation
+    # ^ at the bottom centre, a new student input), the rotation bins predicted relative to that axis and turned
+    # ^ back into rotation_frame inside the model
 
 
 @dataclasses.dataclass

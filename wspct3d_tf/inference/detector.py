@@ -44,6 +44,8 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import ObjectLabels, validate_frame_id
 from wspct3d_tf.geometry.angles import local_to_rotation_y, rotation_y_to_local
 from wspct3d_tf.geometry.boxes import Box3D, alpha_from_rotation, project_boxes_to_image
+from wspct3d_tf.models.student import student_feed, takes_proposal_axes
+from wspct3d_tf.proposals.rotation import proposal_axes
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_write_text
 from wspct3d_tf.utils.progress import progress
@@ -349,7 +351,7 @@ class Detector:
         props = self.test_anchors(xyz, plane, calib, image_shape)
         if not len(props):
             return (ObjectLabels.empty(), props) if return_proposals else ObjectLabels.empty()
-        prob, rot = self._shared_predict(frame_id, xyz, props)
+        prob, rot = self._shared_predict(frame_id, xyz, props, calib)
         boxes = np.asarray(props.boxes, np.float64).copy()  # car cube at the anchor
         ry = local_to_rotation_y(np.asarray(rot, np.float64), boxes[:, Box3D.X], boxes[:, Box3D.Z])
         if self.rotation in ("geometric", "snapped"):
@@ -373,18 +375,18 @@ class Detector:
         labels = _to_labels(boxes[ok][order], bbox[ok][order], score[ok][order])
         return (labels, props) if return_proposals else labels
 
-    def _student_call(self, xyz_map, boxes, box_indices, bottom_centers):
-        out = self.student({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
-                            "bottom_centers": bottom_centers}, training=False)
+    def _student_call(self, xyz_map, boxes, box_indices, bottom_centers, axes):
+        out = self.student(student_feed(self.student, xyz_map, boxes, box_indices, bottom_centers, axes),
+                           training=False)
         return out["class_prob"], out["rotation_prob"]
 
-    def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals):
+    def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals, calib=None):
         """`predict`, through the shared `predictions` dict when there is one."""
         if self.predictions is None:
-            return self.predict(xyz_map, proposals)
+            return self.predict(xyz_map, proposals, calib)
         key = (self.anchors, self.flip, frame_id)
         if key not in self.predictions:
-            self.predictions[key] = self.predict_distribution(xyz_map, proposals)
+            self.predictions[key] = self.predict_distribution(xyz_map, proposals, calib)
         prob, rotation_prob = self.predictions[key]
         return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
@@ -405,13 +407,17 @@ class Detector:
         b = np.asarray(boxes, np.float64).reshape(-1, 7)
         return rotation_y_to_local(rot.astype(np.float64), b[:, Box3D.X], b[:, Box3D.Z]).astype(np.float32)
 
-    def predict(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, xyz_map: np.ndarray, proposals: Proposals, calib=None) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and local rotation [P] (this Detector's decode)."""
-        prob, rotation_prob = self.predict_distribution(xyz_map, proposals)
+        prob, rotation_prob = self.predict_distribution(xyz_map, proposals, calib)
         return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
-    def predict_distribution(self, xyz_map: np.ndarray, proposals: Proposals) -> tuple[np.ndarray, np.ndarray]:
-        """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks."""
+    def predict_distribution(self, xyz_map: np.ndarray, proposals: Proposals,
+                             calib=None) -> tuple[np.ndarray, np.ndarray]:
+        """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks.
+
+        `calib` (the frame's `Calibration`) is needed by students that take the proposals' axes
+        (`crop_frame: proposal`): they are measured on the map's points here."""
         p = len(proposals)
         if p == 0:
             return np.zeros((0,), np.float32), np.zeros((0, int(self.cfg.student.rotation_bins)), np.float32)
@@ -422,25 +428,33 @@ class Detector:
         boxes[p:] = [0.0, 0.0, 0.1, 0.1]  # any valid box; outputs dropped
         centers = np.zeros((total, 3), np.float32)
         centers[:p] = proposals.bottom_centers_velo
+        axes = np.zeros((total,), np.float32)
+        if takes_proposal_axes(self.student):
+            if calib is None:
+                raise ValueError("Detector.predict_distribution: this student takes the proposals' axes "
+                                 "(crop_frame 'proposal'); give the frame's calib")
+            axes[:p] = proposal_axes(xyz_map, calib, proposals.boxes, self.cfg)
         channels = list(self.cfg.xyz_map.channels)
         m = np.asarray(xyz_map, np.float32)[None, ..., : len(channels)]  # student channels
-        prob, rot = self._forward_chunks(m, boxes, centers)
+        prob, rot = self._forward_chunks(m, boxes, centers, axes)
         if self.flip:  # ours (distill.student_flip): the mirror's outputs, its bins read back
             from wspct3d_tf.models.teacher import mirror_bin_order
 
-            m_prob, m_rot = self._forward_chunks(*mirror_student_inputs(m, boxes, centers, channels))
+            # a heading a is pi - a in the mirror (the axes are camera rotation_y)
+            m_prob, m_rot = self._forward_chunks(*mirror_student_inputs(m, boxes, centers, channels),
+                                                 np.float32(np.pi) - axes)
             prob = 0.5 * (prob + m_prob)
             rot = 0.5 * (rot + m_rot[:, mirror_bin_order(rot.shape[-1])])
         return prob[:p].reshape(-1), rot[:p]
 
-    def _forward_chunks(self, m: np.ndarray, boxes: np.ndarray, centers: np.ndarray):
+    def _forward_chunks(self, m: np.ndarray, boxes: np.ndarray, centers: np.ndarray, axes: np.ndarray):
         """The student on a padded list of boxes, `chunk` at a time -> [total], [total, n]."""
         m = tf.constant(m)
         c = self.chunk
         probs, rots = [], []
         for s in range(0, len(boxes), c):
             cp, rot = self._forward(m, tf.constant(boxes[s:s + c]), tf.zeros([c], tf.int32),
-                                    tf.constant(centers[s:s + c]))
+                                    tf.constant(centers[s:s + c]), tf.constant(axes[s:s + c]))
             probs.append(cp.numpy())
             rots.append(rot.numpy())
         return np.concatenate(probs).reshape(-1), np.concatenate(rots)
@@ -464,7 +478,7 @@ class Detector:
         image_shape = dataset.image_shape(frame_id)
         xyz = self.xyz_map(dataset, frame_id)
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
-        prob, rot = self._shared_predict(frame_id, xyz, self.student_view(props, calib))
+        prob, rot = self._shared_predict(frame_id, xyz, self.student_view(props, calib), calib)
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
         b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
         if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student

@@ -54,6 +54,7 @@ import numpy as np
 import tensorflow as tf
 
 from wspct3d_tf.config import Config
+from wspct3d_tf.models.student import student_feed, takes_proposal_axes
 from wspct3d_tf.models.student_layers import decode_rotation, student_rotation_frame
 from wspct3d_tf.proposals.xyz_layer import XYZMapEncoder
 from wspct3d_tf.proposals.xyz_map import channel_index, xyz_channel_indices
@@ -507,21 +508,27 @@ class EndToEndDetector(tf.Module):
                 "bottom_centers_velo": tf.cast(affine(boxes[:, 0:3], frame.r2v), F32)}
 
     # ------------------------------------------------------------------ student + decoding
-    def student_outputs(self, xyz_map, props: dict):
+    def student_outputs(self, xyz_map, props: dict, frame: FrameTensors | None = None):
         """Student car probability [P] and rotation [P] in its `rotation_frame` (Detector.predict),
-        with one dummy box appended so an empty frame still has a batch."""
+        with one dummy box appended so an empty frame still has a batch. `frame` gives the
+        proposals' geometric axes to a student that takes them (`crop_frame: proposal`)."""
         boxes = tf.concat([props["map_boxes"], tf.constant([[0.0, 0.0, 0.1, 0.1]], F32)], 0)
         centers = tf.concat([props["bottom_centers_velo"], tf.zeros([1, 3], F32)], 0)
-        out = self.student({"xyz_map": xyz_map[None], "boxes": boxes,
-                            "box_indices": tf.zeros([tf.shape(boxes)[0]], tf.int32),
-                            "bottom_centers": centers}, training=False)
+        axes = None
+        if takes_proposal_axes(self.student):
+            if frame is None:
+                raise ValueError("student_outputs: this student takes the proposals' axes; give the frame")
+            geo = self.geometric_rotation(frame, tf.cast(props["boxes"], F64))
+            axes = tf.concat([tf.cast(geo, F32), tf.zeros([1], F32)], 0)
+        out = self.student(student_feed(self.student, xyz_map[None], boxes, tf.zeros([tf.shape(boxes)[0]], tf.int32),
+                                        centers, axes), training=False)
         rot = decode_rotation(out["rotation_prob"], self.rotation_decode)
         return tf.reshape(out["class_prob"], [-1])[:-1], tf.reshape(rot, [-1])[:-1]
 
     def decode(self, xyz_map, frame: FrameTensors, plane, P2, image_shape, props: dict) -> dict:
         """Final detections (inference.detector.decode_detections with re-alignment)."""
         u = self.upm
-        prob, rot = self.student_outputs(xyz_map, props)
+        prob, rot = self.student_outputs(xyz_map, props, frame)
         b = tf.cast(props["boxes"], F64)
         ry = _wrap(tf.cast(rot, F64)) if self.rotation_frame == "rotation_y" else \
             _wrap(tf.cast(rot, F64) + math.pi / 2 - tf.atan2(b[:, 2], b[:, 0]))

@@ -6,6 +6,9 @@ Inputs (a dict; the names are fixed, distillation and export rely on them):
                       (`tf.image.crop_and_resize` convention, `Proposals.map_boxes`).
     "box_indices":    [N] int32, frame of the batch each proposal belongs to.
     "bottom_centers": [N, 3] float32 proposal bottom centre, velodyne frame.
+    "proposal_axes":  [N] float32, only in students with `crop_frame="proposal"`: the proposal's
+                      length axis as a camera rotation_y, either sign (UPM's GeometricRotation at
+                      the bottom centre; `student_feed` adds it where a student takes it).
 
 Outputs (a dict):
     "class_prob":      [N] car probability (softmax of "class_logits", channel 1).
@@ -55,7 +58,12 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    the map's absolute coordinates (where each car is), so the heads see
                    only the crop centred on the proposal's bottom centre.
     crop frame     `crop_frame="ray"` (ours, a probe; "velodyne" = VS3D): the centred crop's
-                   x, y turned by minus the proposal's azimuth (`ProposalCrop`).
+                   x, y turned by minus the proposal's azimuth (`ProposalCrop`). "proposal"
+                   (ours; PointRCNN's canonical RoI frame): turned into the proposal's axis
+                   pointed away from the sensor, and the rotation head predicts the heading
+                   relative to that axis (a front / back question and a small residual at
+                   every yaw), turned back into `rotation_frame` by `TurnBins`, so every
+                   output keeps its meaning.
 """
 
 from __future__ import annotations
@@ -72,28 +80,50 @@ from wspct3d_tf.models.student_layers import (
     RoIAlign,
     SelfAttentionBlock,
     SoftmaxChannel,
+    TurnBins,
     check_rotation_frame,
 )
 
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
+AXES_INPUT = "proposal_axes"  # the fifth input of `crop_frame="proposal"` students
 POSITION_SCALE = 1.0 / 20.0  # bottom centre metres -> the heads' input (`position_input`, ours): 1 at 20 m
 FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)
 OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
                 "class_logits", "rotation_logits", "mask_logits")
 
 
-def student_inputs(map_shape) -> dict:
-    """The four named `keras.Input`s every student takes (see module docstring)."""
+def student_inputs(map_shape, proposal_axes: bool = False) -> dict:
+    """The four named `keras.Input`s every student takes, and `AXES_INPUT` when asked (module docstring)."""
     h, w, c = (int(s) for s in map_shape)
-    return {
+    inputs = {
         "xyz_map": keras.Input(shape=(h, w, c), name="xyz_map", dtype="float32"),
         "boxes": keras.Input(shape=(4,), name="boxes", dtype="float32"),
         "box_indices": keras.Input(shape=(), name="box_indices", dtype="int32"),
         "bottom_centers": keras.Input(shape=(3,), name="bottom_centers", dtype="float32"),
     }
+    if proposal_axes:
+        inputs[AXES_INPUT] = keras.Input(shape=(), name=AXES_INPUT, dtype="float32")
+    return inputs
 
 
-def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str = "") -> dict:
+def takes_proposal_axes(student) -> bool:
+    """Whether a student (any model with dict inputs) takes `AXES_INPUT`."""
+    inputs = getattr(student, "input", None)
+    return isinstance(inputs, dict) and AXES_INPUT in inputs
+
+
+def student_feed(student, xyz_map, boxes, box_indices, bottom_centers, proposal_axes=None) -> dict:
+    """The input dict of `student`: the four common inputs, and the axes when it takes them
+    (a ValueError when it does and none are given)."""
+    feed = {"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices, "bottom_centers": bottom_centers}
+    if takes_proposal_axes(student):
+        if proposal_axes is None:
+            raise ValueError("this student (crop_frame 'proposal') needs the proposals' axes (proposal_axes)")
+        feed[AXES_INPUT] = proposal_axes
+    return feed
+
+
+def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str = "", turn=None) -> dict:
     """Class / rotation / mask outputs shared by all students.
 
     Args:
@@ -102,6 +132,8 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
         rotation_bins: n.
         fc_units: hidden widths of each FC head (list; the output layer comes after).
         prefix: layer name prefix.
+        turn: None, or (bottom_centers, proposal_axes, rotation_frame): the head's bins measure the
+            heading relative to the proposal's axis and are turned into `rotation_frame` (`TurnBins`).
 
     Returns:
         The output dict of the module docstring.
@@ -115,7 +147,14 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
     # Outputs in float32 whatever the dtype policy (training/precision.py): softmax and the
     # losses on them stay accurate under mixed precision.
     f32 = "float32"
-    rotation_prob = keras.layers.Softmax(name="rotation_prob", dtype=f32)(rotation_logits)
+    if turn is None:
+        rotation_prob = keras.layers.Softmax(name="rotation_prob", dtype=f32)(rotation_logits)
+    else:
+        centers, axes, frame = turn
+        relative = keras.layers.Softmax(name="relative_rotation_prob", dtype=f32)(rotation_logits)
+        rotation_prob = TurnBins(rotation_bins, frame, name="rotation_prob", dtype=f32)([relative, centers, axes])
+        rotation_logits = TurnBins(rotation_bins, frame, log=True, name="rotation_log_prob", dtype=f32)(
+            [relative, centers, axes])  # the turned bins' log: a logit of the same softmax
     return {
         "class_prob": SoftmaxChannel(1, name="class_prob", dtype=f32)(class_logits),  # [N]
         "rotation_prob": rotation_prob,  # [N, n]
@@ -183,7 +222,8 @@ class StudentNet(keras.Model):
             raise ValueError(f"StudentNet: fusion must be one of {FUSIONS}, got {fusion!r}")
 
         check_rotation_frame(rotation_frame, "StudentNet")
-        inputs = student_inputs(map_shape)
+        axes_in = crop_frame == "proposal"
+        inputs = student_inputs(map_shape, proposal_axes=axes_in)
         xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
 
         # Light map backbone over the whole map: [B, H, W, C] -> [B, H, W / 2^(S-1), F].
@@ -195,7 +235,7 @@ class StudentNet(keras.Model):
                 feat = Conv2DBlock(filters, norm="group", groups=map_groups, name=f"map_stage{stage}_conv{k}")(feat)
 
         crops = ProposalCrop(crop_size, xyz_channels, impl=crop_impl, frame=crop_frame, name="proposal_crop")(
-            [xyz_map, boxes, box_indices, inputs["bottom_centers"]])  # [N, s, s, C]
+            [xyz_map, boxes, box_indices, inputs["bottom_centers"]] + ([inputs[AXES_INPUT]] if axes_in else []))
 
         # Branch 1 (global): [N, s, s, C] -> [N, g, g, D] -> SA || Conv2D -> [N, g, g, 2D].
         x = crops
@@ -246,7 +286,8 @@ class StudentNet(keras.Model):
         if position_input:  # where the car stands (ours): the crops are centred on it, so nothing else says
             pooled.append(keras.layers.Rescaling(POSITION_SCALE, name="position_scale")(inputs["bottom_centers"]))
         fused = keras.layers.Concatenate(name="branch_concat")(pooled)
-        outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units])
+        turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame) if axes_in else None
+        outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
 
         self.map_shape = map_shape

@@ -8,7 +8,9 @@
 
 Serving signature (the batch dimensions are free; H, W, C are the model's):
     xyz_map [None, H, W, C] float32, boxes [None, 4] float32,
-    box_indices [None] int32, bottom_centers [None, 3] float32.
+    box_indices [None] int32, bottom_centers [None, 3] float32; a student with
+    `crop_frame: proposal` also takes proposal_axes [None] float32 (the proposals' geometric
+    axes as camera rotation_y, `proposals.rotation.proposal_axes`).
 
 Everything is written into a temporary folder next to DIR first and moved into
 place only once complete, so a failed export leaves DIR as it was.
@@ -26,7 +28,7 @@ from pathlib import Path
 import keras
 
 from wspct3d_tf.errors import CheckpointError
-from wspct3d_tf.models.student import INPUT_NAMES
+from wspct3d_tf.models.student import AXES_INPUT, INPUT_NAMES, student_feed, takes_proposal_axes
 
 KERAS_NAME = "student.keras"
 SAVED_MODEL_NAME = "saved_model"
@@ -62,7 +64,7 @@ def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
         inputs = model.input
     except AttributeError:  # e.g. a Sequential model never called on a tensor
         inputs = None
-    if not isinstance(inputs, dict) or set(inputs) != set(INPUT_NAMES):
+    if not isinstance(inputs, dict) or set(inputs) - {AXES_INPUT} != set(INPUT_NAMES):
         names = sorted(inputs) if isinstance(inputs, dict) else type(model).__name__
         raise CheckpointError(f"{path}: not a student model (inputs: {names}); expected named inputs "
                               f"{list(INPUT_NAMES)}")
@@ -70,26 +72,34 @@ def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
 
 
 def serving_signature(model: keras.Model) -> list:
-    """[xyz_map, boxes, box_indices, bottom_centers] `tf.TensorSpec`s for `model`."""
+    """[xyz_map, boxes, box_indices, bottom_centers] `tf.TensorSpec`s for `model`, and
+    `proposal_axes` for a student that takes them (`crop_frame: proposal`)."""
     import tensorflow as tf
 
     h, w, c = model.input["xyz_map"].shape[1:]
-    return [
+    specs = [
         tf.TensorSpec([None, h, w, c], tf.float32, name="xyz_map"),
         tf.TensorSpec([None, 4], tf.float32, name="boxes"),
         tf.TensorSpec([None], tf.int32, name="box_indices"),
         tf.TensorSpec([None, 3], tf.float32, name="bottom_centers"),
     ]
+    if takes_proposal_axes(model):
+        specs.append(tf.TensorSpec([None], tf.float32, name=AXES_INPUT))
+    return specs
 
 
 def write_saved_model(model: keras.Model, path: str | os.PathLike) -> None:
-    """SavedModel with one endpoint, `serve`, taking the four inputs by name (inference mode)."""
+    """SavedModel with one endpoint, `serve`, taking the student's inputs by name (inference mode)."""
     archive = keras.export.ExportArchive()
     archive.track(model)
 
-    def serve(xyz_map, boxes, box_indices, bottom_centers):
-        return model({"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices,
-                      "bottom_centers": bottom_centers}, training=False)
+    if takes_proposal_axes(model):
+        def serve(xyz_map, boxes, box_indices, bottom_centers, proposal_axes):
+            return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers, proposal_axes),
+                         training=False)
+    else:
+        def serve(xyz_map, boxes, box_indices, bottom_centers):
+            return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers), training=False)
 
     archive.add_endpoint("serve", serve, input_signature=serving_signature(model))
     archive.write_out(str(path), verbose=False)

@@ -21,12 +21,11 @@ import numpy as np
 import tensorflow as tf
 from keras import ops
 
+from wspct3d_tf.config import CROP_FRAMES  # ProposalCrop: the axes of the centred x, y (student.crop_frame)
 from wspct3d_tf.geometry.angles import bin_centers
 from wspct3d_tf.models.fast_conv import FastConv2D
 
 _PACKAGE = "wspct3d"
-CROP_FRAMES = ("velodyne", "ray")  # ProposalCrop: the axes of the centred x, y (student.crop_frame)
-
 
 CROP_IMPLS = ("crop_and_resize", "gather")
 
@@ -142,11 +141,13 @@ class ProposalCrop(keras.layers.Layer):
     Subtracting the velodyne bottom centre from the x, y, z channels makes the crop
     translation invariant: a car at 10 m and one at 40 m give similar inputs.
 
-    Call with `[xyz_map, boxes, box_indices, bottom_centers]`:
+    Call with `[xyz_map, boxes, box_indices, bottom_centers]` (frame "proposal": `proposal_axes` too):
         xyz_map: [B, H, W, C] float32 front-view map.
         boxes: [N, 4] normalised (y1, x1, y2, x2).
         box_indices: [N] int32.
         bottom_centers: [N, 3] float32 velodyne x, y, z of each proposal's bottom centre.
+        proposal_axes: [N] float32 the proposal's length axis as a camera rotation_y, either sign
+            (`away_heading` points it away from the sensor).
 
     Returns:
         [N, crop_size, crop_size, C] float32; channel `xyz_channels[k]` has
@@ -160,7 +161,10 @@ class ProposalCrop(keras.layers.Layer):
         frame: "velodyne" (VS3D: the centred x, y stay in the sensor's axes) or "ray" (ours):
             x, y turned about z by minus the bottom centre's azimuth, so that x runs along the
             line of sight to the proposal; a car seen at the same local angle (KITTI alpha, the
-            student's default target) then gives the same values at every azimuth.
+            student's default target) then gives the same values at every azimuth. "proposal"
+            (ours; the canonical RoI frame of PointRCNN's and PV-RCNN's second stages): x, y turned
+            by minus the proposal axis's velodyne heading pointed away from the sensor, so x runs
+            along the car's length, + away from the sensor, at every yaw and azimuth.
     """
 
     def __init__(self, crop_size: int = 128, xyz_channels=(0, 1, 2), impl: str = "crop_and_resize",
@@ -187,7 +191,7 @@ class ProposalCrop(keras.layers.Layer):
         self.built = True
 
     def call(self, inputs):
-        xyz_map, boxes, box_indices, bottom_centers = inputs
+        xyz_map, boxes, box_indices, bottom_centers = inputs[:4]
         crops = _crop_and_resize(xyz_map, boxes, box_indices, self.crop_size, 0.0, self.impl)  # [N, s, s, C]
         if not self.xyz_channels:
             return crops
@@ -196,7 +200,11 @@ class ProposalCrop(keras.layers.Layer):
         crops = crops - ops.matmul(centers, select)[:, None, None, :]
         if self.frame == "velodyne":
             return crops
-        theta = ops.arctan2(centers[:, 1], centers[:, 0])[:, None, None]  # [N, 1, 1] azimuth, + = left
+        if self.frame == "ray":
+            theta = ops.arctan2(centers[:, 1], centers[:, 0])  # [N] azimuth, + = left
+        else:  # "proposal": the axis's heading, pointed away from the sensor
+            theta = away_heading(inputs[4], centers)
+        theta = theta[:, None, None]  # [N, 1, 1]
         c, s = ops.cos(theta), ops.sin(theta)
         x, y = ops.sum(crops * select[0], axis=-1), ops.sum(crops * select[1], axis=-1)  # [N, s, s]
         dx, dy = c * x + s * y - x, -s * x + c * y - y
@@ -641,6 +649,75 @@ def decode_rotation(probs, mode: str = "mean"):
     forward = ops.cos(axis) * c1 + ops.sin(axis) * s1  # the mean's component along the axis
     angle = ops.where(forward >= 0, axis, axis + np.pi)
     return ops.arctan2(ops.sin(angle), ops.cos(angle))
+
+
+def away_heading(axis_ry, bottom_centers):
+    """[N] velodyne heading (radians, + = to the left of x) of each proposal's length axis,
+    pointed away from the sensor.
+
+    `axis_ry` [N] is the axis as a camera rotation_y, either sign (UPM's geometric yaw is known
+    modulo pi); its velodyne heading is -ry - pi/2 (KITTI's velodyne and camera axes, the small
+    calibration rotation left out: the model has no calibration, and the same rule holds in
+    training and at test). Pointed away: the heading's component along the bottom centre's
+    x, y [N, 3] is >= 0; a car seen side-on has either.
+    """
+    psi = -ops.cast(axis_ry, "float32") - 0.5 * math.pi
+    centers = ops.cast(bottom_centers, "float32")
+    toward = ops.cos(psi) * centers[:, 0] + ops.sin(psi) * centers[:, 1] < 0
+    psi = ops.where(toward, psi + math.pi, psi)
+    return ops.arctan2(ops.sin(psi), ops.cos(psi))
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
+class TurnBins(keras.layers.Layer):
+    """Rotation bins predicted relative to the proposal's axis -> bins in the student's frame
+    (`crop_frame="proposal"`, ours).
+
+    Call with `[probs, bottom_centers, proposal_axes]`: probs [N, n] over `bin_centers(n)`
+    measuring the heading relative to the axis pointed away from the sensor (`away_heading`);
+    returns [N, n] over the same bins measuring `frame`'s angle ("local": KITTI alpha;
+    "rotation_y"), the distribution turned by the axis's angle in that frame: a circular shift
+    by a fractional number of bins, linear between the two nearest whole shifts (so it stays a
+    distribution, and gradients reach every bin). The axis's local angle uses the velodyne
+    bottom centre for the camera ray (atan2(x_velo, -y_velo) for atan2(z_cam, x_cam)).
+
+    Args:
+        num_bins: n.
+        frame: the student's rotation frame, "local" or "rotation_y".
+        log: return the log of the turned probabilities (the `rotation_logits` output).
+    """
+
+    def __init__(self, num_bins: int = 16, frame: str = "local", log: bool = False, **kwargs):
+        super().__init__(**kwargs)
+        self.num_bins = int(num_bins)
+        self.frame = check_rotation_frame(frame, "TurnBins")
+        self.log = bool(log)
+
+    def call(self, inputs):
+        probs, bottom_centers, axis_ry = inputs
+        n = self.num_bins
+        centers = ops.cast(bottom_centers, "float32")
+        psi = away_heading(axis_ry, centers)  # [N]
+        offset = -psi - 0.5 * math.pi  # the axis pointed away, as a camera rotation_y
+        if self.frame == "local":
+            offset = offset - 0.5 * math.pi + ops.arctan2(centers[:, 0], -centers[:, 1])
+        steps = ops.mod(offset / (2.0 * math.pi / n), float(n))  # [N] in [0, n) bins
+        whole = ops.floor(steps)
+        frac = (steps - whole)[:, None]  # [N, 1]
+        k = ops.arange(n, dtype="int32")[None, :]  # [1, n] output bin
+        lo = ops.mod(k - ops.cast(whole, "int32")[:, None], n)  # input bin reaching k by `whole` bins
+        hi = ops.mod(lo - 1, n)  # ... by whole + 1
+        p = ops.cast(probs, "float32")
+        out = (1.0 - frac) * ops.take_along_axis(p, lo, axis=1) + frac * ops.take_along_axis(p, hi, axis=1)
+        return ops.log(ops.maximum(out, 1e-7)) if self.log else out
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape[0])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(num_bins=self.num_bins, frame=self.frame, log=self.log)
+        return config
 
 
 @keras.saving.register_keras_serializable(package=_PACKAGE)

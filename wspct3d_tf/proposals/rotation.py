@@ -95,3 +95,18 @@ class GeometricRotation:
     def __call__(self, image, image_boxes, boxes) -> np.ndarray:
         b = np.asarray(boxes, np.float64).reshape(-1, 7)
         return rotation_y_to_local(self.rotation_y(b), b[:, Box3D.X], b[:, Box3D.Z])
+
+
+def proposal_axes(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame: FrameMap | None = None) -> np.ndarray:
+    """[P] float32 the student's `proposal_axes` (`crop_frame: proposal`, ours): the length axis
+    of the points at each box's bottom centre as a camera rotation_y modulo pi
+    (`GeometricRotation`; label-free, the same rule in training and at test).
+
+    Args:
+        xyz_map: [H, W, C] the frame's stored XYZ map; calib: its `Calibration`;
+        boxes: [P, 7] camera-frame boxes (only their bottom centres are read);
+        cfg: the full `Config`; frame: a `FrameMap` of this map already built, if any.
+    """
+    if frame is None:
+        frame = FrameMap(xyz_map, calib, cfg.xyz_map, cfg.upm.normal_col_offset, cfg.upm.normal_max_jump)
+    return GeometricRotation(frame, cfg.upm).rotation_y(boxes).astype(np.float32)

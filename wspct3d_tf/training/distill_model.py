@@ -46,6 +46,7 @@ Batch layout (what `pipeline.make_train_dataset` yields)::
     teacher_score    [B, A]       float32   (cached mode) min(class, full) probability
     teacher_viewpoint[B, A]       float32   (cached mode) local angle, radians
     teacher_crops    [B, A, S, S, 3]        (online mode) RGB 0..255 crops
+    proposal_axes    [B, A]       float32   (student.crop_frame "proposal") geometric axis, camera rotation_y
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.models.student_layers import (mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
                                               rotate_bottom_centers, rotate_maps, shift_map_boxes,
                                               student_rotation_frame)
+from wspct3d_tf.models.student import student_feed
 from wspct3d_tf.models.teacher import teacher_forward, wrap_angle_tf
 from wspct3d_tf.training import losses
 
@@ -362,8 +364,15 @@ class DistillationModel(keras.Model):
         if training and self.world_rotation > 0:  # ours: each frame's scene turned about z (module doc)
             student_map, student_boxes, student_centers, turned = self._rotate_some(
                 student_map, student_boxes, student_centers, box_indices, b)
-        out = self.student({"xyz_map": student_map, "boxes": student_boxes, "box_indices": box_indices,
-                            "bottom_centers": student_centers}, training=training)
+        axes = None
+        if "proposal_axes" in data:  # crop_frame "proposal" (ours): the axes as camera rotation_y
+            axes = ops.reshape(pick(ops.expand_dims(data["proposal_axes"], -1)), (-1,))  # [N]
+            if mirrored is not None:  # a heading a is pi - a in the mirror
+                axes = ops.where(mirrored, math.pi - axes, axes)
+            if turned is not None:  # rotation_y turns by minus the scene's angle
+                axes = axes - turned
+        out = self.student(student_feed(self.student, student_map, student_boxes, box_indices, student_centers, axes),
+                           training=training)
 
         # the mask target of the unmirrored crop; a mirrored crop's target is its mirror image
         target = mask_target(xyz_map, self.xyz_channels, map_boxes, box_indices, data["velo_to_rect"], boxes, vp,

@@ -329,7 +329,8 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
     Returns:
         dict with xyz_map [H, W, C], map_boxes [A, 4], bottom_centers [A, 3], boxes [A, 7],
         valid [A], velo_to_rect [4, 4], and teacher_score / teacher_viewpoint [A]
-        (cached mode) or image_boxes [A, 4] (online mode; crops are cut in TF).
+        (cached mode) or image_boxes [A, 4] (online mode; crops are cut in TF); with
+        `student.crop_frame: proposal` also proposal_axes [A] (`proposals.rotation.proposal_axes`).
     """
     a = cfg.distill.max_anchors
     xyz = load_xyz_map(cache, frame_id, cfg)
@@ -352,7 +353,23 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
         ex.update({k: pad(v, ()) for k, v in t.items()})
     else:
         ex["image_boxes"] = pad(props.image_boxes, (4,))
+    if cfg.student.crop_frame == "proposal":
+        ex["proposal_axes"] = pad(_train_axes(dataset, cache, frame_id, cfg, module, xyz, props), ())
     return ex
+
+
+_AXES_MEMO: dict = {}  # (cache, module, frame, anchors) -> [n] axes: the frame's points do not change in a run
+
+
+def _train_axes(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config, module: str, xyz: np.ndarray,
+                props: Proposals) -> np.ndarray:
+    """The training proposals' geometric axes (student input `proposal_axes`), once per frame and process."""
+    from wspct3d_tf.proposals.rotation import proposal_axes
+
+    key = (str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
+    if key not in _AXES_MEMO:
+        _AXES_MEMO[key] = proposal_axes(xyz, dataset.calib(frame_id), props.boxes, cfg)
+    return _AXES_MEMO[key]
 
 
 def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
@@ -365,6 +382,8 @@ def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
         sig.update({k: (a,) for k in TEACHER_KEYS})
     else:
         sig["image_boxes"] = (a, 4)
+    if cfg.student.crop_frame == "proposal":
+        sig["proposal_axes"] = (a,)
     return {k: tf.TensorSpec(v, tf.float32) for k, v in sig.items()}
 
 
