@@ -161,3 +161,30 @@ def test_demo_config_carries_the_students_mirror_settings(tmp_path):
     assert demo_config(5, placed, tmp_path / "placed").student.position_input is True
     assert demo_config(0, placed, tmp_path / "placed0").student.position_input is False  # VS3D's student has none
     assert demo_config(5, DemoSize(student_position_input=False), tmp_path / "unplaced").student.position_input is False
+
+
+def test_demo_set_overrides_win_and_a_folder_resumes_only_with_its_config(tmp_path):
+    """`tools/demo.py --set KEY=VALUE` applies over the demo's own sizes; a demo folder with finished
+    stages refuses another config (its stages would not match) and names what differs."""
+    import io
+
+    from wspct3d_tf.cli.demo import build_parser
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.inference.demo import DemoSize, _check_resume, _Stages, demo_config
+
+    args = build_parser().parse_args(["--out", "x", "--set", "student.crop_frame=proposal",
+                                      "--set", "distill.max_anchors=64"])
+    assert args.overrides == ["student.crop_frame=proposal", "distill.max_anchors=64"]
+    cfg = demo_config(5, DemoSize(), tmp_path, {"student.crop_frame": "proposal", "distill.max_anchors": 64})
+    assert cfg.student.crop_frame == "proposal" and cfg.distill.max_anchors == 64  # over the demo's 256
+    assert demo_config(5, DemoSize(), tmp_path).distill.max_anchors == DemoSize().max_anchors
+    with pytest.raises(ConfigError, match="crop_frame"):
+        demo_config(0, DemoSize(), tmp_path, {"student.crop_frame": "proposal"})  # VS3D's student refuses it
+    out = tmp_path / "demo"
+    plain = demo_config(5, DemoSize(), out)
+    save_config(plain, out / "config.yaml")
+    _check_resume(out, cfg)  # nothing finished yet: a fresh start with any config
+    _Stages(out, io.StringIO()).run("synthetic", lambda: None)
+    _check_resume(out, demo_config(5, DemoSize(), out))  # the same config resumes
+    with pytest.raises(ConfigError, match="student.crop_frame"):
+        _check_resume(out, cfg)

@@ -1,6 +1,6 @@
 """`tools/demo.py`: the end-to-end demo on synthetic data (what `make demo` runs).
 
-    tools/demo.py --out runs/demo [--variant 5] [--frames N] [--quick] [--oracle]
+    tools/demo.py --out runs/demo [--variant 5] [--frames N] [--quick] [--oracle] [--set KEY=VALUE ...]
 
 Stages (synthetic data, teacher crops, teacher, prepare, UVPM, student, evaluation,
 pictures) are skipped when already done, so an interrupted demo resumes.
@@ -14,6 +14,7 @@ import logging
 import sys
 
 from wspct3d_tf.cli.common import positive_int, prog, run_tool
+from wspct3d_tf.config import parse_override
 from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("demo")
@@ -29,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", action="store_true",
                    help="also train an ORACLE student (labels in place of the teacher; an upper bound, labelled)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override over the demo's own, e.g. student.crop_frame=proposal (repeatable)")
     return p
 
 
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.oracle:
         size = dataclasses.replace(size, oracle=True)
     try:
-        run_demo(args.out, variant=args.variant, size=size, seed=args.seed)
+        overrides = dict(parse_override(o) for o in args.overrides)
+        run_demo(args.out, variant=args.variant, size=size, seed=args.seed, overrides=overrides)
     except WSPCT3DError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wspct3d_tf.config import Config, load_config, save_config
+from wspct3d_tf.config import Config, config_to_dict, load_config, save_config
+from wspct3d_tf.errors import ConfigError
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 from wspct3d_tf.variants import variant_spec
 
@@ -113,7 +114,8 @@ class DemoSize:
 QUICK = DemoSize(frames=8, teacher_epochs=2, uvpm_epochs=1, student_steps=6, pictures=1)
 
 
-def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
+def demo_config(variant: int, size: DemoSize, out: Path, overrides: dict | None = None) -> Config:
+    """The demo's config: variant N at the demo's sizes; `overrides` (a user's `--set`) win."""
     cfg = load_config(f"variant{int(variant)}", {
         "data.root": str(out / "data"), "data.cache_dir": str(out / "cache"),
         "student.crop_size": size.student_crop, "student.mask_size": size.mask_size,
@@ -128,7 +130,7 @@ def demo_config(variant: int, size: DemoSize, out: Path) -> Config:
         # VS3D's student has no position input (the config rejects one for its backbone)
         "student.position_input": bool(size.student_position_input) and variant_spec(variant).backbone != "vs3d",
         "distill.detect_rotation": size.detect_rotation, "distill.snap_directions": size.snap_directions, "uvpm.epochs": size.uvpm_epochs,
-        "synthetic.frames": size.frames})
+        "synthetic.frames": size.frames, **(overrides or {})})
     if cfg.student.proposals == "uvpm":  # recorded in the run folders, so `detect --model RUN` finds it
         cfg.uvpm.model_path = str((out / "uvpm" / "uvpm.keras").resolve())
     return cfg
@@ -157,17 +159,48 @@ class _Stages:
         self.stream.flush()
 
 
+def _check_resume(out: Path, cfg: Config) -> None:
+    """A demo folder resumes only with the config it started with: finished stages would not match."""
+    saved = out / "config.yaml"
+    if not saved.is_file() or not any((out / "stages").glob("*.done")):
+        return
+    before = _flat(load_config(saved))
+    now = _flat(cfg)
+    changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    if changed:
+        raise ConfigError(f"{out} was started with another config ({', '.join(changed[:8])} differ); "
+                          "resume it with the same --variant/--seed/--set values, or give another --out")
+
+
+def _flat(cfg: Config) -> dict:
+    flat = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                flat[f"{prefix}{k}"] = v
+    walk(config_to_dict(cfg), "")
+    return flat
+
+
 def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None, seed: int = 0,
-             stream=None) -> dict:
-    """Run (or resume) every stage; returns the table rows as a dict and stage times."""
+             stream=None, overrides: dict | None = None) -> dict:
+    """Run (or resume) every stage; returns the table rows as a dict and stage times.
+
+    `overrides` are config values (`--set KEY=VALUE`) applied over the demo's own; a folder
+    resumes only with the config it was started with.
+    """
     from wspct3d_tf.data.dataset import KittiDataset
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stream = stream or sys.stderr
     size = size or DemoSize()
-    cfg = demo_config(variant, size, out)
+    cfg = demo_config(variant, size, out, overrides)
     cfg.seed = seed
+    _check_resume(out, cfg)
     save_config(cfg, out / "config.yaml")
     data, cache = out / "data", out / "cache"
     st = _Stages(out, stream)
