@@ -251,3 +251,30 @@ def test_end_to_end_export_refuses_uvpm(tmp_path):
     with pytest.raises(ConfigError, match="UPM"):
         e2e.export_end_to_end(tiny_student((64, 512, 5)), cfg, tmp_path)
     assert not (tmp_path / e2e.SAVED_MODEL_NAME).exists()
+
+
+@pytest.mark.large
+def test_a_proposal_frame_student_gets_the_python_detectors_axes_and_yaw(kitti_sample):
+    """A `crop_frame: proposal` student (ours): the graph measures each proposal's geometric axis itself and
+    feeds it to the student; its detections' yaw and score match the Python detector's, which measures the
+    axes with `proposals.rotation.proposal_axes`."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.models.factory import build_student
+
+    over = {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4, "student.sa_channels": 8,
+            "student.fc_units": 16, "student.map_filters": [8, 8], "student.crop_frame": "proposal",
+            "student.proposals": "upm", "distill.detect_anchors": "proposals", "distill.train_anchors": "proposals"}
+    cfg = load_config("variant4", over)
+    keras.utils.set_random_seed(2)
+    student = build_student(cfg.student, (64, 512, 5))
+    module, det = e2e.EndToEndDetector(student, cfg), Detector(student, cfg)
+    fid = PARITY_FRAMES[1]
+    ds = KittiDataset(kitti_sample, split=None, frame_ids=[fid])
+    labels = det.detect_frame(ds, fid)
+    dets, _ = _run(module, ds.points(fid), ds.calib(fid), ds.image_shape(fid), det.plane(ds, fid))
+    got = dets["boxes"].numpy()
+    want = np.concatenate([labels.location, labels.dimensions, labels.rotation_y[:, None]], 1)
+    k, m = _match(want, got, 0.01)
+    assert len(want) > 0 and len(k) >= len(want) - 1
+    np.testing.assert_allclose(np.cos(got[m, 6] - want[k, 6]), 1.0, atol=1e-4)
+    np.testing.assert_allclose(dets["scores"].numpy()[m], labels.score[k], atol=1e-3)
