@@ -47,6 +47,9 @@ def test_angle_stats_hand_values():
     assert s["n"] == 4 and s["median_deg"] == pytest.approx(32.5)
     assert s["within_30deg"] == pytest.approx(0.5)
     assert s["median_mod_pi_deg"] == pytest.approx(15.0)  # 10, 10, 20, 45 -> median 15
+    assert s["direction_right"] == pytest.approx(0.75)  # 10, 20, 45 below 90; 170 is the car turned round
+    assert dg.angle_stats(np.radians([89.0, 91.0]))["direction_right"] == pytest.approx(0.5)
+    assert dg.angle_stats(np.zeros(0))["direction_right"] is None
 
 
 def test_calibration_error_hand_value():

@@ -76,14 +76,17 @@ def angle_error(a, b) -> np.ndarray:
 
 
 def angle_stats(err: np.ndarray) -> dict:
-    """Median error, share within 30 degrees, median modulo pi (degrees) of errors in radians."""
+    """Median error, share within 30 degrees, median modulo pi (degrees) of errors in radians, and
+    the share with the direction right (error below 90 degrees: front and back told apart)."""
     err = np.asarray(err, np.float64).reshape(-1)
     if len(err) == 0:
-        return {"n": 0, "median_deg": None, "within_30deg": None, "median_mod_pi_deg": None}
+        return {"n": 0, "median_deg": None, "within_30deg": None, "median_mod_pi_deg": None,
+                "direction_right": None}
     mod_pi = np.minimum(err, np.pi - err)
     return {"n": int(len(err)), "median_deg": float(np.degrees(np.median(err))),
             "within_30deg": float((err <= np.radians(WITHIN_DEG)).mean()),
-            "median_mod_pi_deg": float(np.degrees(np.median(mod_pi)))}
+            "median_mod_pi_deg": float(np.degrees(np.median(mod_pi))),
+            "direction_right": float((err < 0.5 * np.pi).mean())}
 
 
 def score_bands(score: np.ndarray, positive: np.ndarray, edges=SCORE_BANDS) -> list[dict]:
@@ -235,7 +238,8 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
 
     def _yaw_line(label: str, v: dict, what: str) -> str:
         return (f"  {label} median {_fmt(v['median_deg'], deg=True)}, {_fmt(v['within_30deg'], pct=True)} within 30, "
-                f"mod pi {_fmt(v['median_mod_pi_deg'], deg=True)} ({what}n {v['n']})")
+                f"mod pi {_fmt(v['median_mod_pi_deg'], deg=True)}, direction right "
+                f"{_fmt(v.get('direction_right'), pct=True)} ({what}n {v['n']})")
 
     p = rep["proposals"]
     lines = [f"{title} ({rep['frames']} frames; a positive = within {rep['positive_radius_m']:g} m of a "
