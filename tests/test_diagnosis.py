@@ -245,3 +245,57 @@ def test_rotation_rows_paper_method_first(monkeypatch):
     cfg.distill.detect_rotation = "snapped"
     ablation.rotation_rows("v5", None, cfg, None, None, modes=("student", "snapped"))
     assert [c[1] for c in calls] == ["snapped", "student", "student"]
+
+
+def test_direction_probe_fit_on_the_teacher_reads_no_labels(synthetic_root, prepared, tmp_path):
+    """`direction_probe.teacher_probe_samples`: the training proposals the teacher scores above 0.7, the
+    target read off the teacher's viewpoint (turning every viewpoint by pi flips every target, the features
+    stay), and not a label read (the dataset's labels raise)."""
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.evaluation import direction_probe as dp
+    from wspct3d_tf.training.pipeline import teacher_targets_path
+    from wspct3d_tf.utils.io import atomic_save_npz
+
+    cfg, cache = prepared
+    ds = KittiDataset(synthetic_root, split="train")
+    teacher = dg.write_oracle_cache(ds, cache, tmp_path / "teacher", cfg, "upm", stream=open("/dev/null", "w"))
+
+    class NoLabels(KittiDataset):
+        def labels(self, frame_id):
+            raise AssertionError("the teacher-fit probe read a label")
+
+    blind = NoLabels(synthetic_root, split="train")
+    x, y = dp.teacher_probe_samples(blind, teacher, cfg, "upm")
+    assert len(y) > 10 and x.shape == (len(y), len(dp.FEATURE_NAMES)) and 0 < y.mean() < 1
+    for fid in ds.frame_ids:  # the same proposals, every teacher viewpoint turned round
+        path = teacher_targets_path(teacher, "upm", fid)
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["teacher_viewpoint"] = arrays["teacher_viewpoint"] + np.pi
+        atomic_save_npz(path, **arrays)
+    x2, y2 = dp.teacher_probe_samples(blind, teacher, cfg, "upm")
+    np.testing.assert_allclose(x2, x)
+    np.testing.assert_array_equal(y2, ~y)
+    with pytest.raises(ValueError, match="fit_from"):
+        dp.direction_probe(ds, ds, cache, "upm", fit_from="guess")
+    with pytest.raises(ValueError, match="config"):
+        dp.direction_probe(ds, ds, cache, "upm", fit_from="teacher")
+    # the CLI: `--probe-fit teacher` with the teacher cache named, scored against the val labels
+    import json
+
+    from distill_stubs import prepare_cache
+
+    from wspct3d_tf.cli.main import main
+    from wspct3d_tf.config import save_config
+
+    for split in ("train", "val"):
+        prepare_cache(synthetic_root, cache, cfg, split=split, modes=("test",))
+    save_config(cfg, tmp_path / "cfg.yaml")
+    out = tmp_path / "probe.json"
+    assert main(["diagnose", "--data-root", str(synthetic_root), "--cache", str(cache), "--config",
+                 str(tmp_path / "cfg.yaml"), "--module", "upm", "--mode", "test", "--no-student",
+                 "--teacher-cache", str(teacher), "--direction-probe", "val", "--probe-fit", "teacher",
+                 "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())["direction_probe"]
+    assert rep["fit_from"] == "teacher" and rep["fit"]["positives"] == len(y)
+    assert rep["score"]["positives"] > 0 and 0.0 <= rep["score"]["accuracy"] <= 1.0

@@ -9,7 +9,8 @@ Reports proposals per frame and their recall, the teacher's precision above 0.7 
 score band, its viewpoint error on true positives, the distillation's sampled positives and
 padded slots, and (with a student) the student's rotation error and score calibration.
 `--direction-probe SPLIT` adds how much front / back the proposals' points hold: a linear
-probe fit on this split's positive test proposals and scored on SPLIT's.
+probe fit on this split's positive test proposals and scored on SPLIT's; `--probe-fit teacher`
+fits it label-free, on the teacher's directions over this split's training proposals.
 Labels are read here only; nothing is trained. `--write-oracle-cache` writes an ORACLE
 teacher cache (labels in place of the teacher) into a separate folder, for
 `train_student --cache-dir ORACLE` to show the student side's upper bound.
@@ -44,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direction-probe", metavar="SPLIT",
                    help="also fit a linear front / back probe on the split's positive test proposals and score "
                         "it on SPLIT's (how much heading the points hold, without the student)")
+    p.add_argument("--probe-fit", choices=("labels", "teacher"), default="labels",
+                   help="fit the direction probe on the labels (default) or, label-free, on the teacher's "
+                        "directions over the split's training proposals it scores above 0.7")
     p.add_argument("--write-oracle-cache", metavar="DIR",
                    help="write an ORACLE teacher cache (labels as teacher) to DIR, a separate folder")
     return p
@@ -100,7 +104,9 @@ def run(args) -> int:
         from wspct3d_tf.evaluation.direction_probe import direction_probe, format_probe
 
         held_out = KittiDataset(ds.root, split=args.direction_probe)
-        rep["direction_probe"] = direction_probe(ds, held_out, cache, args.module or cfg.student.proposals)
+        fit_cache = Path(args.teacher_cache) if args.teacher_cache and args.probe_fit == "teacher" else cache
+        rep["direction_probe"] = direction_probe(ds, held_out, cache, args.module or cfg.student.proposals,
+                                                 fit_from=args.probe_fit, cfg=cfg, fit_cache=fit_cache)
         rep["direction_probe"].update(fit_split=args.split or cfg.data.train_split, score_split=args.direction_probe)
         print(format_probe(rep["direction_probe"]), end="")
     if out is not None:

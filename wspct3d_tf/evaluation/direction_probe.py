@@ -115,18 +115,65 @@ def probe_samples(dataset, cache, module: str, mode: str = "test", types=("Car",
     return np.array(feats, np.float64).reshape(-1, len(FEATURE_NAMES)), np.array(targets, bool)
 
 
-def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = "test") -> dict:
-    """Fit the probe on `fit_dataset`'s positives, score it there and on `score_dataset`'s (JSON-ready)."""
-    xf, yf = probe_samples(fit_dataset, cache, module, mode)
+def teacher_probe_samples(dataset, cache, cfg, module: str, min_score: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+    """(features [M, F], front_is_away [M] bool) from the teacher alone, no labels read: the split's
+    training proposals the cached teacher scores above `min_score`, each box turned to its geometric
+    axis (`proposals.rotation.proposal_axes`, label-free) and the target read off the teacher's
+    viewpoint. What a label-free direction rule fit on the distillation's own signal could learn."""
+    from wspct3d_tf.geometry.angles import local_to_rotation_y
+    from wspct3d_tf.proposals.rotation import proposal_axes
+    from wspct3d_tf.training.pipeline import frame_train_proposals, load_teacher_targets, load_xyz_map
+
+    feats, targets = [], []
+    for fid in dataset.frame_ids:
+        props = frame_train_proposals(cache, cfg, module, fid)
+        if not len(props):
+            continue
+        t = load_teacher_targets(cache, module, fid, props)
+        keep = np.nonzero(np.asarray(t["teacher_score"]) > min_score)[0]
+        if not len(keep):
+            continue
+        calib = dataset.calib(fid)
+        boxes = np.asarray(props.boxes, np.float64).reshape(-1, 7)[keep].copy()
+        boxes[:, Box3D.RY] = proposal_axes(load_xyz_map(cache, fid, cfg), calib, boxes, cfg)
+        ry = local_to_rotation_y(np.asarray(t["teacher_viewpoint"], np.float64)[keep], boxes[:, Box3D.X],
+                                 boxes[:, Box3D.Z])
+        points = calib.velo_to_rect_points(dataset.points(fid)[:, :3])
+        for box, heading in zip(boxes, ry):
+            f = direction_features(points, box)
+            if f is not None:
+                feats.append(f)
+                targets.append(front_is_away(box, float(heading)))
+    return np.array(feats, np.float64).reshape(-1, len(FEATURE_NAMES)), np.array(targets, bool)
+
+
+PROBE_FITS = ("labels", "teacher")  # what the probe is fit on (direction_probe `fit_from`)
+
+
+def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = "test", fit_from: str = "labels",
+                    cfg=None, fit_cache=None, fit_module: str | None = None) -> dict:
+    """Fit the probe on `fit_dataset`'s positives, score it there and on `score_dataset`'s (JSON-ready).
+
+    `fit_from="teacher"` fits it label-free on the teacher's directions (`teacher_probe_samples`; needs
+    `cfg` and the fit split's teacher cache, `fit_cache` if given, of `fit_module`'s training proposals,
+    default the distillation's `cfg.student.proposals`); the scores are still against the labels."""
+    if fit_from not in PROBE_FITS:
+        raise ValueError(f"direction_probe: fit_from must be one of {PROBE_FITS}, got {fit_from!r}")
+    if fit_from == "teacher":
+        if cfg is None:
+            raise ValueError("direction_probe: fit_from='teacher' needs the config")
+        xf, yf = teacher_probe_samples(fit_dataset, fit_cache or cache, cfg, fit_module or cfg.student.proposals)
+    else:
+        xf, yf = probe_samples(fit_dataset, cache, module, mode)
     xs, ys = probe_samples(score_dataset, cache, module, mode)
     if len(yf) < 10 or len(np.unique(yf)) < 2:
-        return {"module": module, "mode": mode, "fit": {"positives": int(len(yf))}, "score": None,
-                "note": "too few positives (or one direction only) to fit the probe"}
+        return {"module": module, "mode": mode, "fit_from": fit_from, "fit": {"positives": int(len(yf))},
+                "score": None, "note": "too few positives (or one direction only) to fit the probe"}
     probe = LinearProbe().fit(xf, yf)
     split = lambda ds, x, y: {"frames": len(ds.frame_ids), "positives": int(len(y)),  # noqa: E731
                               "accuracy": float((probe.predict(x) == y).mean()) if len(y) else None,
                               "away_share": float(y.mean()) if len(y) else None}
-    return {"module": module, "mode": mode, "features": list(FEATURE_NAMES),
+    return {"module": module, "mode": mode, "fit_from": fit_from, "features": list(FEATURE_NAMES),
             "fit": split(fit_dataset, xf, yf), "score": split(score_dataset, xs, ys)}
 
 
@@ -137,5 +184,6 @@ def format_probe(rep: dict) -> str:
         return f"  direction probe  {rep.get('note')} (n {fit['positives']})\n"
     held = (f"held-out {score['accuracy']:.0%} of {score['positives']} (majority {max(score['away_share'], 1 - score['away_share']):.0%})"
             if score["positives"] else "held-out: no positives")
+    source = "the teacher's directions, no labels" if rep.get("fit_from") == "teacher" else "labels"
     return (f"  direction probe  front / back from the points, linear on {len(rep['features'])} features: "
-            f"fit {fit['accuracy']:.0%} of {fit['positives']}, {held}\n")
+            f"fit on {source} {fit['accuracy']:.0%} of {fit['positives']}, {held}\n")
