@@ -375,10 +375,12 @@ def test_student_flip_averages_the_map_and_its_mirror(synthetic_root):
     np.testing.assert_allclose(r2.sum(1), 1.0, atol=1e-5)
 
 
-def test_detector_feeds_a_proposal_frame_student_the_axes_of_its_proposals(synthetic_root, tmp_path):
-    """A `crop_frame: proposal` student (ours) needs each proposal's geometric axis: the Detector measures
-    it on the map (`proposals.rotation.proposal_axes`, the rule training used), refuses to guess it
-    without the frame's calib, mirrors it (pi - a) for the flipped look, and detects end to end."""
+def test_detector_feeds_a_student_the_axes_and_cues_of_its_proposals(synthetic_root, tmp_path):
+    """A `crop_frame: proposal` student with `direction_cue` (both ours) needs each proposal's geometric axis
+    and front / back cue: the Detector measures them on the map (`proposals.rotation.proposal_axes`,
+    `proposals.direction_cue.proposal_cues`, the rules training used), refuses to guess them without the
+    frame's calib, mirrors the axis (pi - a; the cue stays) for the flipped look, and detects end to end."""
+    from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.config import load_config
     from wspct3d_tf.inference.detector import mirror_student_inputs
     from wspct3d_tf.models.factory import build_student
@@ -387,22 +389,27 @@ def test_detector_feeds_a_proposal_frame_student_the_axes_of_its_proposals(synth
 
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
-                                   "student.crop_frame": "proposal", "student.map_roi": False})
+                                   "student.crop_frame": "proposal", "student.map_roi": False,
+                                   "student.direction_cue": True})
     keras.utils.set_random_seed(0)
     student = build_student(cfg.student, (64, 512, 5))
     ds = KittiDataset(synthetic_root, split="val")
     fid = ds.frame_ids[0]
     det = Detector(student, cfg)
     xyz, calib = det.xyz_map(ds, fid), ds.calib(fid)
-    props = det.test_anchors(xyz, det.plane(ds, fid), calib, ds.image_shape(fid)).select(np.arange(6))
+    anchors = det.test_anchors(xyz, det.plane(ds, fid), calib, ds.image_shape(fid))
+    has_cue = proposal_cues(xyz, calib, anchors.boxes, cfg)[:, -1] > 0
+    props = anchors.select(np.r_[np.nonzero(has_cue)[0][:3], np.nonzero(~has_cue)[0][:3]])  # with and without
     with pytest.raises(ValueError, match="calib"):
         det.predict_distribution(xyz, props)
     prob, rot = det.predict_distribution(xyz, props, calib)
     axes = proposal_axes(xyz, calib, props.boxes, cfg)
+    cues = proposal_cues(xyz, calib, props.boxes, cfg)
+    assert cues[:, -1].sum() >= 1  # some anchors hold a cue
 
-    def direct(m, b, c, a):
+    def direct(m, b, c, a, q=cues):
         out = student({"xyz_map": m, "boxes": b, "box_indices": np.zeros(len(b), np.int32), "bottom_centers": c,
-                       "proposal_axes": a}, training=False)
+                       "proposal_axes": a, "direction_cues": q}, training=False)
         return np.asarray(out["class_prob"]).reshape(-1), np.asarray(out["rotation_prob"])
 
     m = xyz[None, ..., :5].astype(np.float32)
@@ -411,6 +418,12 @@ def test_detector_feeds_a_proposal_frame_student_the_axes_of_its_proposals(synth
     np.testing.assert_allclose(rot, r1, atol=1e-5)
     _, r_wrong = direct(m, props.map_boxes, props.bottom_centers_velo, axes + 0.7)
     assert np.abs(r_wrong - r1).max() > 1e-3  # the axes reach the bins
+    def class_logits(q):
+        return np.asarray(student({"xyz_map": m, "boxes": props.map_boxes, "box_indices": np.zeros(len(props), np.int32),
+                                   "bottom_centers": props.bottom_centers_velo, "proposal_axes": axes,
+                                   "direction_cues": q}, training=False)["class_logits"])
+
+    assert np.abs(class_logits(cues) - class_logits(np.zeros_like(cues))).max() > 1e-4  # the cues reach the heads
     two = Detector(student, cfg, flip=True)
     p2, r2 = two.predict_distribution(xyz, props, calib)
     pm, rm = direct(*mirror_student_inputs(m, props.map_boxes, props.bottom_centers_velo, cfg.xyz_map.channels),

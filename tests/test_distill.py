@@ -556,9 +556,11 @@ def test_augmentations_carry_the_proposal_axes_with_the_scene(rng):
     assert abs(float(got["rotation_loss"]) - float(stale["rotation_loss"])) > 1e-5
 
 
-def test_frame_example_carries_the_proposal_axes_for_a_proposal_frame_student(tmp_path, synthetic_root):
-    """crop_frame "proposal": each example holds the selected anchors' geometric axes
-    (`proposals.rotation.proposal_axes` on the frame's map), zeros in the padding, in the signature."""
+def test_frame_example_carries_the_proposal_axes_and_cues_a_student_takes(tmp_path, synthetic_root):
+    """crop_frame "proposal" / direction_cue: each example holds the selected anchors' geometric axes
+    (`proposals.rotation.proposal_axes` on the frame's map) and front / back cues
+    (`proposals.direction_cue.proposal_cues`), zeros in the padding, in the signature."""
+    from wspct3d_tf.proposals.direction_cue import CUE_SIZE, proposal_cues
     from wspct3d_tf.proposals.rotation import proposal_axes
     from wspct3d_tf.training.pipeline import example_signature, frame_example, precompute_teacher_targets
 
@@ -583,7 +585,9 @@ def test_frame_example_carries_the_proposal_axes_for_a_proposal_frame_student(tm
     cfg.distill.max_anchors = 5
     plain = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm", teacher_mode="online")
     assert "proposal_axes" not in plain and "proposal_axes" not in example_signature(cfg)
+    assert "direction_cues" not in plain and "direction_cues" not in example_signature(cfg)
     cfg.student.crop_frame = "proposal"
+    cfg.student.direction_cue = True
     precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
     ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
     assert example_signature(cfg)["proposal_axes"].shape.as_list() == [5]
@@ -592,5 +596,9 @@ def test_frame_example_carries_the_proposal_axes_for_a_proposal_frame_student(tm
     np.testing.assert_allclose(ex["proposal_axes"][:n], want, atol=1e-6)
     off = np.abs((want - ex["boxes"][:n, 6] + np.pi / 2) % np.pi - np.pi / 2)  # off the labels' axes, modulo pi
     assert off.min() < np.radians(10), np.degrees(off)  # read off the frame's points (not all objects are clear)
+    assert example_signature(cfg)["direction_cues"].shape.as_list() == [5, CUE_SIZE]
+    np.testing.assert_allclose(ex["direction_cues"][:n], proposal_cues(xyz, ds.calib(fid), ex["boxes"][:n], cfg),
+                               atol=1e-6)
+    assert ex["direction_cues"][:n, -1].sum() >= 1 and np.all(ex["direction_cues"][n:] == 0)
     assert np.all(ex["proposal_axes"][n:] == 0)
     assert ex["proposal_axes"].dtype == np.float32

@@ -278,3 +278,16 @@ def test_a_proposal_frame_student_gets_the_python_detectors_axes_and_yaw(kitti_s
     assert len(want) > 0 and len(k) >= len(want) - 1
     np.testing.assert_allclose(np.cos(got[m, 6] - want[k, 6]), 1.0, atol=1e-4)
     np.testing.assert_allclose(dets["scores"].numpy()[m], labels.score[k], atol=1e-3)
+
+
+def test_the_end_to_end_graph_refuses_a_direction_cue_student():
+    """The graph has no numpy front / back cue (`student.direction_cue`, ours): it says so, naming the way out."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.models.factory import build_student
+
+    cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
+                                   "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
+                                   "student.direction_cue": True, "student.proposals": "upm"})
+    with pytest.raises(ConfigError, match="direction_cue"):
+        e2e.EndToEndDetector(build_student(cfg.student, (64, 512, 5)), cfg)

@@ -89,14 +89,18 @@ def test_bad_checkpoints_raise_and_write_nothing(tmp_path, checkpoint, capsys):
         load_student_checkpoint(other_path)
 
 
-def test_proposal_frame_student_exports_with_its_axes_input(tmp_path):
-    """A `crop_frame: proposal` student (ours) exports a `serve` endpoint that also takes `proposal_axes`
-    and answers as the Keras model does, the axes reaching the rotation bins."""
+@pytest.mark.parametrize("extras", [("proposal_axes",), ("direction_cues",), ("proposal_axes", "direction_cues")])
+def test_a_student_with_extra_inputs_exports_them(tmp_path, extras):
+    """A `crop_frame: proposal` and / or `direction_cue` student (ours) exports a `serve` endpoint that also
+    takes `proposal_axes` / `direction_cues` by name and answers as the Keras model does, the inputs reaching
+    the outputs."""
     from wspct3d_tf.config import load_config
+    from wspct3d_tf.models.student import CUE_SIZE
 
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
-                                   "student.crop_frame": "proposal"})
+                                   "student.crop_frame": "proposal" if "proposal_axes" in extras else "velodyne",
+                                   "student.direction_cue": "direction_cues" in extras})
     keras.utils.set_random_seed(0)
     model = build_student(cfg.student, MAP_SHAPE)
     path = tmp_path / "student.keras"
@@ -104,12 +108,19 @@ def test_proposal_frame_student_exports_with_its_axes_input(tmp_path):
     assert export_main(["--checkpoint", str(path), "--out", str(tmp_path / "export")]) == 0
     served = tf.saved_model.load(str(tmp_path / "export" / "saved_model"))
     sig = served.signatures["serve"].structured_input_signature[1]
-    assert sig["proposal_axes"].shape.as_list() == [None]
+    assert set(sig) == {"xyz_map", "boxes", "box_indices", "bottom_centers", *extras}
     inp = benchmark_inputs(5, MAP_SHAPE, frames=2, seed=4)
-    inp["proposal_axes"] = np.linspace(-3, 3, 5).astype(np.float32)
+    if "proposal_axes" in extras:
+        assert sig["proposal_axes"].shape.as_list() == [None]
+        inp["proposal_axes"] = np.linspace(-3, 3, 5).astype(np.float32)
+    if "direction_cues" in extras:
+        assert sig["direction_cues"].shape.as_list() == [None, CUE_SIZE]
+        inp["direction_cues"] = np.random.default_rng(0).normal(size=(5, CUE_SIZE)).astype(np.float32)
     ref = model(inp, training=False)
     got = served.serve(**{k: tf.constant(v) for k, v in inp.items()})
     for k in OUTPUT_NAMES:
         np.testing.assert_allclose(np.asarray(got[k]), np.asarray(ref[k]), atol=1e-5, rtol=1e-5)
-    other = served.serve(**{k: tf.constant(v) for k, v in dict(inp, proposal_axes=inp["proposal_axes"] + 1.0).items()})
-    assert np.abs(np.asarray(other["rotation_prob"]) - np.asarray(ref["rotation_prob"])).max() > 1e-4
+    for name, out in (("proposal_axes", "rotation_logits"), ("direction_cues", "class_logits")):
+        if name in extras:  # (logits: an untrained head's softmax may saturate)
+            other = served.serve(**{k: tf.constant(v + 1.0 if k == name else v) for k, v in inp.items()})
+            assert np.abs(np.asarray(other[out]) - np.asarray(ref[out])).max() > 1e-4, name

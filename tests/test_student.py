@@ -439,3 +439,27 @@ def test_crop_frame_proposal_student_reads_the_axes_and_predicts_relative_to_the
     np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_prob"]), out["rotation_y"], atol=1e-6)
     with pytest.raises(ConfigError, match="crop_frame"):
         load_config("variant0", {"student.crop_frame": "proposal"})
+
+
+def test_direction_cue_student_reads_the_cues_and_round_trips(batch, tmp_path):
+    """`student.direction_cue` (ours): an extra input `direction_cues` [N, 8] joins the fused features; the
+    outputs depend on it, `student_feed` refuses to guess it, and the model saves / loads with safe_mode."""
+    from wspct3d_tf.models.student import CUE_INPUT, CUE_SIZE, student_feed, takes_direction_cues
+
+    rng = np.random.default_rng(5)
+    inp = dict(batch, direction_cues=rng.normal(size=(N, CUE_SIZE)).astype(np.float32))
+    keras.utils.set_random_seed(0)
+    model = build_student(load_config("variant4", {**TINY, "student.direction_cue": True}).student, MAP_SHAPE)
+    assert takes_direction_cues(model) and set(model.input) == set(INPUT_NAMES) | {CUE_INPUT}
+    with pytest.raises(ValueError, match="cues"):
+        student_feed(model, *(inp[k] for k in INPUT_NAMES))
+    out = model(inp, training=False)
+    other = model(dict(inp, direction_cues=np.zeros((N, CUE_SIZE), np.float32)), training=False)
+    for k in ("rotation_logits", "class_logits"):  # (an untrained head's softmax may saturate)
+        assert np.abs(np.asarray(out[k]) - np.asarray(other[k])).max() > 1e-4, k
+    path = tmp_path / "cue.keras"
+    model.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["direction_cue"] is True
+    np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_logits"]),
+                               np.asarray(out["rotation_logits"]), rtol=1e-5, atol=1e-4)

@@ -226,6 +226,9 @@ class StudentConfig:
     # ^ second stage): x, y in the proposal's geometric axis pointed away from the sensor (UPM's GeometricRotation
     # ^ at the bottom centre, a new student input), the rotation bins predicted relative to that axis and turned
     # ^ back into rotation_frame inside the model
+    direction_cue: bool = False           # variants 1-5: the proposal's front / back cue (ours, a probe; off = the
+    # ^ paper): eight numbers of the map's returns along its geometric axis (where they and the cabin's lie,
+    # ^ proposals/direction_cue.py; label-free, a new student input) join the fused features before the FC heads
 
 
 @dataclasses.dataclass
@@ -425,6 +428,9 @@ class Config:
         if not s.map_roi and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.map_roi false is for variants 1-5; VS3D's student (variant 0) "
                               "always reads its map features")
+        if s.direction_cue and s.backbone == "vs3d":
+            raise ConfigError(f"{source}: student.direction_cue is for variants 1-5; VS3D's student (variant 0) "
+                              "has no cue input")
         if s.position_input and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.position_input is for variants 1-5; VS3D's student (variant 0) "
                               "has no position input")

@@ -15,58 +15,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from wspct3d_tf.geometry.boxes import Box3D, points_in_boxes
+from wspct3d_tf.geometry.boxes import Box3D
 
-# Positions along the axis are in car lengths from the box centre (+ = away from the sensor);
-# the cabin returns are those above CABIN_HEIGHT of the box height.
-FEATURE_NAMES = ("near end", "far end", "mean", "cabin near end", "cabin far end",
-                 "cabin centre - span centre", "cabin share")
-CABIN_HEIGHT = 0.62   # share of the box height above which a car's returns are its cabin
-GROW_M = 0.3          # the box is grown by this much on every side before the points are taken
-MIN_POINTS = 30
-MIN_CABIN_POINTS = 3
-
-
-def _heading(rotation_y: float) -> np.ndarray:
-    """[2] unit (x, z) a KITTI object with this rotation_y faces."""
-    return np.array([np.cos(rotation_y), -np.sin(rotation_y)])
-
-
-def axis_away(box) -> np.ndarray:
-    """[2] unit (x, z) of the box's length axis, signed to point away from the sensor (camera origin)."""
-    b = np.asarray(box, np.float64)
-    axis = _heading(b[Box3D.RY])
-    return axis if axis @ b[[Box3D.X, Box3D.Z]] >= 0 else -axis
+# the features themselves live with the proposals (a student may read them: `student.direction_cue`)
+from wspct3d_tf.proposals.direction_cue import FEATURE_NAMES, axis_away, direction_features, heading_vector
 
 
 def front_is_away(box, rotation_y: float) -> bool:
     """Whether a car heading `rotation_y` faces along `axis_away(box)` (the probe's target)."""
-    return bool(_heading(rotation_y) @ axis_away(box) > 0)
-
-
-def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
-    """[len(FEATURE_NAMES)] features of the returns in `box` grown by GROW_M, or None (too few points).
-
-    Args:
-        points_rect: [N, 3] points in the rectified camera frame.
-        box: [7] proposal box (Box3D layout).
-    """
-    b = np.asarray(box, np.float64)
-    length, height = b[Box3D.L], b[Box3D.H]
-    grown = b.copy()
-    grown[[Box3D.H, Box3D.W, Box3D.L]] += (GROW_M, 2 * GROW_M, 2 * GROW_M)
-    p = np.asarray(points_rect, np.float64).reshape(-1, 3)
-    p = p[points_in_boxes(p, grown[None])[0]]
-    if len(p) < MIN_POINTS:
-        return None
-    u = (p[:, [0, 2]] - b[[Box3D.X, Box3D.Z]]) @ axis_away(b) / length
-    cabin = (b[Box3D.Y] - p[:, 1]) > CABIN_HEIGHT * height  # camera y points down
-    f = [u.min(), u.max(), u.mean()]
-    if cabin.sum() >= MIN_CABIN_POINTS:
-        f += [u[cabin].min(), u[cabin].max(), u[cabin].mean() - 0.5 * (u.min() + u.max())]
-    else:
-        f += [0.0, 0.0, 0.0]
-    return np.array(f + [cabin.mean()], np.float64)
+    return bool(heading_vector(rotation_y) @ axis_away(box) > 0)
 
 
 class LinearProbe:

@@ -44,7 +44,8 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import ObjectLabels, validate_frame_id
 from wspct3d_tf.geometry.angles import local_to_rotation_y, rotation_y_to_local
 from wspct3d_tf.geometry.boxes import Box3D, alpha_from_rotation, project_boxes_to_image
-from wspct3d_tf.models.student import student_feed, takes_proposal_axes
+from wspct3d_tf.models.student import student_feed, takes_direction_cues, takes_proposal_axes
+from wspct3d_tf.proposals.direction_cue import CUE_SIZE, proposal_cues
 from wspct3d_tf.proposals.rotation import proposal_axes
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_write_text
@@ -375,8 +376,8 @@ class Detector:
         labels = _to_labels(boxes[ok][order], bbox[ok][order], score[ok][order])
         return (labels, props) if return_proposals else labels
 
-    def _student_call(self, xyz_map, boxes, box_indices, bottom_centers, axes):
-        out = self.student(student_feed(self.student, xyz_map, boxes, box_indices, bottom_centers, axes),
+    def _student_call(self, xyz_map, boxes, box_indices, bottom_centers, axes, cues):
+        out = self.student(student_feed(self.student, xyz_map, boxes, box_indices, bottom_centers, axes, cues),
                            training=False)
         return out["class_prob"], out["rotation_prob"]
 
@@ -417,7 +418,7 @@ class Detector:
         """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks.
 
         `calib` (the frame's `Calibration`) is needed by students that take the proposals' axes
-        (`crop_frame: proposal`): they are measured on the map's points here."""
+        (`crop_frame: proposal`) or cues (`direction_cue`): they are measured on the map here."""
         p = len(proposals)
         if p == 0:
             return np.zeros((0,), np.float32), np.zeros((0, int(self.cfg.student.rotation_bins)), np.float32)
@@ -429,32 +430,40 @@ class Detector:
         centers = np.zeros((total, 3), np.float32)
         centers[:p] = proposals.bottom_centers_velo
         axes = np.zeros((total,), np.float32)
-        if takes_proposal_axes(self.student):
+        cues = np.zeros((total, CUE_SIZE), np.float32)
+        if takes_proposal_axes(self.student) or takes_direction_cues(self.student):
             if calib is None:
                 raise ValueError("Detector.predict_distribution: this student takes the proposals' axes "
-                                 "(crop_frame 'proposal'); give the frame's calib")
-            axes[:p] = proposal_axes(xyz_map, calib, proposals.boxes, self.cfg)
+                                 "(crop_frame 'proposal') or cues (direction_cue); give the frame's calib")
+            frame = self.upm.frame_map(xyz_map, calib)
+            if takes_proposal_axes(self.student):
+                axes[:p] = proposal_axes(xyz_map, calib, proposals.boxes, self.cfg, frame=frame)
+            if takes_direction_cues(self.student):
+                cues[:p] = proposal_cues(xyz_map, calib, proposals.boxes, self.cfg, frame=frame)
         channels = list(self.cfg.xyz_map.channels)
         m = np.asarray(xyz_map, np.float32)[None, ..., : len(channels)]  # student channels
-        prob, rot = self._forward_chunks(m, boxes, centers, axes)
+        prob, rot = self._forward_chunks(m, boxes, centers, axes, cues)
         if self.flip:  # ours (distill.student_flip): the mirror's outputs, its bins read back
             from wspct3d_tf.models.teacher import mirror_bin_order
 
-            # a heading a is pi - a in the mirror (the axes are camera rotation_y)
+            # a heading a is pi - a in the mirror (the axes are camera rotation_y); the cues, measured
+            # along the axis pointed away, are the mirror's too
             m_prob, m_rot = self._forward_chunks(*mirror_student_inputs(m, boxes, centers, channels),
-                                                 np.float32(np.pi) - axes)
+                                                 np.float32(np.pi) - axes, cues)
             prob = 0.5 * (prob + m_prob)
             rot = 0.5 * (rot + m_rot[:, mirror_bin_order(rot.shape[-1])])
         return prob[:p].reshape(-1), rot[:p]
 
-    def _forward_chunks(self, m: np.ndarray, boxes: np.ndarray, centers: np.ndarray, axes: np.ndarray):
+    def _forward_chunks(self, m: np.ndarray, boxes: np.ndarray, centers: np.ndarray, axes: np.ndarray,
+                        cues: np.ndarray):
         """The student on a padded list of boxes, `chunk` at a time -> [total], [total, n]."""
         m = tf.constant(m)
         c = self.chunk
         probs, rots = [], []
         for s in range(0, len(boxes), c):
             cp, rot = self._forward(m, tf.constant(boxes[s:s + c]), tf.zeros([c], tf.int32),
-                                    tf.constant(centers[s:s + c]), tf.constant(axes[s:s + c]))
+                                    tf.constant(centers[s:s + c]), tf.constant(axes[s:s + c]),
+                                    tf.constant(cues[s:s + c]))
             probs.append(cp.numpy())
             rots.append(rot.numpy())
         return np.concatenate(probs).reshape(-1), np.concatenate(rots)

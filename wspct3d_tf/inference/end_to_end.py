@@ -54,7 +54,7 @@ import numpy as np
 import tensorflow as tf
 
 from wspct3d_tf.config import Config
-from wspct3d_tf.models.student import student_feed, takes_proposal_axes
+from wspct3d_tf.models.student import student_feed, takes_direction_cues, takes_proposal_axes
 from wspct3d_tf.models.student_layers import decode_rotation, student_rotation_frame
 from wspct3d_tf.proposals.xyz_layer import XYZMapEncoder
 from wspct3d_tf.proposals.xyz_map import channel_index, xyz_channel_indices
@@ -259,6 +259,11 @@ class EndToEndDetector(tf.Module):
 
     def __init__(self, student: keras.Model, cfg: Config, name: str = "end_to_end_detector"):
         super().__init__(name=name)
+        if takes_direction_cues(student):
+            from wspct3d_tf.errors import ConfigError
+
+            raise ConfigError("the end-to-end graph has no front / back cue (student.direction_cue, a numpy probe "
+                              "of ours); export the Keras student (tools/export.py) and run the Python Detector")
         self.student = student
         self.map_cfg = cfg.xyz_map
         self.upm = cfg.upm

@@ -47,7 +47,7 @@ def _build_wspct3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
         map_filters=cfg.map_filters, map_groups=cfg.map_groups, fc_units=cfg.fc_units,
         rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
         fusion=cfg.fusion, rotation_frame=cfg.rotation_frame, position_input=cfg.position_input,
-        map_roi=cfg.map_roi, crop_frame=cfg.crop_frame,
+        map_roi=cfg.map_roi, crop_frame=cfg.crop_frame, direction_cue=cfg.direction_cue,
         name=f"student_variant{cfg.variant}")
 
 

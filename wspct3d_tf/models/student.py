@@ -9,6 +9,8 @@ Inputs (a dict; the names are fixed, distillation and export rely on them):
     "proposal_axes":  [N] float32, only in students with `crop_frame="proposal"`: the proposal's
                       length axis as a camera rotation_y, either sign (UPM's GeometricRotation at
                       the bottom centre; `student_feed` adds it where a student takes it).
+    "direction_cues": [N, 8] float32, only in students with `direction_cue=True`: the proposal's
+                      front / back cue (`proposals.direction_cue.proposal_cues`, label-free).
 
 Outputs (a dict):
     "class_prob":      [N] car probability (softmax of "class_logits", channel 1).
@@ -64,6 +66,9 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    relative to that axis (a front / back question and a small residual at
                    every yaw), turned back into `rotation_frame` by `TurnBins`, so every
                    output keeps its meaning.
+    cue            `direction_cue=True` (ours, a probe; off = the paper): the proposal's front /
+                   back cue (where its returns and its cabin's lie along its geometric axis,
+                   eight numbers) joins the fused features the FC heads read, as the position does.
 """
 
 from __future__ import annotations
@@ -85,15 +90,18 @@ from wspct3d_tf.models.student_layers import (
 )
 
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
-AXES_INPUT = "proposal_axes"  # the fifth input of `crop_frame="proposal"` students
+AXES_INPUT = "proposal_axes"  # the extra input of `crop_frame="proposal"` students
+CUE_INPUT = "direction_cues"  # the extra input of `direction_cue=True` students
+CUE_SIZE = 8  # proposals.direction_cue.CUE_SIZE (checked by a test; the model layer needs no numpy import)
 POSITION_SCALE = 1.0 / 20.0  # bottom centre metres -> the heads' input (`position_input`, ours): 1 at 20 m
 FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)
 OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
                 "class_logits", "rotation_logits", "mask_logits")
 
 
-def student_inputs(map_shape, proposal_axes: bool = False) -> dict:
-    """The four named `keras.Input`s every student takes, and `AXES_INPUT` when asked (module docstring)."""
+def student_inputs(map_shape, proposal_axes: bool = False, direction_cues: bool = False) -> dict:
+    """The four named `keras.Input`s every student takes, and `AXES_INPUT` / `CUE_INPUT` when asked
+    (module docstring)."""
     h, w, c = (int(s) for s in map_shape)
     inputs = {
         "xyz_map": keras.Input(shape=(h, w, c), name="xyz_map", dtype="float32"),
@@ -103,23 +111,39 @@ def student_inputs(map_shape, proposal_axes: bool = False) -> dict:
     }
     if proposal_axes:
         inputs[AXES_INPUT] = keras.Input(shape=(), name=AXES_INPUT, dtype="float32")
+    if direction_cues:
+        inputs[CUE_INPUT] = keras.Input(shape=(CUE_SIZE,), name=CUE_INPUT, dtype="float32")
     return inputs
+
+
+def _takes(student, name: str) -> bool:
+    inputs = getattr(student, "input", None)
+    return isinstance(inputs, dict) and name in inputs
 
 
 def takes_proposal_axes(student) -> bool:
     """Whether a student (any model with dict inputs) takes `AXES_INPUT`."""
-    inputs = getattr(student, "input", None)
-    return isinstance(inputs, dict) and AXES_INPUT in inputs
+    return _takes(student, AXES_INPUT)
 
 
-def student_feed(student, xyz_map, boxes, box_indices, bottom_centers, proposal_axes=None) -> dict:
-    """The input dict of `student`: the four common inputs, and the axes when it takes them
+def takes_direction_cues(student) -> bool:
+    """Whether a student (any model with dict inputs) takes `CUE_INPUT`."""
+    return _takes(student, CUE_INPUT)
+
+
+def student_feed(student, xyz_map, boxes, box_indices, bottom_centers, proposal_axes=None,
+                 direction_cues=None) -> dict:
+    """The input dict of `student`: the four common inputs, and the axes / cues when it takes them
     (a ValueError when it does and none are given)."""
     feed = {"xyz_map": xyz_map, "boxes": boxes, "box_indices": box_indices, "bottom_centers": bottom_centers}
     if takes_proposal_axes(student):
         if proposal_axes is None:
             raise ValueError("this student (crop_frame 'proposal') needs the proposals' axes (proposal_axes)")
         feed[AXES_INPUT] = proposal_axes
+    if takes_direction_cues(student):
+        if direction_cues is None:
+            raise ValueError("this student (direction_cue) needs the proposals' cues (direction_cues)")
+        feed[CUE_INPUT] = direction_cues
     return feed
 
 
@@ -196,6 +220,8 @@ class StudentNet(keras.Model):
         rotation_frame: what the rotation bins measure, "rotation_y" (VS3D) or "local" (the
             teacher's local angle, the default, and what students saved before the frame was
             recorded were); recorded so that detectors read a saved student right.
+        position_input, map_roi, crop_frame, direction_cue: options of ours (module docstring;
+            the paper: False, True, "velodyne", False).
     """
 
     def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
@@ -204,7 +230,7 @@ class StudentNet(keras.Model):
                  map_filters=(32, 64, 128), map_groups: int = 4, fc_units: int = 256,
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
                  fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
-                 map_roi: bool = True, crop_frame: str = "velodyne",
+                 map_roi: bool = True, crop_frame: str = "velodyne", direction_cue: bool = False,
                  name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
@@ -223,7 +249,7 @@ class StudentNet(keras.Model):
 
         check_rotation_frame(rotation_frame, "StudentNet")
         axes_in = crop_frame == "proposal"
-        inputs = student_inputs(map_shape, proposal_axes=axes_in)
+        inputs = student_inputs(map_shape, proposal_axes=axes_in, direction_cues=direction_cue)
         xyz_map, boxes, box_indices = inputs["xyz_map"], inputs["boxes"], inputs["box_indices"]
 
         # Light map backbone over the whole map: [B, H, W, C] -> [B, H, W / 2^(S-1), F].
@@ -285,6 +311,8 @@ class StudentNet(keras.Model):
                       keras.layers.Flatten(name="local_flatten")(local)]  # [N, (s/32)^2 * 2048]
         if position_input:  # where the car stands (ours): the crops are centred on it, so nothing else says
             pooled.append(keras.layers.Rescaling(POSITION_SCALE, name="position_scale")(inputs["bottom_centers"]))
+        if direction_cue:  # front / back from where the returns and the cabin's lie along the axis (ours)
+            pooled.append(inputs[CUE_INPUT])
         fused = keras.layers.Concatenate(name="branch_concat")(pooled)
         turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame) if axes_in else None
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
@@ -311,6 +339,7 @@ class StudentNet(keras.Model):
         self.position_input = bool(position_input)
         self.map_roi = bool(map_roi)
         self.crop_frame = crop_frame
+        self.direction_cue = bool(direction_cue)
 
     def get_config(self):
         return {
@@ -323,7 +352,8 @@ class StudentNet(keras.Model):
             "fc_units": self.fc_units, "rotation_bins": self.rotation_bins,
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
             "rotation_frame": self.rotation_frame, "position_input": self.position_input,
-            "map_roi": self.map_roi, "crop_frame": self.crop_frame, "name": self.name, "trainable": self.trainable,
+            "map_roi": self.map_roi, "crop_frame": self.crop_frame, "direction_cue": self.direction_cue,
+            "name": self.name, "trainable": self.trainable,
         }
 
     @classmethod

@@ -10,7 +10,8 @@ Serving signature (the batch dimensions are free; H, W, C are the model's):
     xyz_map [None, H, W, C] float32, boxes [None, 4] float32,
     box_indices [None] int32, bottom_centers [None, 3] float32; a student with
     `crop_frame: proposal` also takes proposal_axes [None] float32 (the proposals' geometric
-    axes as camera rotation_y, `proposals.rotation.proposal_axes`).
+    axes as camera rotation_y, `proposals.rotation.proposal_axes`); one with `direction_cue` also
+    direction_cues [None, 8] float32 (`proposals.direction_cue.proposal_cues`).
 
 Everything is written into a temporary folder next to DIR first and moved into
 place only once complete, so a failed export leaves DIR as it was.
@@ -28,7 +29,8 @@ from pathlib import Path
 import keras
 
 from wspct3d_tf.errors import CheckpointError
-from wspct3d_tf.models.student import AXES_INPUT, INPUT_NAMES, student_feed, takes_proposal_axes
+from wspct3d_tf.models.student import (AXES_INPUT, CUE_INPUT, CUE_SIZE, INPUT_NAMES, student_feed,
+                                       takes_direction_cues, takes_proposal_axes)
 
 KERAS_NAME = "student.keras"
 SAVED_MODEL_NAME = "saved_model"
@@ -64,7 +66,7 @@ def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
         inputs = model.input
     except AttributeError:  # e.g. a Sequential model never called on a tensor
         inputs = None
-    if not isinstance(inputs, dict) or set(inputs) - {AXES_INPUT} != set(INPUT_NAMES):
+    if not isinstance(inputs, dict) or set(inputs) - {AXES_INPUT, CUE_INPUT} != set(INPUT_NAMES):
         names = sorted(inputs) if isinstance(inputs, dict) else type(model).__name__
         raise CheckpointError(f"{path}: not a student model (inputs: {names}); expected named inputs "
                               f"{list(INPUT_NAMES)}")
@@ -72,8 +74,9 @@ def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
 
 
 def serving_signature(model: keras.Model) -> list:
-    """[xyz_map, boxes, box_indices, bottom_centers] `tf.TensorSpec`s for `model`, and
-    `proposal_axes` for a student that takes them (`crop_frame: proposal`)."""
+    """[xyz_map, boxes, box_indices, bottom_centers] `tf.TensorSpec`s for `model`, then
+    `proposal_axes` / `direction_cues` for a student that takes them (`crop_frame: proposal`,
+    `direction_cue`)."""
     import tensorflow as tf
 
     h, w, c = model.input["xyz_map"].shape[1:]
@@ -85,6 +88,8 @@ def serving_signature(model: keras.Model) -> list:
     ]
     if takes_proposal_axes(model):
         specs.append(tf.TensorSpec([None], tf.float32, name=AXES_INPUT))
+    if takes_direction_cues(model):
+        specs.append(tf.TensorSpec([None, CUE_SIZE], tf.float32, name=CUE_INPUT))
     return specs
 
 
@@ -93,10 +98,21 @@ def write_saved_model(model: keras.Model, path: str | os.PathLike) -> None:
     archive = keras.export.ExportArchive()
     archive.track(model)
 
-    if takes_proposal_axes(model):
+    extra = [n for n in (AXES_INPUT, CUE_INPUT) if n in model.input]  # serving_signature's order
+
+    # one function per input set: the SavedModel signature names its arguments
+    if extra == [AXES_INPUT, CUE_INPUT]:
+        def serve(xyz_map, boxes, box_indices, bottom_centers, proposal_axes, direction_cues):
+            return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers, proposal_axes,
+                                      direction_cues), training=False)
+    elif extra == [AXES_INPUT]:
         def serve(xyz_map, boxes, box_indices, bottom_centers, proposal_axes):
             return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers, proposal_axes),
                          training=False)
+    elif extra == [CUE_INPUT]:
+        def serve(xyz_map, boxes, box_indices, bottom_centers, direction_cues):
+            return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers,
+                                      direction_cues=direction_cues), training=False)
     else:
         def serve(xyz_map, boxes, box_indices, bottom_centers):
             return model(student_feed(model, xyz_map, boxes, box_indices, bottom_centers), training=False)

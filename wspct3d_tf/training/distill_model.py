@@ -47,6 +47,7 @@ Batch layout (what `pipeline.make_train_dataset` yields)::
     teacher_viewpoint[B, A]       float32   (cached mode) local angle, radians
     teacher_crops    [B, A, S, S, 3]        (online mode) RGB 0..255 crops
     proposal_axes    [B, A]       float32   (student.crop_frame "proposal") geometric axis, camera rotation_y
+    direction_cues   [B, A, 8]    float32   (student.direction_cue) front / back cue, proposals/direction_cue.py
 """
 
 from __future__ import annotations
@@ -371,8 +372,10 @@ class DistillationModel(keras.Model):
                 axes = ops.where(mirrored, math.pi - axes, axes)
             if turned is not None:  # rotation_y turns by minus the scene's angle
                 axes = axes - turned
-        out = self.student(student_feed(self.student, student_map, student_boxes, box_indices, student_centers, axes),
-                           training=training)
+        # student.direction_cue (ours): measured along the axis pointed away, so a mirror or a turn keeps them
+        cues = pick(data["direction_cues"]) if "direction_cues" in data else None  # [N, 8]
+        out = self.student(student_feed(self.student, student_map, student_boxes, box_indices, student_centers, axes,
+                                        cues), training=training)
 
         # the mask target of the unmirrored crop; a mirrored crop's target is its mirror image
         target = mask_target(xyz_map, self.xyz_channels, map_boxes, box_indices, data["velo_to_rect"], boxes, vp,

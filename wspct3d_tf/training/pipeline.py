@@ -37,6 +37,7 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.data.kitti import validate_frame_id
 from wspct3d_tf.errors import MissingDataError
 from wspct3d_tf.proposals.cache import FrameCache
+from wspct3d_tf.proposals.direction_cue import CUE_SIZE
 from wspct3d_tf.proposals.types import Proposals
 from wspct3d_tf.utils.io import atomic_save_npz
 from wspct3d_tf.utils.progress import progress
@@ -330,7 +331,8 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
         dict with xyz_map [H, W, C], map_boxes [A, 4], bottom_centers [A, 3], boxes [A, 7],
         valid [A], velo_to_rect [4, 4], and teacher_score / teacher_viewpoint [A]
         (cached mode) or image_boxes [A, 4] (online mode; crops are cut in TF); with
-        `student.crop_frame: proposal` also proposal_axes [A] (`proposals.rotation.proposal_axes`).
+        `student.crop_frame: proposal` also proposal_axes [A] (`proposals.rotation.proposal_axes`), with
+        `student.direction_cue` direction_cues [A, 8] (`proposals.direction_cue.proposal_cues`).
     """
     a = cfg.distill.max_anchors
     xyz = load_xyz_map(cache, frame_id, cfg)
@@ -354,22 +356,31 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
     else:
         ex["image_boxes"] = pad(props.image_boxes, (4,))
     if cfg.student.crop_frame == "proposal":
-        ex["proposal_axes"] = pad(_train_axes(dataset, cache, frame_id, cfg, module, xyz, props), ())
+        ex["proposal_axes"] = pad(_train_geometry(dataset, cache, frame_id, cfg, module, xyz, props)[0], ())
+    if cfg.student.direction_cue:
+        ex["direction_cues"] = pad(_train_geometry(dataset, cache, frame_id, cfg, module, xyz, props)[1],
+                                   (CUE_SIZE,))
     return ex
 
 
-_AXES_MEMO: dict = {}  # (cache, module, frame, anchors) -> [n] axes: the frame's points do not change in a run
+_GEOMETRY_MEMO: dict = {}  # (cache, module, frame, anchors) -> (axes, cues): a frame's map does not change in a run
 
 
-def _train_axes(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config, module: str, xyz: np.ndarray,
-                props: Proposals) -> np.ndarray:
-    """The training proposals' geometric axes (student input `proposal_axes`), once per frame and process."""
+def _train_geometry(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config, module: str, xyz: np.ndarray,
+                    props: Proposals) -> tuple[np.ndarray, np.ndarray]:
+    """The training proposals' geometric axes [n] and front / back cues [n, CUE_SIZE] (student inputs
+    `proposal_axes`, `direction_cues`; label-free), once per frame and process."""
+    from wspct3d_tf.proposals.alignment import FrameMap
+    from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.proposals.rotation import proposal_axes
 
     key = (str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
-    if key not in _AXES_MEMO:
-        _AXES_MEMO[key] = proposal_axes(xyz, dataset.calib(frame_id), props.boxes, cfg)
-    return _AXES_MEMO[key]
+    if key not in _GEOMETRY_MEMO:
+        calib = dataset.calib(frame_id)
+        frame = FrameMap(xyz, calib, cfg.xyz_map, cfg.upm.normal_col_offset, cfg.upm.normal_max_jump)
+        _GEOMETRY_MEMO[key] = (proposal_axes(xyz, calib, props.boxes, cfg, frame=frame),
+                               proposal_cues(xyz, calib, props.boxes, cfg, frame=frame))
+    return _GEOMETRY_MEMO[key]
 
 
 def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
@@ -384,6 +395,8 @@ def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
         sig["image_boxes"] = (a, 4)
     if cfg.student.crop_frame == "proposal":
         sig["proposal_axes"] = (a,)
+    if cfg.student.direction_cue:
+        sig["direction_cues"] = (a, CUE_SIZE)
     return {k: tf.TensorSpec(v, tf.float32) for k, v in sig.items()}
 
 
