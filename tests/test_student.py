@@ -463,3 +463,40 @@ def test_direction_cue_student_reads_the_cues_and_round_trips(batch, tmp_path):
     assert loaded.get_config()["direction_cue"] is True
     np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_logits"]),
                                np.asarray(out["rotation_logits"]), rtol=1e-5, atol=1e-4)
+
+
+def test_cue_head_student_takes_its_direction_from_the_cue_alone(batch, tmp_path):
+    """`student.cue_head` (ours): with the crop frame "proposal" and the cue, the relative bins' front / back
+    share is sigmoid of one linear logit of the cue: another map (other crops) with the same cues keeps it,
+    other cues change it; the model round-trips with safe_mode; the config refuses it without its two options."""
+    from wspct3d_tf.geometry.angles import bin_centers
+    from wspct3d_tf.models.student import CUE_SIZE
+
+    rng = np.random.default_rng(7)
+    inp = dict(batch, proposal_axes=rng.uniform(-3, 3, N).astype(np.float32),
+               direction_cues=rng.normal(size=(N, CUE_SIZE)).astype(np.float32))
+    over = {**TINY, "student.crop_frame": "proposal", "student.direction_cue": True, "student.cue_head": True}
+    keras.utils.set_random_seed(0)
+    model = build_student(load_config("variant4", over).student, MAP_SHAPE)
+    fold = keras.Model(model.input, model.get_layer("cue_fold").output)
+    strict = np.abs(bin_centers(16)) < np.pi / 2 - 1e-6
+
+    def away_share(x):
+        rel = np.asarray(fold(x, training=False))
+        half = 0.5 * (rel + np.roll(rel, 8, axis=1))  # the folded mass, recovered
+        return rel[:, strict].sum(1) / (2 * half[:, strict].sum(1))
+
+    dense = model.get_layer("cue_direction")
+    w, b = (np.asarray(v) for v in dense.get_weights())
+    want = 1.0 / (1.0 + np.exp(-(inp["direction_cues"] @ w[:, 0] + b[0])))
+    np.testing.assert_allclose(away_share(inp), want, atol=1e-4)
+    other_map = dict(inp, xyz_map=(np.asarray(inp["xyz_map"]) * 1.7 + 0.3).astype(np.float32))
+    np.testing.assert_allclose(away_share(other_map), want, atol=1e-4)
+    out = np.asarray(model(inp, training=False)["rotation_prob"])
+    np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-5)
+    path = tmp_path / "cue_head.keras"
+    model.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_prob"]), out, atol=1e-6)
+    with pytest.raises(ConfigError, match="cue_head"):
+        load_config("variant4", {"student.cue_head": True, "student.direction_cue": True})

@@ -394,3 +394,31 @@ def test_circular_mean_and_softmax_channel(rng, tmp_path):
     e = np.exp(logits)
     np.testing.assert_allclose(np.asarray(sm(logits)), e[..., 1] / e.sum(-1), atol=1e-6)
     check_layer(sm, logits, tmp_path, trainable=False)
+
+
+def test_cue_direction_folds_the_axis_and_lets_the_logit_alone_pick_front_or_back():
+    """`CueDirection` (student.cue_head, ours): the output sums to 1, is the half-turn-folded distribution
+    with sigmoid(logit) of it on the bins within 90 degrees of "away" (a bin at 90 degrees shares), so the
+    input's own front / back has no say."""
+    from wspct3d_tf.geometry.angles import bin_centers
+    from wspct3d_tf.models.student_layers import CueDirection
+
+    rng = np.random.default_rng(0)
+    n = 16
+    p = rng.random((5, n)).astype(np.float32)
+    p /= p.sum(1, keepdims=True)
+    logit = np.array([[-3.0], [0.0], [1.0], [4.0], [-0.5]], np.float32)
+    out = np.asarray(CueDirection(n)([p, logit]))
+    np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-6)
+    folded = 0.5 * (p + np.roll(p, n // 2, axis=1))
+    ang = np.abs(bin_centers(n))
+    front = np.where(np.isclose(ang, np.pi / 2), 0.5, (ang < np.pi / 2).astype(float))
+    away = 1.0 / (1.0 + np.exp(-logit))
+    np.testing.assert_allclose(out, 2 * folded * (away * front + (1 - away) * (1 - front)), atol=1e-6)
+    strict = ang < np.pi / 2 - 1e-6  # the bins strictly in front hold the logit's share of their folded mass
+    np.testing.assert_allclose(out[:, strict].sum(1), 2 * away[:, 0] * folded[:, strict].sum(1), atol=1e-6)
+    swapped = np.roll(p, n // 2, axis=1)  # the input turned round: the same output
+    np.testing.assert_allclose(np.asarray(CueDirection(n)([swapped, logit])), out, atol=1e-6)
+    assert CueDirection.from_config(CueDirection(n).get_config()).num_bins == n
+    with pytest.raises(ValueError, match="even"):
+        CueDirection(15)

@@ -229,6 +229,9 @@ class StudentConfig:
     direction_cue: bool = False           # variants 1-5: the proposal's front / back cue (ours, a probe; off = the
     # ^ paper): eight numbers of the map's returns along its geometric axis (where they and the cabin's lie,
     # ^ proposals/direction_cue.py; label-free, a new student input) join the fused features before the FC heads
+    cue_head: bool = False                # with crop_frame "proposal" and direction_cue (ours, a probe): the front /
+    # ^ back about the axis decided by a linear logit of the cue alone, the crop's features deciding only the axis
+    # ^ and its residual (models/student_layers.CueDirection), so the direction cannot come from memorised cars
 
 
 @dataclasses.dataclass
@@ -431,6 +434,9 @@ class Config:
         if s.direction_cue and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.direction_cue is for variants 1-5; VS3D's student (variant 0) "
                               "has no cue input")
+        if s.cue_head and not (s.direction_cue and s.crop_frame == "proposal"):
+            raise ConfigError(f"{source}: student.cue_head needs student.direction_cue true and student.crop_frame "
+                              f"'proposal' (the head decides front / back about the proposal's axis from the cue)")
         if s.position_input and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.position_input is for variants 1-5; VS3D's student (variant 0) "
                               "has no position input")

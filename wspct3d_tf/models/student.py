@@ -69,6 +69,9 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
     cue            `direction_cue=True` (ours, a probe; off = the paper): the proposal's front /
                    back cue (where its returns and its cabin's lie along its geometric axis,
                    eight numbers) joins the fused features the FC heads read, as the position does.
+                   `cue_head=True` (with "proposal" and the cue): the relative bins folded
+                   half-turn symmetric and their front / back set by one linear logit of the cue
+                   alone (`CueDirection`).
 """
 
 from __future__ import annotations
@@ -85,6 +88,7 @@ from wspct3d_tf.models.student_layers import (
     RoIAlign,
     SelfAttentionBlock,
     SoftmaxChannel,
+    CueDirection,
     TurnBins,
     check_rotation_frame,
 )
@@ -156,8 +160,9 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
         rotation_bins: n.
         fc_units: hidden widths of each FC head (list; the output layer comes after).
         prefix: layer name prefix.
-        turn: None, or (bottom_centers, proposal_axes, rotation_frame): the head's bins measure the
-            heading relative to the proposal's axis and are turned into `rotation_frame` (`TurnBins`).
+        turn: None, or (bottom_centers, proposal_axes, rotation_frame, cue_logit): the head's bins measure
+            the heading relative to the proposal's axis and are turned into `rotation_frame` (`TurnBins`);
+            a cue_logit [N, 1] (not None) decides their front / back (`CueDirection`).
 
     Returns:
         The output dict of the module docstring.
@@ -174,8 +179,10 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
     if turn is None:
         rotation_prob = keras.layers.Softmax(name="rotation_prob", dtype=f32)(rotation_logits)
     else:
-        centers, axes, frame = turn
+        centers, axes, frame, cue_logit = turn
         relative = keras.layers.Softmax(name="relative_rotation_prob", dtype=f32)(rotation_logits)
+        if cue_logit is not None:
+            relative = CueDirection(int(rotation_bins), name="cue_fold", dtype=f32)([relative, cue_logit])
         rotation_prob = TurnBins(rotation_bins, frame, name="rotation_prob", dtype=f32)([relative, centers, axes])
         rotation_logits = TurnBins(rotation_bins, frame, log=True, name="rotation_log_prob", dtype=f32)(
             [relative, centers, axes])  # the turned bins' log: a logit of the same softmax
@@ -220,8 +227,8 @@ class StudentNet(keras.Model):
         rotation_frame: what the rotation bins measure, "rotation_y" (VS3D) or "local" (the
             teacher's local angle, the default, and what students saved before the frame was
             recorded were); recorded so that detectors read a saved student right.
-        position_input, map_roi, crop_frame, direction_cue: options of ours (module docstring;
-            the paper: False, True, "velodyne", False).
+        position_input, map_roi, crop_frame, direction_cue, cue_head: options of ours (module
+            docstring; the paper: False, True, "velodyne", False, False).
     """
 
     def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
@@ -231,6 +238,7 @@ class StudentNet(keras.Model):
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
                  fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
                  map_roi: bool = True, crop_frame: str = "velodyne", direction_cue: bool = False,
+                 cue_head: bool = False,
                  name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
@@ -314,7 +322,12 @@ class StudentNet(keras.Model):
         if direction_cue:  # front / back from where the returns and the cabin's lie along the axis (ours)
             pooled.append(inputs[CUE_INPUT])
         fused = keras.layers.Concatenate(name="branch_concat")(pooled)
-        turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame) if axes_in else None
+        cue_logit = None
+        if cue_head:  # front / back from the cue alone (ours): one linear logit
+            if not (axes_in and direction_cue):
+                raise ValueError("StudentNet: cue_head needs crop_frame 'proposal' and direction_cue")
+            cue_logit = keras.layers.Dense(1, name="cue_direction", dtype="float32")(inputs[CUE_INPUT])
+        turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame, cue_logit) if axes_in else None
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
 
@@ -340,6 +353,7 @@ class StudentNet(keras.Model):
         self.map_roi = bool(map_roi)
         self.crop_frame = crop_frame
         self.direction_cue = bool(direction_cue)
+        self.cue_head = bool(cue_head)
 
     def get_config(self):
         return {
@@ -353,6 +367,7 @@ class StudentNet(keras.Model):
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
             "rotation_frame": self.rotation_frame, "position_input": self.position_input,
             "map_roi": self.map_roi, "crop_frame": self.crop_frame, "direction_cue": self.direction_cue,
+            "cue_head": self.cue_head,
             "name": self.name, "trainable": self.trainable,
         }
 

@@ -669,6 +669,43 @@ def away_heading(axis_ry, bottom_centers):
 
 
 @keras.saving.register_keras_serializable(package=_PACKAGE)
+class CueDirection(keras.layers.Layer):
+    """Relative rotation bins whose front / back only a direction logit decides (`student.cue_head`, ours).
+
+    Call with `[probs, logit]`: probs [N, n] over `bin_centers(n)` relative to the proposal's axis
+    pointed away from the sensor (`crop_frame="proposal"`), logit [N, 1]. The distribution is folded
+    to be symmetric under a half turn (the axis and its residual, which the crop's features decide),
+    then the bins within 90 degrees of "away" get the share sigmoid(logit), the others the rest (a
+    bin at exactly 90 degrees half of each); the result sums to 1. With the logit a linear function
+    of the cue alone, the direction cannot be told from anything the network could memorise.
+    """
+
+    def __init__(self, num_bins: int = 16, **kwargs):
+        super().__init__(**kwargs)
+        if int(num_bins) % 2:
+            raise ValueError(f"CueDirection: num_bins must be even, got {num_bins}")
+        self.num_bins = int(num_bins)
+        ang = np.abs(bin_centers(self.num_bins))  # [n] |relative angle|
+        self._front = np.where(np.isclose(ang, 0.5 * np.pi), 0.5, (ang < 0.5 * np.pi).astype(np.float64))
+
+    def call(self, inputs):
+        probs, logit = inputs
+        p = ops.cast(probs, "float32")
+        folded = 0.5 * (p + ops.roll(p, self.num_bins // 2, axis=1))  # [N, n] half-turn symmetric
+        away = ops.sigmoid(ops.cast(logit, "float32"))  # [N, 1]
+        front = ops.convert_to_tensor(self._front.astype(np.float32))[None, :]  # [1, n]
+        return 2.0 * folded * (away * front + (1.0 - away) * (1.0 - front))
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape[0])
+
+    def get_config(self):
+        config = super().get_config()
+        config.update(num_bins=self.num_bins)
+        return config
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
 class TurnBins(keras.layers.Layer):
     """Rotation bins predicted relative to the proposal's axis -> bins in the student's frame
     (`crop_frame="proposal"`, ours).
