@@ -166,16 +166,21 @@ def test_a_rotation_y_student_gives_the_python_detectors_yaw(kitti_sample, model
     student.rotation_frame = "rotation_y"
     module, det = e2e.EndToEndDetector(student, cfg), Detector(student, cfg)
     assert module.rotation_frame == "rotation_y"
-    ds = KittiDataset(kitti_sample, split=None, frame_ids=PARITY_FRAMES[1:2])
-    fid = PARITY_FRAMES[1]
+    labels, dets, k, m = _detect_both(kitti_sample, module, det, PARITY_FRAMES[1])
+    np.testing.assert_allclose(np.cos(dets["boxes"].numpy()[m, 6] - labels.rotation_y[k]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(dets["alpha"].numpy()[m], labels.alpha[k], atol=1e-3)
+
+
+def _detect_both(kitti_sample, module, det, fid):
+    """One KITTI sample frame through the graph and the Python detector -> (labels, graph detections,
+    matched label rows k, matched graph rows m); all but one of the Python detections matched."""
+    ds = KittiDataset(kitti_sample, split=None, frame_ids=[fid])
     labels = det.detect_frame(ds, fid)
     dets, _ = _run(module, ds.points(fid), ds.calib(fid), ds.image_shape(fid), det.plane(ds, fid))
-    got = dets["boxes"].numpy()
     want = np.concatenate([labels.location, labels.dimensions, labels.rotation_y[:, None]], 1)
-    k, m = _match(want, got, 0.01)
+    k, m = _match(want, dets["boxes"].numpy(), 0.01)
     assert len(want) > 0 and len(k) >= len(want) - 1
-    np.testing.assert_allclose(np.cos(got[m, 6] - want[k, 6]), 1.0, atol=1e-6)
-    np.testing.assert_allclose(dets["alpha"].numpy()[m], labels.alpha[k], atol=1e-3)
+    return labels, dets, k, m
 
 
 @pytest.mark.large
@@ -268,15 +273,8 @@ def test_a_proposal_frame_student_gets_the_python_detectors_axes_and_yaw(kitti_s
     keras.utils.set_random_seed(2)
     student = build_student(cfg.student, (64, 512, 5))
     module, det = e2e.EndToEndDetector(student, cfg), Detector(student, cfg)
-    fid = PARITY_FRAMES[1]
-    ds = KittiDataset(kitti_sample, split=None, frame_ids=[fid])
-    labels = det.detect_frame(ds, fid)
-    dets, _ = _run(module, ds.points(fid), ds.calib(fid), ds.image_shape(fid), det.plane(ds, fid))
-    got = dets["boxes"].numpy()
-    want = np.concatenate([labels.location, labels.dimensions, labels.rotation_y[:, None]], 1)
-    k, m = _match(want, got, 0.01)
-    assert len(want) > 0 and len(k) >= len(want) - 1
-    np.testing.assert_allclose(np.cos(got[m, 6] - want[k, 6]), 1.0, atol=1e-4)
+    labels, dets, k, m = _detect_both(kitti_sample, module, det, PARITY_FRAMES[1])
+    np.testing.assert_allclose(np.cos(dets["boxes"].numpy()[m, 6] - labels.rotation_y[k]), 1.0, atol=1e-4)
     np.testing.assert_allclose(dets["scores"].numpy()[m], labels.score[k], atol=1e-3)
 
 

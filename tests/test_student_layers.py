@@ -153,6 +153,19 @@ def test_proposal_crop_is_translation_invariant(rng):
                                np.asarray(layer([xyz_map, boxes, idx, c])), atol=1e-4)
 
 
+def _turned_scene(xyz_map, centers, a):
+    """The map (velodyne x, y in channels 2, 4) and bottom centres turned about the sensor by `a` (+ = left)."""
+    def turn(v, xi, yi):
+        return np.stack([np.cos(a) * v[..., xi] - np.sin(a) * v[..., yi],
+                         np.sin(a) * v[..., xi] + np.cos(a) * v[..., yi]], -1)
+
+    turned = xyz_map.copy()
+    turned[..., [2, 4]] = turn(xyz_map, 2, 4)
+    c_turned = centers.copy()
+    c_turned[:, :2] = turn(centers, 0, 1)
+    return turned, c_turned
+
+
 def test_proposal_crop_ray_frame_turns_x_y_by_minus_the_azimuth(rng, tmp_path):
     """`frame="ray"` (ours, student.crop_frame): the centred x, y turned about z by minus the bottom centre's
     azimuth (x along the line of sight); z and the other channels as in the velodyne frame; azimuth 0 is a no-op.
@@ -173,12 +186,7 @@ def test_proposal_crop_ray_frame_turns_x_y_by_minus_the_azimuth(rng, tmp_path):
     np.testing.assert_allclose(np.asarray(ray_layer([xyz_map, boxes, idx, ahead])),
                                np.asarray(ProposalCrop(4, (2, 4, 0))([xyz_map, boxes, idx, ahead])), atol=1e-5)
     a = 0.3  # the scene and the centres turned about the sensor by a: the same ray-frame crop
-    turn = lambda v, xi, yi: np.stack([np.cos(a) * v[..., xi] - np.sin(a) * v[..., yi],  # noqa: E731
-                                       np.sin(a) * v[..., xi] + np.cos(a) * v[..., yi]], -1)
-    turned = xyz_map.copy()
-    turned[..., [2, 4]] = turn(xyz_map, 2, 4)
-    c_turned = centers.copy()
-    c_turned[:, :2] = turn(centers, 0, 1)
+    turned, c_turned = _turned_scene(xyz_map, centers, a)
     np.testing.assert_allclose(np.asarray(ray_layer([turned, boxes, idx, c_turned])), ray, atol=1e-4)
     check_layer(ray_layer, [xyz_map, boxes, idx, centers], tmp_path, trainable=False)
     with pytest.raises(ValueError, match="frame"):
@@ -217,12 +225,7 @@ def test_proposal_crop_proposal_frame_is_the_canonical_roi_frame(rng, tmp_path):
     np.testing.assert_allclose(np.asarray(layer([xyz_map, boxes, idx, centers, axes - np.float32(np.pi)])), out,
                                atol=1e-4)
     a = 0.3  # scene and centres turned left by a, the axes' rotation_y by -a: the same crop
-    turn = lambda v, xi, yi: np.stack([np.cos(a) * v[..., xi] - np.sin(a) * v[..., yi],  # noqa: E731
-                                       np.sin(a) * v[..., xi] + np.cos(a) * v[..., yi]], -1)
-    turned = xyz_map.copy()
-    turned[..., [2, 4]] = turn(xyz_map, 2, 4)
-    c_turned = centers.copy()
-    c_turned[:, :2] = turn(centers, 0, 1)
+    turned, c_turned = _turned_scene(xyz_map, centers, a)
     np.testing.assert_allclose(np.asarray(layer([turned, boxes, idx, c_turned, axes - np.float32(a)])), out,
                                atol=1e-4)
     check_layer(layer, [xyz_map, boxes, idx, centers, axes], tmp_path, trainable=False)
