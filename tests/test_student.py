@@ -486,9 +486,13 @@ def test_cue_head_student_takes_its_direction_from_the_cue_alone(batch, tmp_path
         half = 0.5 * (rel + np.roll(rel, 8, axis=1))  # the folded mass, recovered
         return rel[:, strict].sum(1) / (2 * half[:, strict].sum(1))
 
+    from wspct3d_tf.models.student import CUE_GAIN
+
     dense = model.get_layer("cue_direction")
+    assert np.all(dense.get_weights()[0] == 0)  # no direction before training
+    dense.set_weights([rng.normal(0, 0.1, size=(CUE_SIZE, 1)).astype(np.float32), np.array([0.05], np.float32)])
     w, b = (np.asarray(v) for v in dense.get_weights())
-    want = 1.0 / (1.0 + np.exp(-(inp["direction_cues"] @ w[:, 0] + b[0])))
+    want = 1.0 / (1.0 + np.exp(-CUE_GAIN * (inp["direction_cues"] @ w[:, 0] + b[0])))
     np.testing.assert_allclose(away_share(inp), want, atol=1e-4)
     other_map = dict(inp, xyz_map=(np.asarray(inp["xyz_map"]) * 1.7 + 0.3).astype(np.float32))
     np.testing.assert_allclose(away_share(other_map), want, atol=1e-4)

@@ -422,6 +422,7 @@ def test_cue_direction_folds_the_axis_and_lets_the_logit_alone_pick_front_or_bac
     np.testing.assert_allclose(out[:, strict].sum(1), 2 * away[:, 0] * folded[:, strict].sum(1), atol=1e-6)
     swapped = np.roll(p, n // 2, axis=1)  # the input turned round: the same output
     np.testing.assert_allclose(np.asarray(CueDirection(n)([swapped, logit])), out, atol=1e-6)
-    assert CueDirection.from_config(CueDirection(n).get_config()).num_bins == n
+    assert CueDirection.from_config(CueDirection(n, gain=4.0).get_config()).gain == 4.0
+    np.testing.assert_allclose(np.asarray(CueDirection(n, gain=4.0)([p, logit / 4.0])), out, atol=1e-6)
     with pytest.raises(ValueError, match="even"):
         CueDirection(15)

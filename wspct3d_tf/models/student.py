@@ -97,6 +97,7 @@ INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
 AXES_INPUT = "proposal_axes"  # the extra input of `crop_frame="proposal"` students
 CUE_INPUT = "direction_cues"  # the extra input of `direction_cue=True` students
 CUE_SIZE = 8  # proposals.direction_cue.CUE_SIZE (checked by a test; the model layer needs no numpy import)
+CUE_GAIN = 16.0  # `cue_head`: the logit's gain (CueDirection), so 600 Adam steps at 3e-4 can move it by ~3
 POSITION_SCALE = 1.0 / 20.0  # bottom centre metres -> the heads' input (`position_input`, ours): 1 at 20 m
 FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)
 OUTPUT_NAMES = ("class_prob", "rotation_prob", "rotation", "mask_prob",
@@ -182,7 +183,7 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
         centers, axes, frame, cue_logit = turn
         relative = keras.layers.Softmax(name="relative_rotation_prob", dtype=f32)(rotation_logits)
         if cue_logit is not None:
-            relative = CueDirection(int(rotation_bins), name="cue_fold", dtype=f32)([relative, cue_logit])
+            relative = CueDirection(int(rotation_bins), gain=CUE_GAIN, name="cue_fold", dtype=f32)([relative, cue_logit])
         rotation_prob = TurnBins(rotation_bins, frame, name="rotation_prob", dtype=f32)([relative, centers, axes])
         rotation_logits = TurnBins(rotation_bins, frame, log=True, name="rotation_log_prob", dtype=f32)(
             [relative, centers, axes])  # the turned bins' log: a logit of the same softmax
@@ -326,7 +327,9 @@ class StudentNet(keras.Model):
         if cue_head:  # front / back from the cue alone (ours): one linear logit
             if not (axes_in and direction_cue):
                 raise ValueError("StudentNet: cue_head needs crop_frame 'proposal' and direction_cue")
-            cue_logit = keras.layers.Dense(1, name="cue_direction", dtype="float32")(inputs[CUE_INPUT])
+            # zeros: no direction at the start (with the gain, a random start would be a confident guess)
+            cue_logit = keras.layers.Dense(1, kernel_initializer="zeros", name="cue_direction",
+                                           dtype="float32")(inputs[CUE_INPUT])
         turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame, cue_logit) if axes_in else None
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)

@@ -678,13 +678,16 @@ class CueDirection(keras.layers.Layer):
     then the bins within 90 degrees of "away" get the share sigmoid(logit), the others the rest (a
     bin at exactly 90 degrees half of each); the result sums to 1. With the logit a linear function
     of the cue alone, the direction cannot be told from anything the network could memorise.
+    `gain` multiplies the logit first: Adam moves a weight by about the learning rate a step, so a
+    plain linear unit would move its logit by only ~0.2 in the demo's 600 steps.
     """
 
-    def __init__(self, num_bins: int = 16, **kwargs):
+    def __init__(self, num_bins: int = 16, gain: float = 1.0, **kwargs):
         super().__init__(**kwargs)
         if int(num_bins) % 2:
             raise ValueError(f"CueDirection: num_bins must be even, got {num_bins}")
         self.num_bins = int(num_bins)
+        self.gain = float(gain)
         ang = np.abs(bin_centers(self.num_bins))  # [n] |relative angle|
         self._front = np.where(np.isclose(ang, 0.5 * np.pi), 0.5, (ang < 0.5 * np.pi).astype(np.float64))
 
@@ -692,7 +695,7 @@ class CueDirection(keras.layers.Layer):
         probs, logit = inputs
         p = ops.cast(probs, "float32")
         folded = 0.5 * (p + ops.roll(p, self.num_bins // 2, axis=1))  # [N, n] half-turn symmetric
-        away = ops.sigmoid(ops.cast(logit, "float32"))  # [N, 1]
+        away = ops.sigmoid(self.gain * ops.cast(logit, "float32"))  # [N, 1]
         front = ops.convert_to_tensor(self._front.astype(np.float32))[None, :]  # [1, n]
         return 2.0 * folded * (away * front + (1.0 - away) * (1.0 - front))
 
@@ -701,7 +704,7 @@ class CueDirection(keras.layers.Layer):
 
     def get_config(self):
         config = super().get_config()
-        config.update(num_bins=self.num_bins)
+        config.update(num_bins=self.num_bins, gain=self.gain)
         return config
 
 
