@@ -356,30 +356,28 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
     else:
         ex["image_boxes"] = pad(props.image_boxes, (4,))
     if cfg.student.crop_frame == "proposal":
-        ex["proposal_axes"] = pad(_train_geometry(dataset, cache, frame_id, cfg, module, xyz, props)[0], ())
+        ex["proposal_axes"] = pad(_train_geometry("proposal_axes", dataset, cache, frame_id, cfg, module, xyz, props),
+                                  ())
     if cfg.student.direction_cue:
-        ex["direction_cues"] = pad(_train_geometry(dataset, cache, frame_id, cfg, module, xyz, props)[1],
-                                   (CUE_SIZE,))
+        ex["direction_cues"] = pad(_train_geometry("direction_cues", dataset, cache, frame_id, cfg, module, xyz,
+                                                   props), (CUE_SIZE,))
     return ex
 
 
-_GEOMETRY_MEMO: dict = {}  # (cache, module, frame, anchors) -> (axes, cues): a frame's map does not change in a run
+_GEOMETRY_MEMO: dict = {}  # (what, cache, module, frame, anchors) -> array: a frame's map does not change in a run
 
 
-def _train_geometry(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config, module: str, xyz: np.ndarray,
-                    props: Proposals) -> tuple[np.ndarray, np.ndarray]:
-    """The training proposals' geometric axes [n] and front / back cues [n, CUE_SIZE] (student inputs
-    `proposal_axes`, `direction_cues`; label-free), once per frame and process."""
-    from wspct3d_tf.proposals.alignment import FrameMap
+def _train_geometry(what: str, dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config, module: str,
+                    xyz: np.ndarray, props: Proposals) -> np.ndarray:
+    """The training proposals' geometric axes [n] ("proposal_axes") or front / back cues [n, CUE_SIZE]
+    ("direction_cues"), student inputs of ours, label-free; once per frame and process."""
     from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.proposals.rotation import proposal_axes
 
-    key = (str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
+    key = (what, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
     if key not in _GEOMETRY_MEMO:
-        calib = dataset.calib(frame_id)
-        frame = FrameMap(xyz, calib, cfg.xyz_map, cfg.upm.normal_col_offset, cfg.upm.normal_max_jump)
-        _GEOMETRY_MEMO[key] = (proposal_axes(xyz, calib, props.boxes, cfg, frame=frame),
-                               proposal_cues(xyz, calib, props.boxes, cfg, frame=frame))
+        rule = proposal_axes if what == "proposal_axes" else proposal_cues
+        _GEOMETRY_MEMO[key] = rule(xyz, dataset.calib(frame_id), props.boxes, cfg)
     return _GEOMETRY_MEMO[key]
 
 
