@@ -630,6 +630,24 @@ def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def changed_keys(cfg: Config, saved: dict, sections=None, skip=()) -> list[tuple[str, Any, Any]]:
+    """(dotted key, saved value, value in `cfg`) for each key of `sections` (default: every section and
+    top-level value) that differs from a saved config dict; keys the saved dict lacks (written by an
+    older version) are not counted, nor the dotted keys in `skip`."""
+    now = config_to_dict(cfg)
+    out = []
+    for section in sections or list(now):
+        new, old = now[section], saved.get(section)
+        if not isinstance(new, dict):
+            if section in saved and old != new and section not in skip:
+                out.append((section, old, new))
+            continue
+        old = old or {}
+        out += [(f"{section}.{k}", old[k], new[k]) for k in new
+                if k in old and old[k] != new[k] and f"{section}.{k}" not in skip]
+    return out
+
+
 def save_config(cfg: Config, path: str | Path) -> None:
     """Write the resolved config (atomically) so a run folder says what it ran."""
     from wspct3d_tf.utils.io import atomic_write_text

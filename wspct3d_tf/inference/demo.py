@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wspct3d_tf.config import Config, config_to_dict, load_config, save_config
+from wspct3d_tf.config import Config, changed_keys, config_to_dict, load_config, save_config
 from wspct3d_tf.errors import ConfigError
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 from wspct3d_tf.variants import variant_spec
@@ -164,25 +164,10 @@ def _check_resume(out: Path, cfg: Config) -> None:
     saved = out / "config.yaml"
     if not saved.is_file() or not any((out / "stages").glob("*.done")):
         return
-    before = _flat(load_config(saved))
-    now = _flat(cfg)
-    changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    changed = [k for k, _, _ in changed_keys(cfg, config_to_dict(load_config(saved)))]  # defaults filled in
     if changed:
         raise ConfigError(f"{out} was started with another config ({', '.join(changed[:8])} differ); "
                           "resume it with the same --variant/--seed/--set values, or give another --out")
-
-
-def _flat(cfg: Config) -> dict:
-    flat = {}
-
-    def walk(d: dict, prefix: str) -> None:
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(v, f"{prefix}{k}.")
-            else:
-                flat[f"{prefix}{k}"] = v
-    walk(config_to_dict(cfg), "")
-    return flat
 
 
 def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None, seed: int = 0,

@@ -438,8 +438,9 @@ class Detector:
             frame = self.upm.frame_map(xyz_map, calib)
             if takes_proposal_axes(self.student):
                 axes[:p] = proposal_axes(xyz_map, calib, proposals.boxes, self.cfg, frame=frame)
-            if takes_direction_cues(self.student):
-                cues[:p] = proposal_cues(xyz_map, calib, proposals.boxes, self.cfg, frame=frame)
+            if takes_direction_cues(self.student):  # the axes measured once when the student takes both
+                cues[:p] = proposal_cues(xyz_map, calib, proposals.boxes, self.cfg, frame=frame,
+                                         axes=axes[:p] if takes_proposal_axes(self.student) else None)
         channels = list(self.cfg.xyz_map.channels)
         m = np.asarray(xyz_map, np.float32)[None, ..., : len(channels)]  # student channels
         prob, rot = self._forward_chunks(m, boxes, centers, axes, cues)

@@ -64,14 +64,15 @@ def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
 CUE_SIZE = len(FEATURE_NAMES) + 1  # the features and a flag: 1 where the box held enough returns, else all 0
 
 
-def proposal_cues(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame=None) -> np.ndarray:
+def proposal_cues(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame=None, axes=None) -> np.ndarray:
     """[P, CUE_SIZE] float32 the student's `direction_cues` (`student.direction_cue`, ours): each box turned
     to its geometric axis (`proposals.rotation.proposal_axes`), its `direction_features` on the map's
     valid cells, and a last entry 1; all zeros where the box holds too few cells.
 
     Args:
         xyz_map: [H, W, C] the frame's stored XYZ map; calib: its `Calibration`;
-        boxes: [P, 7] camera-frame boxes; cfg: the full `Config`; frame: a `FrameMap` of this map, if built.
+        boxes: [P, 7] camera-frame boxes; cfg: the full `Config`; frame: a `FrameMap` of this map, if built;
+        axes: [P] their `proposal_axes`, if already measured.
     """
     from wspct3d_tf.proposals.alignment import FrameMap
     from wspct3d_tf.proposals.rotation import proposal_axes
@@ -82,7 +83,7 @@ def proposal_cues(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame=None
         return out
     if frame is None:
         frame = FrameMap(xyz_map, calib, cfg.xyz_map, cfg.upm.normal_col_offset, cfg.upm.normal_max_jump)
-    b[:, Box3D.RY] = proposal_axes(xyz_map, calib, b, cfg, frame=frame)
+    b[:, Box3D.RY] = proposal_axes(xyz_map, calib, b, cfg, frame=frame) if axes is None else axes
     points = frame.xyz_cam[frame.valid]
     for k, box in enumerate(b):
         f = direction_features(points, box)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import keras
 
-from wspct3d_tf.config import Config, config_to_dict, save_config
+from wspct3d_tf.config import Config, changed_keys, save_config
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import CheckpointError, ConfigError
 from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, ResumableBackup, make_eval_callback
@@ -72,14 +72,7 @@ def run_state(out_dir: str | Path) -> str:
 
 def changed_model_keys(cfg: Config, saved: dict) -> list[str]:
     """Dotted `MODEL_SECTIONS` keys whose value in `cfg` differs from a saved config dict."""
-    now = config_to_dict(cfg)
-    keys = []
-    for section in MODEL_SECTIONS:
-        old, new = saved.get(section) or {}, now[section]
-        # keys the saved config lacks (written by an older version) are not counted as changed
-        keys += [f"{section}.{k}={old[k]!r}->{new[k]!r}" for k in new
-                 if k in old and old[k] != new[k] and f"{section}.{k}" not in NOT_SHAPING]
-    return keys
+    return [f"{k}={old!r}->{new!r}" for k, old, new in changed_keys(cfg, saved, MODEL_SECTIONS, NOT_SHAPING)]
 
 
 def check_resume(cfg: Config, out_dir: str | Path) -> None:
