@@ -377,9 +377,10 @@ def test_student_flip_averages_the_map_and_its_mirror(synthetic_root):
 
 def test_detector_feeds_a_student_the_axes_and_cues_of_its_proposals(synthetic_root, tmp_path):
     """A `crop_frame: proposal` student with `direction_cue` (both ours) needs each proposal's geometric axis
-    and front / back cue: the Detector measures them on the map (`proposals.rotation.proposal_axes`,
-    `proposals.direction_cue.proposal_cues`, the rules training used), refuses to guess them without the
-    frame's calib, mirrors the axis (pi - a; the cue stays) for the flipped look, and detects end to end."""
+    and front / back cue: the Detector measures them (`proposals.rotation.proposal_axes` on the map,
+    `proposals.direction_cue.proposal_cues` on the frame's LiDAR returns, the rules training used), refuses
+    to guess them without the frame's calib or points, mirrors the axis (pi - a; the cue stays) for the
+    flipped look, and detects end to end (reading the points itself)."""
     from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.config import load_config
     from wspct3d_tf.inference.detector import mirror_student_inputs
@@ -398,13 +399,17 @@ def test_detector_feeds_a_student_the_axes_and_cues_of_its_proposals(synthetic_r
     det = Detector(student, cfg)
     xyz, calib = det.xyz_map(ds, fid), ds.calib(fid)
     anchors = det.test_anchors(xyz, det.plane(ds, fid), calib, ds.image_shape(fid))
-    has_cue = proposal_cues(xyz, calib, anchors.boxes, cfg)[:, -1] > 0
+    points = det.cue_points(ds, fid)
+    np.testing.assert_array_equal(points, ds.points(fid))
+    has_cue = proposal_cues(xyz, calib, anchors.boxes, cfg, points=points)[:, -1] > 0
     props = anchors.select(np.r_[np.nonzero(has_cue)[0][:3], np.nonzero(~has_cue)[0][:3]])  # with and without
     with pytest.raises(ValueError, match="calib"):
         det.predict_distribution(xyz, props)
-    prob, rot = det.predict_distribution(xyz, props, calib)
+    with pytest.raises(ValueError, match="velodyne points"):
+        det.predict_distribution(xyz, props, calib)
+    prob, rot = det.predict_distribution(xyz, props, calib, points)
     axes = proposal_axes(xyz, calib, props.boxes, cfg)
-    cues = proposal_cues(xyz, calib, props.boxes, cfg)
+    cues = proposal_cues(xyz, calib, props.boxes, cfg, points=points)
     assert cues[:, -1].sum() >= 1  # some anchors hold a cue
 
     def direct(m, b, c, a, q=cues):
@@ -425,7 +430,7 @@ def test_detector_feeds_a_student_the_axes_and_cues_of_its_proposals(synthetic_r
 
     assert np.abs(class_logits(cues) - class_logits(np.zeros_like(cues))).max() > 1e-4  # the cues reach the heads
     two = Detector(student, cfg, flip=True)
-    p2, r2 = two.predict_distribution(xyz, props, calib)
+    p2, r2 = two.predict_distribution(xyz, props, calib, points)
     pm, rm = direct(*mirror_student_inputs(m, props.map_boxes, props.bottom_centers_velo, cfg.xyz_map.channels),
                     (np.pi - axes).astype(np.float32))
     np.testing.assert_allclose(p2, 0.5 * (p1 + pm), atol=1e-5)

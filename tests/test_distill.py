@@ -597,8 +597,8 @@ def test_frame_example_carries_the_proposal_axes_and_cues_a_student_takes(tmp_pa
     off = np.abs((want - ex["boxes"][:n, 6] + np.pi / 2) % np.pi - np.pi / 2)  # off the labels' axes, modulo pi
     assert off.min() < np.radians(10), np.degrees(off)  # read off the frame's points (not all objects are clear)
     assert example_signature(cfg)["direction_cues"].shape.as_list() == [5, CUE_SIZE]
-    np.testing.assert_allclose(ex["direction_cues"][:n], proposal_cues(xyz, ds.calib(fid), ex["boxes"][:n], cfg),
-                               atol=1e-6)
+    np.testing.assert_allclose(ex["direction_cues"][:n], proposal_cues(xyz, ds.calib(fid), ex["boxes"][:n], cfg,
+                                                                      points=ds.points(fid)), atol=1e-6)
     assert ex["direction_cues"][:n, -1].sum() >= 1 and np.all(ex["direction_cues"][n:] == 0)
     assert np.all(ex["proposal_axes"][n:] == 0)
     assert ex["proposal_axes"].dtype == np.float32

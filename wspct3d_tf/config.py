@@ -227,8 +227,10 @@ class StudentConfig:
     # ^ at the bottom centre, a new student input), the rotation bins predicted relative to that axis and turned
     # ^ back into rotation_frame inside the model
     direction_cue: bool = False           # variants 1-5: the proposal's front / back cue (ours, a probe; off = the
-    # ^ paper): eight numbers of the map's returns along its geometric axis (where they and the cabin's lie,
+    # ^ paper): 28 numbers of its returns along its geometric axis (where they and the cabin's lie, their profile,
     # ^ proposals/direction_cue.py; label-free, a new student input) join the fused features before the FC heads
+    cue_points: str = "lidar"             # the cue's returns: "lidar" (the frame's velodyne points; a linear probe
+    # ^ told 83-85% of unseen cars' front from back on them) or "map" (the XYZ map's valid cells, 73-80%)
     cue_head: bool = False                # with crop_frame "proposal" and direction_cue (ours, a probe): the front /
     # ^ back about the axis decided by a linear logit of the cue alone, the crop's features deciding only the axis
     # ^ and its residual (models/student_layers.CueDirection), so the direction cannot come from memorised cars
@@ -434,6 +436,8 @@ class Config:
         if s.direction_cue and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.direction_cue is for variants 1-5; VS3D's student (variant 0) "
                               "has no cue input")
+        if s.cue_points not in ("lidar", "map"):  # proposals.direction_cue.CUE_POINTS
+            raise ConfigError(f"{source}: student.cue_points must be one of ['lidar', 'map'], got {s.cue_points!r}")
         if s.cue_head and not (s.direction_cue and s.crop_frame == "proposal"):
             raise ConfigError(f"{source}: student.cue_head needs student.direction_cue true and student.crop_frame "
                               f"'proposal' (the head decides front / back about the proposal's axis from the cue)")

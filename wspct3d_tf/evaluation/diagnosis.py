@@ -154,8 +154,8 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
             rec["teacher_flip"] = teacher_targets_flipped(tc, module, fid)
         if student_detector is not None and len(props):
             xyz = student_detector.xyz_map(dataset, fid)
-            rec["student_prob"], rotation_prob = student_detector.predict_distribution(xyz, props,
-                                                                                       dataset.calib(fid))
+            rec["student_prob"], rotation_prob = student_detector.predict_distribution(
+                xyz, props, dataset.calib(fid), student_detector.cue_points(dataset, fid))
             for decode in ROTATION_DECODES:  # both decodes of the same bins (distill.rotation_decode)
                 rec[f"student_rotation_{decode}"] = student_detector.decode_rotation(rotation_prob, props.boxes,
                                                                                       decode)

@@ -352,7 +352,7 @@ class Detector:
         props = self.test_anchors(xyz, plane, calib, image_shape)
         if not len(props):
             return (ObjectLabels.empty(), props) if return_proposals else ObjectLabels.empty()
-        prob, rot = self._shared_predict(frame_id, xyz, props, calib)
+        prob, rot = self._shared_predict(frame_id, xyz, props, calib, self.cue_points(dataset, frame_id))
         boxes = np.asarray(props.boxes, np.float64).copy()  # car cube at the anchor
         ry = local_to_rotation_y(np.asarray(rot, np.float64), boxes[:, Box3D.X], boxes[:, Box3D.Z])
         if self.rotation in ("geometric", "snapped"):
@@ -381,13 +381,19 @@ class Detector:
                            training=False)
         return out["class_prob"], out["rotation_prob"]
 
-    def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals, calib=None):
+    def cue_points(self, dataset: KittiDataset, frame_id: str) -> np.ndarray | None:
+        """The frame's velodyne points where this student's cue reads them (`student.cue_points: lidar`), else None."""
+        if takes_direction_cues(self.student) and self.cfg.student.cue_points == "lidar":
+            return dataset.points(frame_id)
+        return None
+
+    def _shared_predict(self, frame_id: str, xyz_map: np.ndarray, proposals: Proposals, calib=None, points=None):
         """`predict`, through the shared `predictions` dict when there is one."""
         if self.predictions is None:
-            return self.predict(xyz_map, proposals, calib)
+            return self.predict(xyz_map, proposals, calib, points)
         key = (self.anchors, self.flip, frame_id)
         if key not in self.predictions:
-            self.predictions[key] = self.predict_distribution(xyz_map, proposals, calib)
+            self.predictions[key] = self.predict_distribution(xyz_map, proposals, calib, points)
         prob, rotation_prob = self.predictions[key]
         return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
@@ -408,17 +414,19 @@ class Detector:
         b = np.asarray(boxes, np.float64).reshape(-1, 7)
         return rotation_y_to_local(rot.astype(np.float64), b[:, Box3D.X], b[:, Box3D.Z]).astype(np.float32)
 
-    def predict(self, xyz_map: np.ndarray, proposals: Proposals, calib=None) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, xyz_map: np.ndarray, proposals: Proposals, calib=None,
+                points=None) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and local rotation [P] (this Detector's decode)."""
-        prob, rotation_prob = self.predict_distribution(xyz_map, proposals, calib)
+        prob, rotation_prob = self.predict_distribution(xyz_map, proposals, calib, points)
         return prob, self.decode_rotation(rotation_prob, proposals.boxes)
 
     def predict_distribution(self, xyz_map: np.ndarray, proposals: Proposals,
-                             calib=None) -> tuple[np.ndarray, np.ndarray]:
+                             calib=None, points=None) -> tuple[np.ndarray, np.ndarray]:
         """Student car probability [P] and rotation bin probabilities [P, n], in padded chunks.
 
         `calib` (the frame's `Calibration`) is needed by students that take the proposals' axes
-        (`crop_frame: proposal`) or cues (`direction_cue`): they are measured on the map here."""
+        (`crop_frame: proposal`) or cues (`direction_cue`): they are measured here, the cues on the
+        frame's velodyne `points` (`cue_points`; `student.cue_points: lidar`) or on the map."""
         p = len(proposals)
         if p == 0:
             return np.zeros((0,), np.float32), np.zeros((0, int(self.cfg.student.rotation_bins)), np.float32)
@@ -440,7 +448,7 @@ class Detector:
                 axes[:p] = proposal_axes(xyz_map, calib, proposals.boxes, self.cfg, frame=frame)
             if takes_direction_cues(self.student):  # the axes measured once when the student takes both
                 cues[:p] = proposal_cues(xyz_map, calib, proposals.boxes, self.cfg, frame=frame,
-                                         axes=axes[:p] if takes_proposal_axes(self.student) else None)
+                                         axes=axes[:p] if takes_proposal_axes(self.student) else None, points=points)
         channels = list(self.cfg.xyz_map.channels)
         m = np.asarray(xyz_map, np.float32)[None, ..., : len(channels)]  # student channels
         prob, rot = self._forward_chunks(m, boxes, centers, axes, cues)
@@ -488,7 +496,8 @@ class Detector:
         image_shape = dataset.image_shape(frame_id)
         xyz = self.xyz_map(dataset, frame_id)
         props = self.proposals(dataset, frame_id, xyz, calib, image_shape)
-        prob, rot = self._shared_predict(frame_id, xyz, self.student_view(props, calib), calib)
+        prob, rot = self._shared_predict(frame_id, xyz, self.student_view(props, calib), calib,
+                                         self.cue_points(dataset, frame_id))
         realign = self._realigner(xyz, calib, self.plane(dataset, frame_id)) if self.realign and len(props) else None
         b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
         if self.rotation == "proposal" and len(props):  # the proposal boxes as they are, scored by the student

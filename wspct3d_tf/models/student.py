@@ -9,7 +9,7 @@ Inputs (a dict; the names are fixed, distillation and export rely on them):
     "proposal_axes":  [N] float32, only in students with `crop_frame="proposal"`: the proposal's
                       length axis as a camera rotation_y, either sign (UPM's GeometricRotation at
                       the bottom centre; `student_feed` adds it where a student takes it).
-    "direction_cues": [N, 8] float32, only in students with `direction_cue=True`: the proposal's
+    "direction_cues": [N, 28] float32, only in students with `direction_cue=True`: the proposal's
                       front / back cue (`proposals.direction_cue.proposal_cues`, label-free).
 
 Outputs (a dict):
@@ -96,7 +96,7 @@ from wspct3d_tf.models.student_layers import (
 INPUT_NAMES = ("xyz_map", "boxes", "box_indices", "bottom_centers")
 AXES_INPUT = "proposal_axes"  # the extra input of `crop_frame="proposal"` students
 CUE_INPUT = "direction_cues"  # the extra input of `direction_cue=True` students
-CUE_SIZE = 8  # proposals.direction_cue.CUE_SIZE (checked by a test; the model layer needs no numpy import)
+CUE_SIZE = 28  # proposals.direction_cue.CUE_SIZE (checked by a test; the model layer needs no numpy import)
 CUE_GAIN = 16.0  # `cue_head`: the logit's gain (CueDirection), so 600 Adam steps at 3e-4 can move it by ~3
 POSITION_SCALE = 1.0 / 20.0  # bottom centre metres -> the heads' input (`position_input`, ours): 1 at 20 m
 FUSIONS = ("gap", "flatten")  # how both branches reach the FC heads (StudentNet `fusion`)

@@ -11,7 +11,7 @@ Serving signature (the batch dimensions are free; H, W, C are the model's):
     box_indices [None] int32, bottom_centers [None, 3] float32; a student with
     `crop_frame: proposal` also takes proposal_axes [None] float32 (the proposals' geometric
     axes as camera rotation_y, `proposals.rotation.proposal_axes`); one with `direction_cue` also
-    direction_cues [None, 8] float32 (`proposals.direction_cue.proposal_cues`).
+    direction_cues [None, 28] float32 (`proposals.direction_cue.proposal_cues`).
 
 Everything is written into a temporary folder next to DIR first and moved into
 place only once complete, so a failed export leaves DIR as it was.

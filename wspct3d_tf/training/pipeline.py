@@ -332,7 +332,7 @@ def frame_example(dataset: KittiDataset, cache: Path, frame_id: str, cfg: Config
         valid [A], velo_to_rect [4, 4], and teacher_score / teacher_viewpoint [A]
         (cached mode) or image_boxes [A, 4] (online mode; crops are cut in TF); with
         `student.crop_frame: proposal` also proposal_axes [A] (`proposals.rotation.proposal_axes`), with
-        `student.direction_cue` direction_cues [A, 8] (`proposals.direction_cue.proposal_cues`).
+        `student.direction_cue` direction_cues [A, 28] (`proposals.direction_cue.proposal_cues`).
     """
     a = cfg.distill.max_anchors
     xyz = load_xyz_map(cache, frame_id, cfg)
@@ -374,10 +374,14 @@ def _train_geometry(what: str, dataset: KittiDataset, cache: Path, frame_id: str
     from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.proposals.rotation import proposal_axes
 
-    key = (what, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
+    key = (what, cfg.student.cue_points, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
     if key not in _GEOMETRY_MEMO:
-        rule = proposal_axes if what == "proposal_axes" else proposal_cues
-        _GEOMETRY_MEMO[key] = rule(xyz, dataset.calib(frame_id), props.boxes, cfg)
+        calib = dataset.calib(frame_id)
+        if what == "proposal_axes":
+            _GEOMETRY_MEMO[key] = proposal_axes(xyz, calib, props.boxes, cfg)
+        else:  # the cue reads the frame's LiDAR returns unless student.cue_points is "map"
+            points = dataset.points(frame_id) if cfg.student.cue_points == "lidar" else None
+            _GEOMETRY_MEMO[key] = proposal_cues(xyz, calib, props.boxes, cfg, points=points)
     return _GEOMETRY_MEMO[key]
 
 
