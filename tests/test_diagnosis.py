@@ -276,6 +276,13 @@ def test_direction_probe_fit_on_the_teacher_reads_no_labels(synthetic_root, prep
     x2, y2 = dp.teacher_probe_samples(blind, teacher, cfg, "upm")
     np.testing.assert_allclose(x2, x)
     np.testing.assert_array_equal(y2, ~y)
+    # the student's whole cue: the seven, then the profile along the axis, for the same boxes
+    xc, yc = dp.teacher_probe_samples(blind, teacher, cfg, "upm", features="cue")
+    assert xc.shape == (len(y), len(dp.CUE_FEATURE_NAMES)) == (len(y), 27)
+    np.testing.assert_allclose(xc[:, :len(dp.FEATURE_NAMES)], x2)
+    np.testing.assert_array_equal(yc, y2)
+    with pytest.raises(ValueError, match="features"):
+        dp.probe_samples(ds, cache, "upm", features="pixels")
     with pytest.raises(ValueError, match="fit_from"):
         dp.direction_probe(ds, ds, cache, "upm", fit_from="guess")
     with pytest.raises(ValueError, match="config"):
@@ -299,3 +306,10 @@ def test_direction_probe_fit_on_the_teacher_reads_no_labels(synthetic_root, prep
     rep = json.loads(out.read_text())["direction_probe"]
     assert rep["fit_from"] == "teacher" and rep["fit"]["positives"] == len(y)
     assert rep["score"]["positives"] > 0 and 0.0 <= rep["score"]["accuracy"] <= 1.0
+    assert rep["features"] == list(dp.FEATURE_NAMES)
+    assert main(["diagnose", "--data-root", str(synthetic_root), "--cache", str(cache), "--config",
+                 str(tmp_path / "cfg.yaml"), "--module", "upm", "--mode", "test", "--no-student",
+                 "--direction-probe", "val", "--probe-features", "cue", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())["direction_probe"]
+    assert rep["fit_from"] == "labels" and rep["features"] == list(dp.CUE_FEATURE_NAMES)
+    assert rep["fit"]["positives"] > 0 and 0.0 <= rep["fit"]["accuracy"] <= 1.0

@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direction-probe", metavar="SPLIT",
                    help="also fit a linear front / back probe on the split's positive test proposals and score "
                         "it on SPLIT's (how much heading the points hold, without the student)")
+    p.add_argument("--probe-features", choices=("seven", "cue"), default="seven",
+                   help="what the direction probe reads of each box's LiDAR returns: the seven numbers (default) "
+                        "or the student's whole cue, the seven and the returns' profile along the axis "
+                        "(proposals/direction_cue.py, student.direction_cue)")
     p.add_argument("--probe-fit", choices=("labels", "teacher"), default="labels",
                    help="fit the direction probe on the labels (default) or, label-free, on the teacher's "
                         "directions over the split's training proposals it scores above 0.7")
@@ -106,7 +110,8 @@ def run(args) -> int:
         held_out = KittiDataset(ds.root, split=args.direction_probe)
         fit_cache = Path(args.teacher_cache) if args.teacher_cache and args.probe_fit == "teacher" else cache
         rep["direction_probe"] = direction_probe(ds, held_out, cache, args.module or cfg.student.proposals,
-                                                 fit_from=args.probe_fit, cfg=cfg, fit_cache=fit_cache)
+                                                 fit_from=args.probe_fit, cfg=cfg, fit_cache=fit_cache,
+                                                 features=args.probe_features)
         rep["direction_probe"].update(fit_split=args.split or cfg.data.train_split, score_split=args.direction_probe)
         print(format_probe(rep["direction_probe"]), end="")
     if out is not None:

@@ -18,7 +18,18 @@ import numpy as np
 from wspct3d_tf.geometry.boxes import Box3D
 
 # the features themselves live with the proposals (a student may read them: `student.direction_cue`)
-from wspct3d_tf.proposals.direction_cue import FEATURE_NAMES, axis_away, direction_features, heading_vector
+from wspct3d_tf.proposals.direction_cue import (CUE_FEATURE_NAMES, FEATURE_NAMES, axis_away, cue_features,
+                                                direction_features, heading_vector)
+
+# what the probe reads of a box's returns: the seven numbers, or the student's whole cue (the seven and the
+# profile along the axis, `proposals.direction_cue.cue_features`)
+PROBE_FEATURES = {"seven": (FEATURE_NAMES, direction_features), "cue": (CUE_FEATURE_NAMES, cue_features)}
+
+
+def _probe_features(features: str):
+    if features not in PROBE_FEATURES:
+        raise ValueError(f"direction probe: features must be one of {list(PROBE_FEATURES)}, got {features!r}")
+    return PROBE_FEATURES[features]
 
 
 def front_is_away(box, rotation_y: float) -> bool:
@@ -51,11 +62,13 @@ class LinearProbe:
         return self._design(x) @ self.weights > 0
 
 
-def probe_samples(dataset, cache, module: str, mode: str = "test", types=("Car",)) -> tuple[np.ndarray, np.ndarray]:
+def probe_samples(dataset, cache, module: str, mode: str = "test", types=("Car",),
+                  features: str = "seven") -> tuple[np.ndarray, np.ndarray]:
     """(features [M, F], front_is_away [M] bool) over the positive proposals of a labelled split."""
     from wspct3d_tf.evaluation.diagnosis import POSITIVE_RADIUS_M, nearest_label
     from wspct3d_tf.training.pipeline import load_proposals
 
+    names, rule = _probe_features(features)
     feats, targets = [], []
     for fid in dataset.frame_ids:
         labels = dataset.labels(fid)
@@ -65,14 +78,15 @@ def probe_samples(dataset, cache, module: str, mode: str = "test", types=("Car",
         dist, idx = nearest_label(boxes, labels, types)
         points = dataset.calib(fid).velo_to_rect_points(dataset.points(fid)[:, :3])
         for k in np.nonzero(dist <= POSITIVE_RADIUS_M)[0]:
-            f = direction_features(points, boxes[k])
+            f = rule(points, boxes[k])
             if f is not None:
                 feats.append(f)
                 targets.append(front_is_away(boxes[k], float(labels.rotation_y[idx[k]])))
-    return np.array(feats, np.float64).reshape(-1, len(FEATURE_NAMES)), np.array(targets, bool)
+    return np.array(feats, np.float64).reshape(-1, len(names)), np.array(targets, bool)
 
 
-def teacher_probe_samples(dataset, cache, cfg, module: str, min_score: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+def teacher_probe_samples(dataset, cache, cfg, module: str, min_score: float = 0.7,
+                          features: str = "seven") -> tuple[np.ndarray, np.ndarray]:
     """(features [M, F], front_is_away [M] bool) from the teacher alone, no labels read: the split's
     training proposals the cached teacher scores above `min_score`, each box turned to its geometric
     axis (`proposals.rotation.proposal_axes`, label-free) and the target read off the teacher's
@@ -81,6 +95,7 @@ def teacher_probe_samples(dataset, cache, cfg, module: str, min_score: float = 0
     from wspct3d_tf.proposals.rotation import proposal_axes
     from wspct3d_tf.training.pipeline import frame_train_proposals, load_teacher_targets, load_xyz_map
 
+    names, rule = _probe_features(features)
     feats, targets = [], []
     for fid in dataset.frame_ids:
         props = frame_train_proposals(cache, cfg, module, fid)
@@ -97,32 +112,36 @@ def teacher_probe_samples(dataset, cache, cfg, module: str, min_score: float = 0
                                  boxes[:, Box3D.Z])
         points = calib.velo_to_rect_points(dataset.points(fid)[:, :3])
         for box, heading in zip(boxes, ry):
-            f = direction_features(points, box)
+            f = rule(points, box)
             if f is not None:
                 feats.append(f)
                 targets.append(front_is_away(box, float(heading)))
-    return np.array(feats, np.float64).reshape(-1, len(FEATURE_NAMES)), np.array(targets, bool)
+    return np.array(feats, np.float64).reshape(-1, len(names)), np.array(targets, bool)
 
 
 PROBE_FITS = ("labels", "teacher")  # what the probe is fit on (direction_probe `fit_from`)
 
 
 def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = "test", fit_from: str = "labels",
-                    cfg=None, fit_cache=None, fit_module: str | None = None) -> dict:
+                    cfg=None, fit_cache=None, fit_module: str | None = None, features: str = "seven") -> dict:
     """Fit the probe on `fit_dataset`'s positives, score it there and on `score_dataset`'s (JSON-ready).
 
     `fit_from="teacher"` fits it label-free on the teacher's directions (`teacher_probe_samples`; needs
     `cfg` and the fit split's teacher cache, `fit_cache` if given, of `fit_module`'s training proposals,
-    default the distillation's `cfg.student.proposals`); the scores are still against the labels."""
+    default the distillation's `cfg.student.proposals`); the scores are still against the labels.
+    `features`: "seven" (`direction_features`) or "cue" (the student's cue, `cue_features`), on the
+    frame's LiDAR returns."""
+    names, _ = _probe_features(features)
     if fit_from not in PROBE_FITS:
         raise ValueError(f"direction_probe: fit_from must be one of {PROBE_FITS}, got {fit_from!r}")
     if fit_from == "teacher":
         if cfg is None:
             raise ValueError("direction_probe: fit_from='teacher' needs the config")
-        xf, yf = teacher_probe_samples(fit_dataset, fit_cache or cache, cfg, fit_module or cfg.student.proposals)
+        xf, yf = teacher_probe_samples(fit_dataset, fit_cache or cache, cfg, fit_module or cfg.student.proposals,
+                                       features=features)
     else:
-        xf, yf = probe_samples(fit_dataset, cache, module, mode)
-    xs, ys = probe_samples(score_dataset, cache, module, mode)
+        xf, yf = probe_samples(fit_dataset, cache, module, mode, features=features)
+    xs, ys = probe_samples(score_dataset, cache, module, mode, features=features)
     if len(yf) < 10 or len(np.unique(yf)) < 2:
         return {"module": module, "mode": mode, "fit_from": fit_from, "fit": {"positives": int(len(yf))},
                 "score": None, "note": "too few positives (or one direction only) to fit the probe"}
@@ -130,7 +149,7 @@ def direction_probe(fit_dataset, score_dataset, cache, module: str, mode: str = 
     split = lambda ds, x, y: {"frames": len(ds.frame_ids), "positives": int(len(y)),  # noqa: E731
                               "accuracy": float((probe.predict(x) == y).mean()) if len(y) else None,
                               "away_share": float(y.mean()) if len(y) else None}
-    return {"module": module, "mode": mode, "fit_from": fit_from, "features": list(FEATURE_NAMES),
+    return {"module": module, "mode": mode, "fit_from": fit_from, "features": list(names),
             "fit": split(fit_dataset, xf, yf), "score": split(score_dataset, xs, ys)}
 
 

@@ -85,7 +85,9 @@ def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
 
 PROFILE_BINS = 6     # slices of the profile along the axis
 PROFILE_SPAN = 0.6   # the slices cover -PROFILE_SPAN..PROFILE_SPAN car lengths (the grown box's length)
-PROFILE_SIZE = 3 * PROFILE_BINS + 2
+PROFILE_NAMES = tuple(f"slice {k} {what}" for what in ("share", "top", "cabin share") for k in range(PROFILE_BINS)) \
+    + ("cabin near end inside", "cabin far end inside")
+PROFILE_SIZE = len(PROFILE_NAMES)
 
 
 def profile_features(points_rect: np.ndarray, box) -> np.ndarray | None:
@@ -112,8 +114,9 @@ def profile_features(points_rect: np.ndarray, box) -> np.ndarray | None:
     return np.concatenate([count / len(u), top, cabin_share, inside])
 
 
+CUE_FEATURE_NAMES = FEATURE_NAMES + PROFILE_NAMES
 # the features, the profile and a flag: 1 where the box held enough returns, else all 0
-CUE_SIZE = len(FEATURE_NAMES) + PROFILE_SIZE + 1
+CUE_SIZE = len(CUE_FEATURE_NAMES) + 1
 CUE_POINTS = ("lidar", "map")  # student.cue_points: the frame's LiDAR returns, or the XYZ map's valid cells
 
 
