@@ -230,7 +230,7 @@ class StudentConfig:
     # ^ paper): 28 numbers of its returns along its geometric axis (where they and the cabin's lie, their profile,
     # ^ proposals/direction_cue.py; label-free, a new student input) join the fused features before the FC heads
     cue_points: str = "lidar"             # the cue's returns: "lidar" (the frame's velodyne points; a linear probe
-    # ^ told 83-85% of unseen cars' front from back on them) or "map" (the XYZ map's valid cells, 73-80%)
+    # ^ told 78-85% of unseen cars' front from back on them, three seeds) or "map" (the XYZ map's cells, 73-79%)
     cue_head: bool = False                # with crop_frame "proposal" and direction_cue (ours, a probe): the front /
     # ^ back about the axis decided by a linear logit of the cue alone, the crop's features deciding only the axis
     # ^ and its residual (models/student_layers.CueDirection), so the direction cannot come from memorised cars

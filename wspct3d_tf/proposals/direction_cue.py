@@ -11,8 +11,8 @@ profile along the axis (`profile_features`: per slice of PROFILE_BINS, the share
 their top and the cabin's share, and how far the cabin's ends lie inside the returns' ends) and a
 flag, of the frame's LiDAR returns (`student.cue_points: lidar`) or of the XYZ map's cells ("map"),
 the same rule in training and at test. A linear probe on the profile and the seven, fit on the
-labels of a demo's 24 training frames, told 83-85% of the unseen cars' front from back on the LiDAR
-returns against 71-75% for the seven on the map's cells (docs/results.md, issue 13).
+labels of a demo's 24 training frames, told 78-85% of the unseen cars' front from back on the LiDAR
+returns against 59-75% for the seven on the map's cells (three seeds; docs/results.md, issue 13).
 """
 
 from __future__ import annotations
