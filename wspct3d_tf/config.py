@@ -22,6 +22,7 @@ import yaml
 from wspct3d_tf.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CUE_POINTS = ("lidar", "map")  # the returns of the student's front / back cue (StudentConfig.cue_points)
 CROP_FRAMES = ("velodyne", "ray", "proposal")  # the axes of the student's centred crop x, y (StudentConfig.crop_frame)
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
@@ -436,8 +437,8 @@ class Config:
         if s.direction_cue and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.direction_cue is for variants 1-5; VS3D's student (variant 0) "
                               "has no cue input")
-        if s.cue_points not in ("lidar", "map"):  # proposals.direction_cue.CUE_POINTS
-            raise ConfigError(f"{source}: student.cue_points must be one of ['lidar', 'map'], got {s.cue_points!r}")
+        if s.cue_points not in CUE_POINTS:
+            raise ConfigError(f"{source}: student.cue_points must be one of {list(CUE_POINTS)}, got {s.cue_points!r}")
         if s.cue_head and not (s.direction_cue and s.crop_frame == "proposal"):
             raise ConfigError(f"{source}: student.cue_head needs student.direction_cue true and student.crop_frame "
                               f"'proposal' (the head decides front / back about the proposal's axis from the cue)")

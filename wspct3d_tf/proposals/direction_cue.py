@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from wspct3d_tf.config import CUE_POINTS  # student.cue_points: the frame's LiDAR returns or the XYZ map's cells
 from wspct3d_tf.geometry.boxes import Box3D, points_in_boxes
 
 # Positions along the axis are in car lengths from the box centre (+ = away from the sensor);
@@ -71,9 +72,11 @@ def direction_features(points_rect: np.ndarray, box) -> np.ndarray | None:
         box: [7] proposal box (Box3D layout).
     """
     r = box_returns(points_rect, box)
-    if r is None:
-        return None
-    u, height = r
+    return None if r is None else _direction_of_returns(*r)
+
+
+def _direction_of_returns(u: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """`direction_features` of a box's `box_returns`."""
     cabin = height > CABIN_HEIGHT
     f = [u.min(), u.max(), u.mean()]
     if cabin.sum() >= MIN_CABIN_POINTS:
@@ -101,9 +104,11 @@ def profile_features(points_rect: np.ndarray, box) -> np.ndarray | None:
     without knowing where the box's centre is.
     """
     r = box_returns(points_rect, box)
-    if r is None:
-        return None
-    u, height = r
+    return None if r is None else _profile_of_returns(*r)
+
+
+def _profile_of_returns(u: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """`profile_features` of a box's `box_returns`."""
     cabin = height > CABIN_HEIGHT
     slot = np.clip(np.floor((u + PROFILE_SPAN) / (2 * PROFILE_SPAN) * PROFILE_BINS), 0, PROFILE_BINS - 1).astype(int)
     count = np.bincount(slot, minlength=PROFILE_BINS).astype(np.float64)
@@ -117,13 +122,12 @@ def profile_features(points_rect: np.ndarray, box) -> np.ndarray | None:
 CUE_FEATURE_NAMES = FEATURE_NAMES + PROFILE_NAMES
 # the features, the profile and a flag: 1 where the box held enough returns, else all 0
 CUE_SIZE = len(CUE_FEATURE_NAMES) + 1
-CUE_POINTS = ("lidar", "map")  # student.cue_points: the frame's LiDAR returns, or the XYZ map's valid cells
 
 
 def cue_features(points_rect: np.ndarray, box) -> np.ndarray | None:
     """[CUE_SIZE - 1] `direction_features` then `profile_features` of one box, or None (too few points)."""
-    f = direction_features(points_rect, box)
-    return None if f is None else np.concatenate([f, profile_features(points_rect, box)])
+    r = box_returns(points_rect, box)  # the box's returns picked once for both
+    return None if r is None else np.concatenate([_direction_of_returns(*r), _profile_of_returns(*r)])
 
 
 def proposal_cues(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame=None, axes=None,

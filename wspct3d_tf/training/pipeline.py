@@ -374,14 +374,15 @@ def _train_geometry(what: str, dataset: KittiDataset, cache: Path, frame_id: str
     from wspct3d_tf.proposals.direction_cue import proposal_cues
     from wspct3d_tf.proposals.rotation import proposal_axes
 
-    key = (what, cfg.student.cue_points, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
+    key = (what, cfg.student.cue_points if what == "direction_cues" else None, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
     if key not in _GEOMETRY_MEMO:
         calib = dataset.calib(frame_id)
         if what == "proposal_axes":
             _GEOMETRY_MEMO[key] = proposal_axes(xyz, calib, props.boxes, cfg)
-        else:  # the cue reads the frame's LiDAR returns unless student.cue_points is "map"
+        else:  # on the memoised axes; the frame's LiDAR returns unless student.cue_points is "map"
+            axes = _train_geometry("proposal_axes", dataset, cache, frame_id, cfg, module, xyz, props)
             points = dataset.points(frame_id) if cfg.student.cue_points == "lidar" else None
-            _GEOMETRY_MEMO[key] = proposal_cues(xyz, calib, props.boxes, cfg, points=points)
+            _GEOMETRY_MEMO[key] = proposal_cues(xyz, calib, props.boxes, cfg, axes=axes, points=points)
     return _GEOMETRY_MEMO[key]
 
 
