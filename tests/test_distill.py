@@ -602,3 +602,92 @@ def test_frame_example_carries_the_proposal_axes_and_cues_a_student_takes(tmp_pa
     assert ex["direction_cues"][:n, -1].sum() >= 1 and np.all(ex["direction_cues"][n:] == 0)
     assert np.all(ex["proposal_axes"][n:] == 0)
     assert ex["proposal_axes"].dtype == np.float32
+
+
+def test_cue_head_direction_loss_is_the_teachers_front_back_about_the_axis(rng):
+    """`distill.direction_weight` (ours): a cue-head student's direction logit is trained against whether the
+    teacher's heading lies within 90 degrees of the proposal's axis pointed away from the sensor (BCE, x s',
+    over the drawn anchors), added with its weight; a mirrored frame keeps every term of it."""
+    from wspct3d_tf.geometry.angles import local_to_rotation_y
+    from wspct3d_tf.models.student import CUE_GAIN, CUE_SIZE
+
+    batch = synthetic_batch(rng, frames=2, anchors=12)
+    batch["proposal_axes"] = rng.uniform(-3, 3, size=(2, 12)).astype(np.float32)
+    cues = rng.normal(size=(2, 12, CUE_SIZE)).astype(np.float32)
+    cues[..., -1] = 1.0
+    batch["direction_cues"] = cues
+    tensors = {k: tf.constant(v) for k, v in batch.items()}
+    over = {"student.direction_cue": True, "student.cue_head": True, "distill.direction_weight": 0.7}
+    model = _proposal_frame_model(over, num=20)  # more slots than anchors: every positive / negative is drawn
+    w = rng.normal(0, 0.05, size=(CUE_SIZE, 1)).astype(np.float32)
+    model.student.get_layer("cue_direction").set_weights([w, np.array([0.02], np.float32)])
+    terms = model.compute_losses(tensors)
+
+    s, vp, boxes = batch["teacher_score"], batch["teacher_viewpoint"], batch["boxes"]
+    drawn = (batch["valid"] > 0) & ((s > 0.7) | (s < 0.4))
+    logit = CUE_GAIN * (cues @ w[:, 0] + 0.02)  # statistics 0 / 1 before training: the cue as it is
+    heading = -local_to_rotation_y(vp, boxes[..., 0], boxes[..., 2]) - np.pi / 2  # velodyne heading
+    psi = -batch["proposal_axes"] - np.pi / 2
+    c = batch["bottom_centers"]
+    psi = np.where(np.cos(psi) * c[..., 0] + np.sin(psi) * c[..., 1] < 0, psi + np.pi, psi)  # pointed away
+    away = np.cos(heading - psi) > 0
+    assert 0 < away[drawn].sum() < drawn.sum()  # both directions in the batch
+    p = np.clip(1 / (1 + np.exp(-logit)), 1e-7, 1 - 1e-7)
+    bce = -(away * np.log(p) + (1 - away) * np.log(1 - p))
+    sp = keras.ops.convert_to_numpy(losses.rectify_score(s))
+    assert float(terms["direction_loss"]) == pytest.approx((bce * sp)[drawn].sum() / drawn.sum(), rel=1e-4)
+    base = terms["class_loss"] + 5 * terms["rotation_loss"] + 2 * terms["mask_loss"] + terms["l2_loss"]
+    assert float(terms["loss"]) == pytest.approx(float(base + 0.7 * terms["direction_loss"]), rel=1e-5)
+
+    mirror = _proposal_frame_model({**over, "distill.mirror_augment": 1.0}, num=20)
+    mirror.student.set_weights(model.student.get_weights())
+    got = mirror.compute_losses(tensors, training=True)
+    want = model.compute_losses(tensors, training=True)
+    assert float(got["direction_loss"]) == pytest.approx(float(want["direction_loss"]), rel=1e-5)
+    assert "direction_loss" not in _proposal_frame_model({}).compute_losses(tensors)
+
+
+def test_cue_statistics_are_the_training_proposals_cues(tmp_path, synthetic_root):
+    """A cue-head student's `CueStandardize` is set from the training split's proposals' cues that hold
+    returns (label-free): their per-feature mean and std, the flag's 0 and 1; a student without the layer
+    is left alone."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.models.factory import build_student
+    from wspct3d_tf.proposals.cache import FrameCache
+    from wspct3d_tf.proposals.direction_cue import CUE_SIZE, proposal_cues
+    from wspct3d_tf.proposals.types import Proposals
+    from wspct3d_tf.proposals.xyz_map import build_xyz_map
+    from wspct3d_tf.training.pipeline import train_cue_statistics
+    from wspct3d_tf.training.student_trainer import set_cue_statistics
+
+    cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
+                                   "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
+                                   "student.crop_frame": "proposal", "student.direction_cue": True,
+                                   "student.cue_head": True, "distill.train_anchors": "proposals"})
+    ds = KittiDataset(synthetic_root, split="train")
+    fc, rows = FrameCache(tmp_path / "cache"), []
+    for fid in ds.frame_ids:  # proposals on each frame's labelled objects (a test, not training)
+        boxes = ds.labels(fid).boxes3d().astype(np.float32)
+        n = len(boxes)
+        xyz = build_xyz_map(ds.points(fid), cfg.xyz_map)
+        fc.save_xyz_map(fid, xyz)
+        fc.save_proposals("upm", "train", fid, Proposals(
+            boxes=boxes, score=np.full(n, 0.95, np.float32), density=np.ones(n, np.float32),
+            image_boxes=np.tile(np.array([[10, 10, 50, 50]], np.float32), (n, 1)),
+            map_boxes=np.tile(np.array([[0.1, 0.1, 0.3, 0.2]], np.float32), (n, 1)),
+            bottom_centers_velo=np.zeros((n, 3), np.float32)))
+        cues = proposal_cues(xyz, ds.calib(fid), boxes, cfg, points=ds.points(fid))
+        rows.append(cues[cues[:, -1] > 0])
+    held = np.concatenate(rows)
+    assert len(held) >= 5
+    mean, scale = train_cue_statistics(ds, tmp_path / "cache", cfg, "upm")
+    assert mean.shape == scale.shape == (CUE_SIZE,) and mean[-1] == 0 and scale[-1] == 1
+    np.testing.assert_allclose(mean[:-1], held[:, :-1].mean(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(scale[:-1], np.maximum(held[:, :-1].std(0), 1e-3), rtol=1e-4, atol=1e-5)
+    student = build_student(cfg.student, (cfg.xyz_map.height, cfg.xyz_map.width, len(cfg.xyz_map.channels)))
+    assert set_cue_statistics(student, ds, tmp_path / "cache", cfg, "upm")
+    layer = student.get_layer("cue_standardize")
+    np.testing.assert_allclose(np.asarray(layer.mean), mean, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(layer.scale), scale, atol=1e-6)
+    assert not set_cue_statistics(tiny_student(), ds, tmp_path / "cache", cfg, "upm")

@@ -182,3 +182,22 @@ def test_lr_schedule_staircase():
     assert float(sched(10)) == pytest.approx(2e-5)
     cfg.lr_staircase = False
     assert float(make_lr_schedule(cfg)(5)) == pytest.approx(1e-4 * 0.2 ** 0.5)
+
+
+def test_direction_loss_hand_value():
+    """The cue head's front / back loss: BCE of sigmoid(logit) against "the teacher's heading lies within
+    90 degrees of the axis pointed away", x s', over the valid proposals' count."""
+    logit = np.array([[2.0], [-1.0], [0.5], [3.0]], np.float32)
+    teacher = np.array([0.1, 0.2, 3.0, -2.0], np.float32)
+    axis = np.array([0.0, np.pi, 0.0, 0.5], np.float32)  # away, opposite, opposite, 2.5 rad off: opposite
+    w = np.array([1.0, 0.5, 0.25, 2.0], np.float32)
+    valid = np.array([1, 1, 1, 0], np.float32)
+    got = float(_np(losses.direction_loss(logit, teacher, axis, w, valid)))
+    p = 1 / (1 + np.exp(-logit[:, 0]))
+    away = np.array([1.0, 0.0, 0.0, 0.0])
+    bce = -(away * np.log(p) + (1 - away) * np.log(1 - p))
+    assert got == pytest.approx((bce[0] * 1.0 + bce[1] * 0.5 + bce[2] * 0.25) / 3, rel=1e-5)
+    # a confident right logit costs ~0, the same logit against the other direction a lot
+    right = float(_np(losses.direction_loss(np.array([8.0], np.float32), [0.0], [0.3], [1.0], [1.0])))
+    wrong = float(_np(losses.direction_loss(np.array([8.0], np.float32), [np.pi], [0.3], [1.0], [1.0])))
+    assert right < 1e-3 and wrong > 7.0

@@ -492,15 +492,29 @@ def test_cue_head_student_takes_its_direction_from_the_cue_alone(batch, tmp_path
     assert np.all(dense.get_weights()[0] == 0)  # no direction before training
     dense.set_weights([rng.normal(0, 0.1, size=(CUE_SIZE, 1)).astype(np.float32), np.array([0.05], np.float32)])
     w, b = (np.asarray(v) for v in dense.get_weights())
-    want = 1.0 / (1.0 + np.exp(-CUE_GAIN * (inp["direction_cues"] @ w[:, 0] + b[0])))
+    # the logit reads the cue standardised by the training statistics, zero where the flag (last column) is 0
+    cues = inp["direction_cues"]
+    cues[:, -1] = (np.arange(N) % 3 != 0).astype(np.float32)
+    mean = rng.normal(size=CUE_SIZE).astype(np.float32)
+    scale = rng.uniform(0.1, 2.0, CUE_SIZE).astype(np.float32)
+    mean[-1], scale[-1] = 0.0, 1.0
+    model.get_layer("cue_standardize").set_statistics(mean, scale)
+    logit = CUE_GAIN * (((cues - mean) / scale * cues[:, -1:]) @ w[:, 0] + b[0])
+    want = 1.0 / (1.0 + np.exp(-logit))
     np.testing.assert_allclose(away_share(inp), want, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(model(inp, training=False)["direction_logit"])[:, 0], logit, rtol=1e-4,
+                               atol=1e-3)
+    flagless = cues[:, -1] == 0  # no returns: only the bias decides
+    np.testing.assert_allclose(want[flagless], 1.0 / (1.0 + np.exp(-CUE_GAIN * b[0])), atol=1e-6)
     other_map = dict(inp, xyz_map=(np.asarray(inp["xyz_map"]) * 1.7 + 0.3).astype(np.float32))
     np.testing.assert_allclose(away_share(other_map), want, atol=1e-4)
     out = np.asarray(model(inp, training=False)["rotation_prob"])
     np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-5)
     path = tmp_path / "cue_head.keras"
     model.save(path)
-    loaded = keras.saving.load_model(path, safe_mode=True)
+    loaded = keras.saving.load_model(path, safe_mode=True)  # the statistics are saved with it
     np.testing.assert_allclose(np.asarray(loaded(inp, training=False)["rotation_prob"]), out, atol=1e-6)
+    with pytest.raises(ValueError, match="scale"):
+        model.get_layer("cue_standardize").set_statistics(mean, np.zeros_like(scale))
     with pytest.raises(ConfigError, match="cue_head"):
         load_config("variant4", {"student.cue_head": True, "student.direction_cue": True})

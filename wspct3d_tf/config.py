@@ -246,6 +246,8 @@ class DistillConfig:
     class_weight: float = 1.0             # VS3D loss weights 1 / 5 / 2
     rotation_weight: float = 5.0
     mask_weight: float = 2.0
+    direction_weight: float = 1.0         # students with student.cue_head only (ours): its direction logit's own
+    # ^ loss, BCE against the teacher's front / back about the proposal's axis, x s' (0 = the folded bins' share alone)
     l2: float = 1e-5                      # x sum(w^2) / 2 over all student variables (VS3D tf.nn.l2_loss)
     rotation_loss: str = "vs3d"           # "vs3d": mean over bins of element-wise BCE vs exp(-d^2 / var), x s'
     # ^ (VS3D build_loss); "categorical": summed CE vs exp(-d^2 / (2 var)) (ours before issue 13, ~12x heavier)
@@ -472,6 +474,8 @@ class Config:
             raise ConfigError(f"{source}: distill.mirror_augment must be in [0, 1], got {d.mirror_augment}")
         if not 0.0 <= float(d.world_rotation) < math.pi / 2:
             raise ConfigError(f"{source}: distill.world_rotation must be in [0, pi/2) rad, got {d.world_rotation}")
+        if not float(d.direction_weight) >= 0.0:
+            raise ConfigError(f"{source}: distill.direction_weight must be >= 0, got {d.direction_weight}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
             raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
         if not 0.0 <= float(d.ema_momentum) < 1.0:

@@ -24,6 +24,9 @@ Outputs (a dict):
     "class_logits":    [N, 2] (background, car) logits, for numerically stable losses.
     "rotation_logits": [N, n].
     "mask_logits":     [N, m, m, 2] (background, foreground) logits.
+    "direction_logit": [N, 1], only in students with `cue_head=True`: the logit that the car faces
+                       along its proposal's axis pointed away from the sensor (what `CueDirection`
+                       reads; its own loss is `distill.direction_weight`).
 
 Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
     map backbone   a light conv net over the whole map (`map_filters`, two 3x3
@@ -67,11 +70,12 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    every yaw), turned back into `rotation_frame` by `TurnBins`, so every
                    output keeps its meaning.
     cue            `direction_cue=True` (ours, a probe; off = the paper): the proposal's front /
-                   back cue (where its returns and its cabin's lie along its geometric axis,
-                   eight numbers) joins the fused features the FC heads read, as the position does.
-                   `cue_head=True` (with "proposal" and the cue): the relative bins folded
-                   half-turn symmetric and their front / back set by one linear logit of the cue
-                   alone (`CueDirection`).
+                   back cue (where its returns and its cabin's lie along its geometric axis, and
+                   their profile: 28 numbers) joins the fused features the FC heads read, as the
+                   position does. `cue_head=True` (with "proposal" and the cue): the relative bins
+                   folded half-turn symmetric and their front / back set by one linear logit of the
+                   cue alone, standardised over the training proposals' cues (`CueStandardize`,
+                   `CueDirection`), trained also by its own loss (`distill.direction_weight`).
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ from wspct3d_tf.models.student_layers import (
     SelfAttentionBlock,
     SoftmaxChannel,
     CueDirection,
+    CueStandardize,
     TurnBins,
     check_rotation_frame,
 )
@@ -328,10 +333,13 @@ class StudentNet(keras.Model):
             if not (axes_in and direction_cue):
                 raise ValueError("StudentNet: cue_head needs crop_frame 'proposal' and direction_cue")
             # zeros: no direction at the start (with the gain, a random start would be a confident guess)
-            cue_logit = keras.layers.Dense(1, kernel_initializer="zeros", name="cue_direction",
-                                           dtype="float32")(inputs[CUE_INPUT])
+            cue = CueStandardize(name="cue_standardize", dtype="float32")(inputs[CUE_INPUT])
+            cue_logit = keras.layers.Dense(1, kernel_initializer="zeros", name="cue_direction", dtype="float32")(cue)
         turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame, cue_logit) if axes_in else None
         outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
+        if cue_logit is not None:  # the direction's own logit, for its loss (distill.direction_weight)
+            outputs["direction_logit"] = keras.layers.Rescaling(CUE_GAIN, name="direction_logit",
+                                                                dtype="float32")(cue_logit)  # [N, 1]
         super().__init__(inputs=inputs, outputs=outputs, name=name, **kwargs)
 
         self.map_shape = map_shape

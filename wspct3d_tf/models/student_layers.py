@@ -709,6 +709,44 @@ class CueDirection(keras.layers.Layer):
 
 
 @keras.saving.register_keras_serializable(package=_PACKAGE)
+class CueStandardize(keras.layers.Layer):
+    """The proposals' front / back cue [N, F] standardised per feature, zero where it holds nothing
+    (`student.cue_head`, ours).
+
+    `(x - mean) / scale`, times the cue's last column (its flag: 1 where the box held enough returns,
+    else the whole row is 0), so a box without a cue still gives the direction logit nothing. mean and
+    scale are non-trainable weights (saved with the model) set once before training by
+    `set_statistics` from the training proposals' cues (label-free); until then 0 and 1. Why: the cue's
+    numbers span a scale of 0.06 to 0.4, and a linear unit trained by Adam for a few hundred steps moves
+    each one's share of the logit by its scale (a fit on the ORACLE's training proposals: 78-82% of the
+    val cars' front / back on the raw cue, 83-85% standardised; docs/results.md, twenty-third session).
+    """
+
+    def build(self, input_shape):
+        width = int(input_shape[-1])
+        self.mean = self.add_weight(name="mean", shape=(width,), initializer="zeros", trainable=False)
+        self.scale = self.add_weight(name="scale", shape=(width,), initializer="ones", trainable=False)
+
+    def set_statistics(self, mean, scale) -> None:
+        """Set the per-feature mean and scale ([F] each; the flag's should be 0 and 1)."""
+        mean, scale = np.asarray(mean, np.float32), np.asarray(scale, np.float32)
+        if mean.shape != tuple(self.mean.shape) or scale.shape != tuple(self.scale.shape):
+            raise ValueError(f"CueStandardize: statistics of shape {mean.shape} / {scale.shape}, "
+                             f"the layer's are {tuple(self.mean.shape)}")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(scale)) and np.all(scale > 0)):
+            raise ValueError("CueStandardize: the mean must be finite and the scale finite and > 0")
+        self.mean.assign(mean)
+        self.scale.assign(scale)
+
+    def call(self, inputs):
+        x = ops.cast(inputs, "float32")
+        return (x - self.mean) / self.scale * x[:, -1:]
+
+    def compute_output_shape(self, input_shape):
+        return tuple(input_shape)
+
+
+@keras.saving.register_keras_serializable(package=_PACKAGE)
 class TurnBins(keras.layers.Layer):
     """Rotation bins predicted relative to the proposal's axis -> bins in the student's frame
     (`crop_frame="proposal"`, ours).

@@ -34,6 +34,9 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
    columns enter at the edge), its x, y channels and the bottom centres turn with it, the crop
    boxes shift. The local angle (the teacher's viewpoint, the default target) does not change;
    a rotation_y target turns by minus the angle. The mask target is the unturned crop's.
+8. Direction loss (`distill.direction_weight`, ours; only students with `cue_head`): their direction
+   logit against whether the teacher's heading lies within 90 degrees of the proposal's axis pointed
+   away from the sensor (binary cross-entropy, s'-weighted), added to the loss with that weight.
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
@@ -59,7 +62,7 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.models.student_layers import (mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
+from wspct3d_tf.models.student_layers import (away_heading, mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
                                               rotate_bottom_centers, rotate_maps, shift_map_boxes,
                                               student_rotation_frame)
 from wspct3d_tf.models.student import student_feed
@@ -67,6 +70,7 @@ from wspct3d_tf.models.teacher import teacher_forward, wrap_angle_tf
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
+DIRECTION_LOSS = "direction_loss"  # logged too where the student has a cue head (student.cue_head)
 
 
 _MASK32 = 0xFFFFFFFF
@@ -219,7 +223,7 @@ class DistillationModel(keras.Model):
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
                  num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
                  teacher_flip: bool = False, mirror_augment: float = 0.0, world_rotation: float = 0.0,
-                 azimuth_resolution: float = 1.0 / 400.0, **kwargs):
+                 azimuth_resolution: float = 1.0 / 400.0, direction_weight: float = 1.0, **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -252,9 +256,12 @@ class DistillationModel(keras.Model):
         if not 0.0 <= float(world_rotation) < math.pi / 2:
             raise ValueError(f"world_rotation must be in [0, pi/2) rad, got {world_rotation!r}")
         self.world_rotation = float(world_rotation)  # +- max turn of a training frame's scene (ours)
+        if not float(direction_weight) >= 0.0:
+            raise ValueError(f"direction_weight must be >= 0, got {direction_weight!r}")
+        self.direction_weight = float(direction_weight)  # the cue head's own front / back loss (ours)
         self.azimuth_resolution = float(azimuth_resolution)  # rad per map column (xyz_map.h_res)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
-        self.trackers = {name: keras.metrics.Mean(name=name) for name in LOSS_NAMES}
+        self.trackers = {name: keras.metrics.Mean(name=name) for name in self._loss_names()}
         self.positives_tracker = keras.metrics.Mean(name="positives")
         self.built = True  # sub-models are built; BackupAndRestore needs a built model
 
@@ -272,7 +279,7 @@ class DistillationModel(keras.Model):
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
                    num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip,
                    mirror_augment=d.mirror_augment, world_rotation=d.world_rotation,
-                   azimuth_resolution=cfg.xyz_map.h_res)
+                   azimuth_resolution=cfg.xyz_map.h_res, direction_weight=d.direction_weight)
 
     # ------------------------------------------------------------------ keras API
 
@@ -298,7 +305,8 @@ class DistillationModel(keras.Model):
             "rotation_variance": self.rotation_variance, "num_positives": self.num_positives,
             "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
             "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment,
-            "world_rotation": self.world_rotation, "azimuth_resolution": self.azimuth_resolution})
+            "world_rotation": self.world_rotation, "azimuth_resolution": self.azimuth_resolution,
+            "direction_weight": self.direction_weight})
         return config
 
     @classmethod
@@ -400,8 +408,21 @@ class DistillationModel(keras.Model):
         l2 = losses.l2_penalty(self.student.trainable_variables, self.l2)
         total = self.class_weight * cls + self.rotation_weight * rot + self.mask_weight * msk + l2
         positives = ops.sum(sel[:, : self.num_positives]) / ops.cast(b, "float32")  # per frame
-        return {"loss": total, "class_loss": cls, "rotation_loss": rot, "mask_loss": msk, "l2_loss": l2,
-                "positives": positives}
+        terms = {"loss": total, "class_loss": cls, "rotation_loss": rot, "mask_loss": msk, "l2_loss": l2,
+                 "positives": positives}
+        if "direction_logit" in out:  # student.cue_head (ours): front / back as a classifier of its own
+            # the teacher's heading as a camera rotation_y at the box, mirrored / turned with the scene
+            heading = losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+            if mirrored is not None:
+                heading = ops.where(mirrored, math.pi - heading, heading)
+            if turned is not None:
+                heading = heading - turned
+            # both as velodyne headings (-ry - pi/2), the axis pointed away from the sensor as the model does
+            direction = losses.direction_loss(out["direction_logit"], -heading - 0.5 * math.pi,
+                                              away_heading(axes, student_centers), weight, counted)
+            terms[DIRECTION_LOSS] = direction
+            terms["loss"] = total + self.direction_weight * direction
+        return terms
 
     def _mirror_some(self, student_map, map_boxes, centers_velo, box_indices, frames):
         """Mirror each frame with probability `mirror_augment` (seeded hash per step and frame):
@@ -437,8 +458,11 @@ class DistillationModel(keras.Model):
             raise ValueError("world_rotation: the student's map holds only one of the velodyne x, y channels")
         return None
 
+    def _loss_names(self) -> tuple:
+        return LOSS_NAMES + ((DIRECTION_LOSS,) if getattr(self.student, "cue_head", False) else ())
+
     def _update_metrics(self, terms):
-        for name in LOSS_NAMES:
+        for name in self._loss_names():
             self.trackers[name].update_state(terms[name])
         self.positives_tracker.update_state(terms["positives"])
         logs = {m.name: m.result() for m in self.metrics}

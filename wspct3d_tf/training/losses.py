@@ -133,6 +133,26 @@ def rotation_loss(rotation_prob, teacher_angle, weight, valid, variance: float =
     return _weighted_mean(ce, weight, valid)
 
 
+def direction_loss(direction_logit, teacher_heading, axis_heading, weight, valid):
+    """The cue head's front / back loss (`distill.direction_weight`, ours): the binary cross-entropy of
+    sigmoid(logit) against whether the teacher's heading lies within 90 degrees of the proposal's axis
+    pointed away from the sensor, s'-weighted like the rotation loss. A linear direction unit gets the
+    gradient of a classifier instead of the share the folded bins pass on.
+
+    Args:
+        direction_logit: [N] or [N, 1] the logit that the car faces along the axis pointed away.
+        teacher_heading, axis_heading: [N] headings (radians) in one frame.
+        weight: [N] per-proposal weight (s').
+        valid: [N] bool/0-1.
+
+    Returns:
+        scalar float32: the s'-weighted sum over valid proposals / their count.
+    """
+    logit = ops.reshape(ops.cast(direction_logit, "float32"), (-1,))
+    away = ops.cast(ops.cos(ops.cast(teacher_heading, "float32") - ops.cast(axis_heading, "float32")) > 0, "float32")
+    return _weighted_mean(binary_cross_entropy(ops.sigmoid(logit), away), weight, valid)
+
+
 def mask_loss(mask_prob, mask_target, weight, valid):
     """Per-cell cross-entropy of the student mask against points-inside-box, weighted by s'.
 

@@ -386,6 +386,24 @@ def _train_geometry(what: str, dataset: KittiDataset, cache: Path, frame_id: str
     return _GEOMETRY_MEMO[key]
 
 
+def train_cue_statistics(dataset: KittiDataset, cache: Path, cfg: Config, module: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and scale [CUE_SIZE] of the training proposals' cues that hold returns (flag 1),
+    the flag's own 0 and 1: what a cue-head student's `CueStandardize` reads (label-free; the cues are
+    memoised, so the training that follows reads them again for free)."""
+    rows = []
+    for fid in dataset.frame_ids:
+        props = frame_train_proposals(cache, cfg, module, fid)
+        if len(props):
+            cues = _train_geometry("direction_cues", dataset, cache, fid, cfg, module, load_xyz_map(cache, fid, cfg), props)
+            rows.append(cues[cues[:, -1] > 0])
+    held = np.concatenate(rows) if rows else np.zeros((0, CUE_SIZE), np.float32)
+    mean, scale = np.zeros(CUE_SIZE, np.float32), np.ones(CUE_SIZE, np.float32)
+    if len(held) >= 2:
+        mean[:-1] = held[:, :-1].mean(0)
+        scale[:-1] = np.maximum(held[:, :-1].std(0), 1e-3)  # a feature constant over the split stays as it is
+    return mean, scale
+
+
 def example_signature(cfg: Config, teacher_mode: str = "cached") -> dict:
     """tf.TensorSpec of each field of `frame_example` (fixed shapes, no retracing)."""
     a = cfg.distill.max_anchors

@@ -32,7 +32,7 @@ from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import CheckpointError, ConfigError
 from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, ResumableBackup, make_eval_callback
 from wspct3d_tf.training.distill_model import DistillationModel
-from wspct3d_tf.training.pipeline import cache_dir_for, precompute_teacher_targets
+from wspct3d_tf.training.pipeline import cache_dir_for, precompute_teacher_targets, train_cue_statistics
 from wspct3d_tf.training.precision import compile_distillation, resolve_for_xla, student_policy
 from wspct3d_tf.training.train_cache import make_cached_train_dataset
 
@@ -169,6 +169,17 @@ def save_student(student: keras.Model, path: str | Path) -> Path:
     return path
 
 
+def set_cue_statistics(student: keras.Model, dataset, cache: Path, cfg: Config, module: str) -> bool:
+    """A cue-head student's cue standardised over this training split's proposals (`CueStandardize`);
+    False where the student has none. A resumed run's backup restores the same weights afterwards."""
+    try:
+        layer = student.get_layer("cue_standardize")
+    except ValueError:
+        return False
+    layer.set_statistics(*train_cue_statistics(dataset, cache, cfg, module))
+    return True
+
+
 def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str | Path | None = None,
                   cache_dir: str | Path | None = None, strategy="default", steps: int | None = None,
                   epochs: int | None = None, student: keras.Model | None = None,
@@ -217,6 +228,7 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
             resolve_for_xla(cfg)  # XLA: "gather" crops (no CropAndResize kernel in XLA)
             with student_policy(cfg.performance.precision):  # dtype policy before the student is built
                 student = student_builder() if student_builder is not None else build_student_model(cfg)
+        set_cue_statistics(student, dataset, cache, cfg, module)
         model = DistillationModel.from_cfg(student, cfg, teacher=teacher_model if online else None)
         n_epochs, spe = plan_epochs(cfg, steps, epochs)
         compile_distillation(model, cfg, n_epochs * spe)  # optimizer (loss-scaled if mixed_float16), XLA, ...
