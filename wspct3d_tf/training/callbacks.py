@@ -141,7 +141,7 @@ class ProgressLogger(keras.callbacks.Callback):
         done = max(step - self.first_step, 1)
         eta = elapsed / done * max(total - step, 0)
         vals = " ".join(f"{k}={float(v):.4g}" for k, v in (logs or {}).items()
-                        if k in ("loss", "class_loss", "rotation_loss", "mask_loss", "learning_rate")
+                        if k in ("loss", "class_loss", "rotation_loss", "mask_loss", "direction_loss", "learning_rate")
                         or (k.startswith("val_ap_") and "_3d_" in k and k.endswith("moderate")))
         self.stream.write(f"{prefix} step {step}/{total} {vals} ({elapsed:.0f}s, eta {eta:.0f}s)\n")
         self.stream.flush()

@@ -62,8 +62,8 @@ import tensorflow as tf
 from keras import ops
 
 from wspct3d_tf.geometry.boxes import Box3D
-from wspct3d_tf.models.student_layers import (away_heading, mirror_bottom_centers, mirror_map_boxes, mirror_maps, nearest_crop,
-                                              rotate_bottom_centers, rotate_maps, shift_map_boxes,
+from wspct3d_tf.models.student_layers import (away_heading, mirror_bottom_centers, mirror_map_boxes, mirror_maps,
+                                              nearest_crop, rotate_bottom_centers, rotate_maps, shift_map_boxes,
                                               student_rotation_frame)
 from wspct3d_tf.models.student import student_feed
 from wspct3d_tf.models.teacher import teacher_forward, wrap_angle_tf

@@ -394,7 +394,8 @@ def train_cue_statistics(dataset: KittiDataset, cache: Path, cfg: Config, module
     for fid in dataset.frame_ids:
         props = frame_train_proposals(cache, cfg, module, fid)
         if len(props):
-            cues = _train_geometry("direction_cues", dataset, cache, fid, cfg, module, load_xyz_map(cache, fid, cfg), props)
+            xyz = load_xyz_map(cache, fid, cfg)
+            cues = _train_geometry("direction_cues", dataset, cache, fid, cfg, module, xyz, props)
             rows.append(cues[cues[:, -1] > 0])
     held = np.concatenate(rows) if rows else np.zeros((0, CUE_SIZE), np.float32)
     mean, scale = np.zeros(CUE_SIZE, np.float32), np.ones(CUE_SIZE, np.float32)
