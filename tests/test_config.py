@@ -118,6 +118,23 @@ def test_crop_jitter_must_be_a_share_below_one_half():
             load_config("variant5", {"distill.crop_jitter": bad})
 
 
+def test_proposal_axis_is_checked_and_box_needs_boxes_with_a_yaw():
+    """`student.proposal_axis`: a known name; "box" refuses VS3D's unaligned all-anchor training / test
+    anchors of a UPM student (yaw 0), "geometric" takes them."""
+    on = {"student.crop_frame": "proposal"}
+    assert load_config("variant5", on).student.proposal_axis == "box"  # UVPM's proposals carry UPM's yaw
+    with pytest.raises(ConfigError, match="student.proposal_axis must be one of"):
+        load_config("variant5", {**on, "student.proposal_axis": "teacher"})
+    with pytest.raises(ConfigError, match="unaligned"):
+        load_config("variant4", on)  # UPM, distill.train_anchors "all"
+    assert load_config("variant4", {**on, "student.proposal_axis": "geometric"}).student.proposal_axis == "geometric"
+    both = {**on, "distill.train_anchors": "proposals", "distill.detect_anchors": "proposals"}
+    assert load_config("variant4", both).student.proposal_axis == "box"
+    with pytest.raises(ConfigError, match="unaligned"):
+        load_config("variant4", {**on, "distill.train_anchors": "proposals"})  # the test anchors still "all"
+    assert load_config("variant4").student.proposal_axis == "box"  # unused with the velodyne crop frame
+
+
 def test_uvpm_candidate_and_rotation_names_are_checked_at_load():
     assert load_config("variant5", {"uvpm.candidates": "clusters"}).uvpm.candidates == "clusters"
     assert load_config("variant5", {"uvpm.candidates": "anchors"}).uvpm.candidates == "anchors"

@@ -391,7 +391,7 @@ def test_detector_feeds_a_student_the_axes_and_cues_of_its_proposals(synthetic_r
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
                                    "student.crop_frame": "proposal", "student.map_roi": False,
-                                   "student.direction_cue": True})
+                                   "student.direction_cue": True, "student.proposal_axis": "geometric"})  # VS3D's anchors: no yaw
     keras.utils.set_random_seed(0)
     student = build_student(cfg.student, (64, 512, 5))
     ds = KittiDataset(synthetic_root, split="val")

@@ -22,6 +22,7 @@ def test_proposal_cues_are_the_features_of_the_returns_along_the_geometric_axis(
     assert CUE_SIZE == dc.CUE_SIZE == len(dc.FEATURE_NAMES) + dc.PROFILE_SIZE + 1
     cfg = Config()
     cfg.student.cue_points = source
+    cfg.student.proposal_axis = "geometric"  # measured on the map, whatever the box's own yaw
     ds = KittiDataset(synthetic_root, split="train")
     fid = ds.frame_ids[0]
     calib = ds.calib(fid)
@@ -51,6 +52,35 @@ def test_proposal_cues_are_the_features_of_the_returns_along_the_geometric_axis(
     spun[:, 6] += np.array([np.pi, 1.0, -2.0, 0.5])
     np.testing.assert_allclose(dc.proposal_cues(xyz, calib, spun, cfg, points=points), cues, atol=1e-5)
     assert dc.proposal_cues(xyz, calib, np.zeros((0, 7)), cfg, points=points).shape == (0, dc.CUE_SIZE)
+
+
+def test_box_axis_is_the_boxes_own_yaw_modulo_a_half_turn(synthetic_root):
+    """`student.proposal_axis: box` (the default): the axis is the box's rotation_y folded into [-pi/2, pi/2),
+    so a half turn of the box changes neither the axes nor the cue and a quarter turn changes both; the cue is
+    the returns' features in the box turned to that axis."""
+    cfg = Config()
+    assert cfg.student.proposal_axis == "box"
+    ds = KittiDataset(synthetic_root, split="train")
+    fid = ds.frame_ids[0]
+    calib, points = ds.calib(fid), ds.points(fid)
+    xyz = build_xyz_map(points, cfg.xyz_map)
+    boxes = ds.labels(fid).boxes3d()[:3].copy()
+    boxes[:, 6] = [0.3, 2.0, -1.9]
+    np.testing.assert_allclose(proposal_axes(xyz, calib, boxes, cfg), [0.3, 2.0 - np.pi, -1.9 + np.pi], atol=1e-6)
+    cues = dc.proposal_cues(xyz, calib, boxes, cfg, points=points)
+    returns = calib.velo_to_rect_points(points[:, :3])
+    turned = boxes.copy()
+    turned[:, 6] = [0.3, 2.0 - np.pi, -1.9 + np.pi]
+    held = [k for k in range(len(boxes)) if dc.cue_features(returns, turned[k]) is not None]
+    assert held  # at least one labelled object holds enough returns
+    for k in held:
+        np.testing.assert_allclose(cues[k, :-1], dc.cue_features(returns, turned[k]), atol=1e-5)
+    half = boxes.copy()
+    half[:, 6] += np.pi
+    np.testing.assert_allclose(dc.proposal_cues(xyz, calib, half, cfg, points=points), cues, atol=1e-5)
+    quarter = boxes.copy()
+    quarter[:, 6] += np.pi / 2
+    assert not np.allclose(dc.proposal_cues(xyz, calib, quarter, cfg, points=points)[held], cues[held], atol=1e-3)
 
 
 def test_lidar_cues_need_the_points_and_differ_from_the_maps(synthetic_root):

@@ -508,7 +508,7 @@ def _proposal_frame_model(cfg_over: dict, num: int = 6):
 
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
-                                   "student.crop_frame": "proposal", "student.map_roi": False,
+                                   "student.crop_frame": "proposal", "student.map_roi": False, "student.proposal_axis": "geometric",
                                    "student.attention_dropout": 0.0,  # training-mode losses, compared exactly
                                    "distill.num_positives": num, "distill.num_negatives": num, **cfg_over})
     keras.utils.set_random_seed(0)
@@ -587,6 +587,7 @@ def test_frame_example_carries_the_proposal_axes_and_cues_a_student_takes(tmp_pa
     assert "proposal_axes" not in plain and "proposal_axes" not in example_signature(cfg)
     assert "direction_cues" not in plain and "direction_cues" not in example_signature(cfg)
     cfg.student.crop_frame = "proposal"
+    cfg.student.proposal_axis = "geometric"  # read off the frame's points
     cfg.student.direction_cue = True
     precompute_teacher_targets(tiny_teacher(8), ds, cache, cfg, "upm", show_progress=False)
     ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
@@ -602,6 +603,10 @@ def test_frame_example_carries_the_proposal_axes_and_cues_a_student_takes(tmp_pa
     assert ex["direction_cues"][:n, -1].sum() >= 1 and np.all(ex["direction_cues"][n:] == 0)
     assert np.all(ex["proposal_axes"][n:] == 0)
     assert ex["proposal_axes"].dtype == np.float32
+    cfg.student.proposal_axis = "box"  # the boxes' own yaw, modulo pi (not the memoised geometric axes)
+    ex = frame_example(ds, cache, ds.frame_ids[0], cfg, "upm")
+    np.testing.assert_allclose(ex["proposal_axes"][:n], (cars[:, 6] + np.pi / 2) % np.pi - np.pi / 2, atol=1e-6)
+    assert np.abs(ex["proposal_axes"][:n] - want).max() > 1e-3  # the two rules differ on these boxes
 
 
 def test_cue_head_direction_loss_is_the_teachers_front_back_about_the_axis(rng):
@@ -647,6 +652,44 @@ def test_cue_head_direction_loss_is_the_teachers_front_back_about_the_axis(rng):
     assert "direction_loss" not in _proposal_frame_model({}).compute_losses(tensors)
 
 
+def test_axis_rotation_target_is_the_teachers_heading_on_the_proposal_axis(rng):
+    """`distill.rotation_target: axis` (ours): the rotation target is the proposal's axis pointed within 90
+    degrees of the teacher's heading (before any mirror); the losses are the plain model's on the batch with
+    that viewpoint in place of the teacher's, except the mask, whose target keeps the teacher's box; other
+    than the teacher's target, the rotation loss differs."""
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.errors import ConfigError
+    from wspct3d_tf.geometry.angles import local_to_rotation_y, rotation_y_to_local
+
+    batch = synthetic_batch(rng, frames=2, anchors=12)
+    batch["proposal_axes"] = rng.uniform(-1.6, 1.6, size=(2, 12)).astype(np.float32)
+    boxes, vp = batch["boxes"], batch["teacher_viewpoint"]
+    ry = local_to_rotation_y(vp, boxes[..., 0], boxes[..., 2])
+    axis = batch["proposal_axes"].astype(np.float64)
+    pointed = np.where(np.cos(ry - axis) >= 0, axis, axis + np.pi)
+    snapped = dict(batch, teacher_viewpoint=np.angle(np.exp(1j * rotation_y_to_local(
+        pointed, boxes[..., 0], boxes[..., 2]))).astype(np.float32))
+    assert np.abs(np.cos(ry - pointed)).min() > 0 and np.any(np.abs(np.angle(np.exp(1j * (ry - pointed)))) > 0.3)
+    model = _proposal_frame_model({"distill.rotation_target": "axis"}, num=20)
+    plain = _proposal_frame_model({}, num=20)
+    plain.student.set_weights(model.student.get_weights())
+    got = model.compute_losses({k: tf.constant(v) for k, v in batch.items()})
+    want = plain.compute_losses({k: tf.constant(v) for k, v in snapped.items()})
+    teacher = plain.compute_losses({k: tf.constant(v) for k, v in batch.items()})
+    for name in ("class_loss", "rotation_loss", "l2_loss"):
+        assert float(got[name]) == pytest.approx(float(want[name]), rel=1e-4, abs=1e-7), name
+    assert float(got["mask_loss"]) == pytest.approx(float(teacher["mask_loss"]), rel=1e-5)
+    assert abs(float(got["rotation_loss"]) - float(teacher["rotation_loss"])) > 1e-5
+    mirror = _proposal_frame_model({"distill.rotation_target": "axis", "distill.mirror_augment": 1.0}, num=20)
+    mirror.student.set_weights(model.student.get_weights())
+    hand = _mirrored_batch(snapped)
+    hand["proposal_axes"] = tf.constant((np.pi - batch["proposal_axes"]).astype(np.float32))
+    assert float(mirror.compute_losses({k: tf.constant(v) for k, v in batch.items()}, training=True)["rotation_loss"]) \
+        == pytest.approx(float(plain.compute_losses(hand, training=True)["rotation_loss"]), rel=1e-4)
+    with pytest.raises(ConfigError, match="rotation_target"):
+        load_config("variant5", {"distill.rotation_target": "axis"})  # no proposal axes with the velodyne frame
+
+
 def test_cue_statistics_are_the_training_proposals_cues(tmp_path, synthetic_root):
     """A cue-head student's `CueStandardize` is set from the training split's proposals' cues that hold
     returns (label-free): their per-feature mean and std, the flag's 0 and 1; a student without the layer
@@ -664,7 +707,8 @@ def test_cue_statistics_are_the_training_proposals_cues(tmp_path, synthetic_root
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
                                    "student.crop_frame": "proposal", "student.direction_cue": True,
-                                   "student.cue_head": True, "distill.train_anchors": "proposals"})
+                                   "student.cue_head": True, "distill.train_anchors": "proposals",
+                                   "distill.detect_anchors": "proposals"})
     ds = KittiDataset(synthetic_root, split="train")
     fc, rows = FrameCache(tmp_path / "cache"), []
     for fid in ds.frame_ids:  # proposals on each frame's labelled objects (a test, not training)

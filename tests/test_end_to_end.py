@@ -259,16 +259,18 @@ def test_end_to_end_export_refuses_uvpm(tmp_path):
 
 
 @pytest.mark.large
-def test_a_proposal_frame_student_gets_the_python_detectors_axes_and_yaw(kitti_sample):
-    """A `crop_frame: proposal` student (ours): the graph measures each proposal's geometric axis itself and
-    feeds it to the student; its detections' yaw and score match the Python detector's, which measures the
-    axes with `proposals.rotation.proposal_axes`."""
+@pytest.mark.parametrize("axis", ["box", "geometric"])
+def test_a_proposal_frame_student_gets_the_python_detectors_axes_and_yaw(kitti_sample, axis):
+    """A `crop_frame: proposal` student (ours): the graph takes each proposal's axis itself (its box's yaw, or
+    the geometric axis it measures) and feeds it to the student; its detections' yaw and score match the
+    Python detector's, which takes the axes with `proposals.rotation.proposal_axes`."""
     from wspct3d_tf.config import load_config
     from wspct3d_tf.models.factory import build_student
 
     over = {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4, "student.sa_channels": 8,
             "student.fc_units": 16, "student.map_filters": [8, 8], "student.crop_frame": "proposal",
-            "student.proposals": "upm", "distill.detect_anchors": "proposals", "distill.train_anchors": "proposals"}
+            "student.proposals": "upm", "distill.detect_anchors": "proposals", "distill.train_anchors": "proposals",
+            "student.proposal_axis": axis}
     cfg = load_config("variant4", over)
     keras.utils.set_random_seed(2)
     student = build_student(cfg.student, (64, 512, 5))

@@ -100,7 +100,7 @@ def test_a_student_with_extra_inputs_exports_them(tmp_path, extras):
     cfg = load_config("variant4", {"student.crop_size": 32, "student.sa_grid": 8, "student.mask_size": 4,
                                    "student.sa_channels": 8, "student.fc_units": 16, "student.map_filters": [8, 8],
                                    "student.crop_frame": "proposal" if "proposal_axes" in extras else "velodyne",
-                                   "student.direction_cue": "direction_cues" in extras})
+                                   "student.direction_cue": "direction_cues" in extras, "student.proposal_axis": "geometric"})
     keras.utils.set_random_seed(0)
     model = build_student(cfg.student, MAP_SHAPE)
     path = tmp_path / "student.keras"

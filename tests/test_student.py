@@ -414,7 +414,7 @@ def test_crop_frame_proposal_student_reads_the_axes_and_predicts_relative_to_the
     rng = np.random.default_rng(3)
     inp = dict(batch, proposal_axes=rng.uniform(-3, 3, N).astype(np.float32))
     inp["bottom_centers"] = np.abs(np.asarray(inp["bottom_centers"])).astype(np.float32)
-    over = {**TINY, "student.crop_frame": "proposal", "student.map_roi": False}
+    over = {**TINY, "student.crop_frame": "proposal", "student.map_roi": False, "student.proposal_axis": "geometric"}
     keras.utils.set_random_seed(0)
     models = {f: build_student(load_config("variant4", {**over, "student.rotation_frame": f}).student, MAP_SHAPE)
               for f in ("rotation_y", "local")}
@@ -475,7 +475,8 @@ def test_cue_head_student_takes_its_direction_from_the_cue_alone(batch, tmp_path
     rng = np.random.default_rng(7)
     inp = dict(batch, proposal_axes=rng.uniform(-3, 3, N).astype(np.float32),
                direction_cues=rng.normal(size=(N, CUE_SIZE)).astype(np.float32))
-    over = {**TINY, "student.crop_frame": "proposal", "student.direction_cue": True, "student.cue_head": True}
+    over = {**TINY, "student.crop_frame": "proposal", "student.direction_cue": True, "student.cue_head": True,
+            "student.proposal_axis": "geometric"}  # variant 4's unaligned anchors have no yaw
     keras.utils.set_random_seed(0)
     model = build_student(load_config("variant4", over).student, MAP_SHAPE)
     fold = keras.Model(model.input, model.get_layer("cue_fold").output)

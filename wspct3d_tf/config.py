@@ -24,6 +24,8 @@ from wspct3d_tf.errors import ConfigError
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 CUE_POINTS = ("lidar", "map")  # the returns of the student's front / back cue (StudentConfig.cue_points)
 CROP_FRAMES = ("velodyne", "ray", "proposal")  # the axes of the student's centred crop x, y (StudentConfig.crop_frame)
+ROTATION_TARGETS = ("teacher", "axis")  # the student's rotation target (DistillConfig.rotation_target)
+PROPOSAL_AXES = ("box", "geometric")  # what the "proposal" crop frame's axis is (StudentConfig.proposal_axis)
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
 
@@ -227,6 +229,10 @@ class StudentConfig:
     # ^ second stage): x, y in the proposal's geometric axis pointed away from the sensor (UPM's GeometricRotation
     # ^ at the bottom centre, a new student input), the rotation bins predicted relative to that axis and turned
     # ^ back into rotation_frame inside the model
+    proposal_axis: str = "box"            # crop_frame "proposal" only: its axis, modulo pi: "box" (the proposal box's
+    # ^ own rotation_y, UPM's rotation alignment; 2.1 deg median off the val cars' axis, 15 at the 90th percentile)
+    # ^ or "geometric" (GeometricRotation again at the box's bottom centre: 4.0 deg median, but a quarter turn
+    # ^ off for about one val car in five; docs/results.md, twenty-fourth session)
     direction_cue: bool = False           # variants 1-5: the proposal's front / back cue (ours, a probe; off = the
     # ^ paper): 28 numbers of its returns along its geometric axis (where they and the cabin's lie, their profile,
     # ^ proposals/direction_cue.py; label-free, a new student input) join the fused features before the FC heads
@@ -248,6 +254,9 @@ class DistillConfig:
     mask_weight: float = 2.0
     direction_weight: float = 1.0         # students with student.cue_head only (ours): its direction logit's own
     # ^ loss, BCE against the teacher's front / back about the proposal's axis, x s' (0 = the folded bins' share alone)
+    rotation_target: str = "teacher"      # "teacher" (VS3D): the teacher's viewpoint; "axis" (ours; students with
+    # ^ crop_frame "proposal"): the proposal's axis (student.proposal_axis) pointed to the teacher's side of it, so
+    # ^ the student learns the teacher's front / back, not its axis error (13-16 deg median against the box's 3)
     l2: float = 1e-5                      # x sum(w^2) / 2 over all student variables (VS3D tf.nn.l2_loss)
     rotation_loss: str = "vs3d"           # "vs3d": mean over bins of element-wise BCE vs exp(-d^2 / var), x s'
     # ^ (VS3D build_loss); "categorical": summed CE vs exp(-d^2 / (2 var)) (ours before issue 13, ~12x heavier)
@@ -436,6 +445,9 @@ class Config:
         if not s.map_roi and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.map_roi false is for variants 1-5; VS3D's student (variant 0) "
                               "always reads its map features")
+        if s.proposal_axis not in PROPOSAL_AXES:
+            raise ConfigError(f"{source}: student.proposal_axis must be one of {list(PROPOSAL_AXES)}, "
+                              f"got {s.proposal_axis!r}")
         if s.direction_cue and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.direction_cue is for variants 1-5; VS3D's student (variant 0) "
                               "has no cue input")
@@ -468,12 +480,23 @@ class Config:
                                     ("rotation_source", self.uvpm.rotation_source, ("geometric", "head"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: uvpm.{key} must be one of {list(allowed)}, got {value!r}")
+        if (s.crop_frame == "proposal" and s.proposal_axis == "box" and s.proposals == "upm"
+                and "all" in (d.train_anchors, d.detect_anchors)):
+            raise ConfigError(f"{source}: student.proposal_axis 'box' needs boxes with a yaw, and VS3D's anchors "
+                              "(distill.train_anchors / detect_anchors 'all', UPM) are unaligned at yaw 0: set "
+                              "student.proposal_axis geometric, or both anchor settings to 'proposals'")
         if d.teacher_stages not in (1, 2):
             raise ConfigError(f"{source}: distill.teacher_stages must be 1 or 2, got {d.teacher_stages}")
         if not 0.0 <= float(d.mirror_augment) <= 1.0:
             raise ConfigError(f"{source}: distill.mirror_augment must be in [0, 1], got {d.mirror_augment}")
         if not 0.0 <= float(d.world_rotation) < math.pi / 2:
             raise ConfigError(f"{source}: distill.world_rotation must be in [0, pi/2) rad, got {d.world_rotation}")
+        if d.rotation_target not in ROTATION_TARGETS:
+            raise ConfigError(f"{source}: distill.rotation_target must be one of {list(ROTATION_TARGETS)}, "
+                              f"got {d.rotation_target!r}")
+        if d.rotation_target == "axis" and s.crop_frame != "proposal":
+            raise ConfigError(f"{source}: distill.rotation_target 'axis' needs student.crop_frame 'proposal' (the "
+                              "student's proposal axes)")
         if not float(d.direction_weight) >= 0.0:
             raise ConfigError(f"{source}: distill.direction_weight must be >= 0, got {d.direction_weight}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:

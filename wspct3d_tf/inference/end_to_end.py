@@ -56,6 +56,7 @@ import tensorflow as tf
 from wspct3d_tf.config import Config
 from wspct3d_tf.models.student import student_feed, takes_direction_cues, takes_proposal_axes
 from wspct3d_tf.models.student_layers import decode_rotation, student_rotation_frame
+from wspct3d_tf.proposals.rotation import axis_of_yaw
 from wspct3d_tf.proposals.xyz_layer import XYZMapEncoder
 from wspct3d_tf.proposals.xyz_map import channel_index, xyz_channel_indices
 
@@ -270,6 +271,7 @@ class EndToEndDetector(tf.Module):
         self.fallback_height = float(cfg.plane.fallback_height)
         self.rotation_decode = cfg.distill.rotation_decode  # as Detector (VS3D's circular mean by default)
         self.rotation_frame = student_rotation_frame(student)  # the bins' yaw: rotation_y (VS3D) or local
+        self.proposal_axis = cfg.student.proposal_axis  # a crop_frame "proposal" student's axis
         self.encoder = XYZMapEncoder.from_map_config(cfg.xyz_map)
         u = cfg.upm
         gx = np.arange(u.x_range[0], u.x_range[1] - 1e-9, u.grid_step)
@@ -523,7 +525,8 @@ class EndToEndDetector(tf.Module):
         if takes_proposal_axes(self.student):
             if frame is None:
                 raise ValueError("student_outputs: this student takes the proposals' axes; give the frame")
-            geo = self.geometric_rotation(frame, tf.cast(props["boxes"], F64))
+            b = tf.cast(props["boxes"], F64)  # proposals.rotation.proposal_axes
+            geo = axis_of_yaw(b[:, 6]) if self.proposal_axis == "box" else self.geometric_rotation(frame, b)
             axes = tf.concat([tf.cast(geo, F32), tf.zeros([1], F32)], 0)
         out = self.student(student_feed(self.student, xyz_map[None], boxes, tf.zeros([tf.shape(boxes)[0]], tf.int32),
                                         centers, axes), training=False)

@@ -90,7 +90,7 @@ class GeometricRotation:
         along_a = np.where(side_visible, long_a, ~long_a)
         ry = np.where(along_a, r0, r0 + np.pi / 2)
         ry = np.where(use.any(1), ry, cfg.default_rotation_y)
-        return (ry + np.pi / 2) % np.pi - np.pi / 2
+        return axis_of_yaw(ry)
 
     def __call__(self, image, image_boxes, boxes) -> np.ndarray:
         b = np.asarray(boxes, np.float64).reshape(-1, 7)
@@ -98,15 +98,27 @@ class GeometricRotation:
 
 
 def proposal_axes(xyz_map: np.ndarray, calib, boxes: np.ndarray, cfg, frame: FrameMap | None = None) -> np.ndarray:
-    """[P] float32 the student's `proposal_axes` (`crop_frame: proposal`, ours): the length axis
-    of the points at each box's bottom centre as a camera rotation_y modulo pi
-    (`GeometricRotation`; label-free, the same rule in training and at test).
+    """[P] float32 the student's `proposal_axes` (`crop_frame: proposal`, ours): each proposal's
+    length axis as a camera rotation_y in [-pi/2, pi/2) (modulo pi; label-free, the same rule in
+    training and at test).
+
+    `cfg.student.proposal_axis` "box": the box's own rotation_y (UPM's rotation alignment fitted it
+    to the points); "geometric": `GeometricRotation` again at the box's bottom centre, its square
+    crop a car's length wide (no fit: a quarter turn off where the spread of a partly seen car's
+    points misleads it).
 
     Args:
         xyz_map: [H, W, C] the frame's stored XYZ map; calib: its `Calibration`;
-        boxes: [P, 7] camera-frame boxes (only their bottom centres are read);
+        boxes: [P, 7] camera-frame boxes;
         cfg: the full `Config`; frame: a `FrameMap` of this map already built, if any.
     """
+    if cfg.student.proposal_axis == "box":
+        return axis_of_yaw(np.asarray(boxes, np.float64).reshape(-1, 7)[:, Box3D.RY]).astype(np.float32)
     if frame is None:
         frame = FrameMap(xyz_map, calib, cfg.xyz_map, cfg.upm.normal_col_offset, cfg.upm.normal_max_jump)
     return GeometricRotation(frame, cfg.upm).rotation_y(boxes).astype(np.float32)
+
+
+def axis_of_yaw(ry):
+    """rotation_y -> the same axis in [-pi/2, pi/2) (numpy or a tensor: `%` is a floor modulo in both)."""
+    return (ry + np.pi / 2) % np.pi - np.pi / 2

@@ -37,6 +37,10 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
 8. Direction loss (`distill.direction_weight`, ours; only students with `cue_head`): their direction
    logit against whether the teacher's heading lies within 90 degrees of the proposal's axis pointed
    away from the sensor (binary cross-entropy, s'-weighted), added to the loss with that weight.
+9. Rotation target (`distill.rotation_target`, ours; "teacher" = VS3D): "axis" (students with
+   `crop_frame: proposal`) replaces the teacher's heading by the proposal's axis pointed within 90
+   degrees of it, before the mirror / turn: the student learns the teacher's front / back and the
+   proposal box's axis, not the teacher's axis error.
 
 Batch layout (what `pipeline.make_train_dataset` yields)::
 
@@ -151,6 +155,16 @@ def fill_slots(selected):
     return source, ops.cast(j < n, "float32")
 
 
+def snap_to_axis(local, axis_ry, boxes):
+    """[N] local angles (the teacher's viewpoint) -> the proposals' axes [N] (camera rotation_y, either
+    sign) pointed within 90 degrees of them, as local angles at the boxes [N, 7] (`rotation_target: axis`)."""
+    x, z = boxes[:, Box3D.X], boxes[:, Box3D.Z]
+    ry = losses.local_to_rotation_y(local, x, z)
+    axis = ops.cast(axis_ry, "float32")
+    pointed = ops.where(ops.cos(ry - axis) >= 0.0, axis, axis + math.pi)
+    return wrap_angle_tf(pointed - 0.5 * math.pi + ops.arctan2(z, x))
+
+
 def mask_target(xyz_map, xyz_channels, map_boxes, box_indices, velo_to_rect, boxes, viewpoint, mask_size: int):
     """Mask target: which cells of each box's crop hold a point inside the box (VS3D instance_mask).
 
@@ -223,7 +237,8 @@ class DistillationModel(keras.Model):
                  mask_weight: float = 2.0, l2: float = 1e-5, rotation_variance: float = 0.1,
                  num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
                  teacher_flip: bool = False, mirror_augment: float = 0.0, world_rotation: float = 0.0,
-                 azimuth_resolution: float = 1.0 / 400.0, direction_weight: float = 1.0, **kwargs):
+                 azimuth_resolution: float = 1.0 / 400.0, direction_weight: float = 1.0,
+                 rotation_target: str = "teacher", **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -259,6 +274,9 @@ class DistillationModel(keras.Model):
         if not float(direction_weight) >= 0.0:
             raise ValueError(f"direction_weight must be >= 0, got {direction_weight!r}")
         self.direction_weight = float(direction_weight)  # the cue head's own front / back loss (ours)
+        if rotation_target not in ("teacher", "axis"):
+            raise ValueError(f"rotation_target must be 'teacher' or 'axis', got {rotation_target!r}")
+        self.rotation_target = rotation_target  # "axis": the teacher's heading snapped to the proposal axis (ours)
         self.azimuth_resolution = float(azimuth_resolution)  # rad per map column (xyz_map.h_res)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in self._loss_names()}
@@ -279,7 +297,8 @@ class DistillationModel(keras.Model):
                    rotation_variance=d.rotation_variance, num_positives=d.num_positives,
                    num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip,
                    mirror_augment=d.mirror_augment, world_rotation=d.world_rotation,
-                   azimuth_resolution=cfg.xyz_map.h_res, direction_weight=d.direction_weight)
+                   azimuth_resolution=cfg.xyz_map.h_res, direction_weight=d.direction_weight,
+                   rotation_target=d.rotation_target)
 
     # ------------------------------------------------------------------ keras API
 
@@ -306,7 +325,7 @@ class DistillationModel(keras.Model):
             "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
             "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment,
             "world_rotation": self.world_rotation, "azimuth_resolution": self.azimuth_resolution,
-            "direction_weight": self.direction_weight})
+            "direction_weight": self.direction_weight, "rotation_target": self.rotation_target})
         return config
 
     @classmethod
@@ -373,9 +392,11 @@ class DistillationModel(keras.Model):
         if training and self.world_rotation > 0:  # ours: each frame's scene turned about z (module doc)
             student_map, student_boxes, student_centers, turned = self._rotate_some(
                 student_map, student_boxes, student_centers, box_indices, b)
-        axes = None
+        axes, target_vp = None, vp  # target_vp: the rotation target's local angle (the mask keeps vp)
         if "proposal_axes" in data:  # crop_frame "proposal" (ours): the axes as camera rotation_y
             axes = ops.reshape(pick(ops.expand_dims(data["proposal_axes"], -1)), (-1,))  # [N]
+            if self.rotation_target == "axis":  # ours: the teacher's heading on the (unmirrored) axis
+                target_vp = snap_to_axis(vp, axes, boxes)
             if mirrored is not None:  # a heading a is pi - a in the mirror
                 axes = ops.where(mirrored, math.pi - axes, axes)
             if turned is not None:  # rotation_y turns by minus the scene's angle
@@ -396,8 +417,8 @@ class DistillationModel(keras.Model):
                                 self.ambiguous_low, self.ambiguous_high)
         # VS3D's target is rotation_y (filt_image: local + pi/2 - atan2(z, x) at the anchor); the local
         # angle (ours, the default) learned better at the demo's 400 steps (docs/results.md, tenth session).
-        rot_target = vp if self.rotation_frame == "local" else \
-            losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+        rot_target = target_vp if self.rotation_frame == "local" else \
+            losses.local_to_rotation_y(target_vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
         if mirrored is not None:  # a heading a is pi - a in the mirror (camera and local frame alike)
             rot_target = ops.where(mirrored, math.pi - rot_target, rot_target)
         if turned is not None and self.rotation_frame != "local":  # the local angle does not turn
@@ -412,7 +433,7 @@ class DistillationModel(keras.Model):
                  "positives": positives}
         if "direction_logit" in out:  # student.cue_head (ours): front / back as a classifier of its own
             # the teacher's heading as a camera rotation_y at the box, mirrored / turned with the scene
-            heading = losses.local_to_rotation_y(vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
+            heading = losses.local_to_rotation_y(target_vp, boxes[:, Box3D.X], boxes[:, Box3D.Z])
             if mirrored is not None:
                 heading = ops.where(mirrored, math.pi - heading, heading)
             if turned is not None:

@@ -375,7 +375,8 @@ def _train_geometry(what: str, dataset: KittiDataset, cache: Path, frame_id: str
     from wspct3d_tf.proposals.rotation import proposal_axes
 
     points_of = cfg.student.cue_points if what == "direction_cues" else None  # the axes do not depend on it
-    key = (what, points_of, str(cache), module, frame_id, len(props), props.boxes[:, :3].tobytes())
+    key = (what, points_of, cfg.student.proposal_axis, str(cache), module, frame_id, len(props),
+           props.boxes.tobytes())
     if key not in _GEOMETRY_MEMO:
         calib = dataset.calib(frame_id)
         if what == "proposal_axes":
