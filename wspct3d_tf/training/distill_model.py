@@ -65,6 +65,7 @@ import keras
 import tensorflow as tf
 from keras import ops
 
+from wspct3d_tf.config import ROTATION_TARGETS
 from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.models.student_layers import (away_heading, mirror_bottom_centers, mirror_map_boxes, mirror_maps,
                                               nearest_crop, rotate_bottom_centers, rotate_maps, shift_map_boxes,
@@ -274,8 +275,8 @@ class DistillationModel(keras.Model):
         if not float(direction_weight) >= 0.0:
             raise ValueError(f"direction_weight must be >= 0, got {direction_weight!r}")
         self.direction_weight = float(direction_weight)  # the cue head's own front / back loss (ours)
-        if rotation_target not in ("teacher", "axis"):
-            raise ValueError(f"rotation_target must be 'teacher' or 'axis', got {rotation_target!r}")
+        if rotation_target not in ROTATION_TARGETS:
+            raise ValueError(f"rotation_target must be one of {ROTATION_TARGETS}, got {rotation_target!r}")
         self.rotation_target = rotation_target  # "axis": the teacher's heading snapped to the proposal axis (ours)
         self.azimuth_resolution = float(azimuth_resolution)  # rad per map column (xyz_map.h_res)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
