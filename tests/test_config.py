@@ -205,3 +205,25 @@ def test_demo_set_overrides_win_and_a_folder_resumes_only_with_its_config(tmp_pa
     _check_resume(out, demo_config(5, DemoSize(), out))  # the same config resumes
     with pytest.raises(ConfigError, match="student.crop_frame"):
         _check_resume(out, cfg)
+
+
+def test_options_of_ours_names_what_a_run_sets_away_from_the_papers_value(tmp_path):
+    """Tables list the options of ours a run sets (`format_options_of_ours`): at their listed paper /
+    VS3D values a config has none; the package defaults keep two of ours, and the demo adds its own."""
+    from wspct3d_tf.config import OPTIONS_OF_OURS, YAW_OPTIONS_OF_OURS, format_options_of_ours, options_of_ours
+    from wspct3d_tf.inference.demo import DemoSize, demo_config
+
+    assert set(YAW_OPTIONS_OF_OURS) <= set(OPTIONS_OF_OURS)
+    paper = load_config("variant5", dict(OPTIONS_OF_OURS))  # every listed value is one the config takes
+    assert options_of_ours(paper) == {}
+    assert format_options_of_ours(paper).startswith("Options of ours: none")
+    assert options_of_ours(load_config("variant5")) == {"student.rotation_frame": "local", "student.fusion": "gap"}
+    assert "student.fusion" not in options_of_ours(load_config("variant0"))  # VS3D's student has no fusion choice
+    demo = demo_config(5, DemoSize(), tmp_path, {"student.crop_frame": "proposal", "distill.rotation_target": "axis"})
+    ours = options_of_ours(demo)
+    assert ours["student.position_input"] is True and ours["distill.teacher_flip"] is True
+    assert options_of_ours(demo, YAW_OPTIONS_OF_OURS) == {"student.crop_frame": "proposal",
+                                                         "distill.rotation_target": "axis"}
+    text = format_options_of_ours(demo)
+    assert "student.crop_frame=proposal (paper / VS3D: velodyne)" in text
+    assert "student.position_input=true (paper / VS3D: false)" in text

@@ -245,6 +245,25 @@ def test_rotation_rows_paper_method_first(monkeypatch):
     cfg.distill.detect_rotation = "snapped"
     ablation.rotation_rows("v5", None, cfg, None, None, modes=("student", "snapped"))
     assert [c[1] for c in calls] == ["snapped", "student", "student"]
+    calls.clear()
+    cfg.distill.detect_rotation = "student"  # an option of ours that changes the student's yaw: not the paper's
+    cfg.student.crop_frame, cfg.distill.rotation_target = "proposal", "axis"
+    rows = ablation.rotation_rows("v5", None, cfg, None, None, modes=("student",))
+    assert "paper's method" not in rows[0].name
+    assert "options of ours: student.crop_frame=proposal, distill.rotation_target=axis" in rows[0].name
+
+
+def test_tables_carry_their_notes(tmp_path):
+    from wspct3d_tf.inference.ablation import Row, write_tables
+
+    md = write_tables([Row("r", {})], tmp_path, notes=["Options of ours in this run: a=1 (paper / VS3D: 0)."])
+    assert md.rstrip().endswith("Options of ours in this run: a=1 (paper / VS3D: 0).")
+    assert (tmp_path / "ablation.md").read_text() == md
+    assert json.loads((tmp_path / "ablation.json").read_text())["notes"] == [
+        "Options of ours in this run: a=1 (paper / VS3D: 0)."]
+    (tmp_path / "plain").mkdir()
+    write_tables([Row("r", {})], tmp_path / "plain")
+    assert "notes" not in json.loads((tmp_path / "plain" / "ablation.json").read_text())
 
 
 def test_direction_probe_fit_on_the_teacher_reads_no_labels(synthetic_root, prepared, tmp_path):

@@ -28,6 +28,21 @@ ROTATION_TARGETS = ("teacher", "axis")  # the student's rotation target (Distill
 PROPOSAL_AXES = ("box", "geometric")  # what the "proposal" crop frame's axis is (StudentConfig.proposal_axis)
 ROTATION_FRAMES = ("rotation_y", "local")  # what a student's rotation bins measure (StudentConfig.rotation_frame)
 LR_SCHEDULES = ("exponential", "cosine")  # DistillConfig.lr_schedule
+# Options of ours, each against the paper's / VS3D's value. Tables name the ones a run sets
+# (`options_of_ours`), so a reader sees what of ours a row learned with. The yaw options change what
+# the student's own yaw is (its frame, its inputs, its target): a row trained with any of them is not
+# called the paper's method.
+YAW_OPTIONS_OF_OURS = {"student.crop_frame": "velodyne", "student.direction_cue": False,
+                       "student.cue_head": False, "distill.rotation_target": "teacher"}
+OPTIONS_OF_OURS = {
+    **YAW_OPTIONS_OF_OURS,
+    "student.rotation_frame": "rotation_y", "student.fusion": "flatten", "student.position_input": False,
+    "student.map_roi": True, "distill.crop_jitter": 0.0, "distill.mirror_augment": 0.0,
+    "distill.world_rotation": 0.0, "distill.teacher_flip": False, "distill.student_flip": False,
+    "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
+    "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
+}
+_VARIANTS_1_5_ONLY = ("student.fusion",)  # VS3D's student (variant 0) has no such choice to make
 
 
 @dataclasses.dataclass
@@ -685,6 +700,35 @@ def save_config(cfg: Config, path: str | Path) -> None:
     from wspct3d_tf.utils.io import atomic_write_text
 
     atomic_write_text(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def options_of_ours(cfg: Config, keys=None) -> dict[str, Any]:
+    """{dotted key: value} of the options of ours (`keys`, default `OPTIONS_OF_OURS`) that `cfg` sets
+    away from the paper's / VS3D's value."""
+    out = {}
+    for key in keys or OPTIONS_OF_OURS:
+        if key in _VARIANTS_1_5_ONLY and cfg.student.backbone == "vs3d":
+            continue
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if value != OPTIONS_OF_OURS[key]:
+            out[key] = value
+    return out
+
+
+def value_text(value: Any) -> str:
+    """A config value as `--set KEY=VALUE` would take it (YAML: true, 0.0, local)."""
+    return yaml.safe_dump(value, default_flow_style=True).splitlines()[0]
+
+
+def format_options_of_ours(cfg: Config) -> str:
+    """One line for a table: the options of ours a run sets, each with the paper's / VS3D's value."""
+    ours = options_of_ours(cfg)
+    if not ours:
+        return "Options of ours: none (every listed option at the paper's / VS3D's value)."
+    text = ", ".join(f"{k}={value_text(v)} (paper / VS3D: {value_text(OPTIONS_OF_OURS[k])})"
+                     for k, v in ours.items())
+    return f"Options of ours in this run: {text}."
 
 
 def parse_override(text: str) -> tuple[str, Any]:

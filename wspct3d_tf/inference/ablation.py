@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wspct3d_tf.config import Config, load_config
+from wspct3d_tf.config import (YAW_OPTIONS_OF_OURS, Config, format_options_of_ours, load_config, options_of_ours,
+                               value_text)
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 
@@ -95,12 +96,16 @@ def format_table(rows: list[Row], metric: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_tables(rows: list[Row], out_dir: str | Path, metrics=("R11", "R40"), extra: dict | None = None) -> str:
-    """Write `ablation.md` and `ablation.json` (atomic); return the Markdown."""
+def write_tables(rows: list[Row], out_dir: str | Path, metrics=("R11", "R40"), extra: dict | None = None,
+                 notes=()) -> str:
+    """Write `ablation.md` and `ablation.json` (atomic); return the Markdown (`notes`: lines after the tables)."""
     out = Path(out_dir)
     md = "\n".join(format_table(rows, m) for m in metrics)
+    if notes:
+        md += "\n" + "\n\n".join(notes) + "\n"
     atomic_write_text(out / "ablation.md", md)
-    atomic_write_json(out / "ablation.json", {"rows": [dataclasses.asdict(r) for r in rows], **(extra or {})})
+    atomic_write_json(out / "ablation.json", {"rows": [dataclasses.asdict(r) for r in rows], **(extra or {}),
+                                              **({"notes": list(notes)} if notes else {})})
     return md
 
 
@@ -129,10 +134,19 @@ PAPER_DECODE = "mean"  # ... read off its bins by VS3D's circular mean (prob_to_
 DIAGNOSTIC_ROTATIONS = ("snapped", "geometric", "proposal")
 
 
-def rotation_row_label(rotation: str, decode: str) -> str:
-    """How a yaw row is named: the paper's method, our decode of the same student yaw, or diagnostic."""
+def rotation_row_label(rotation: str, decode: str, yaw_options: dict | None = None) -> str:
+    """How a yaw row is named: the paper's method, our decode of the same student yaw, or diagnostic.
+
+    `yaw_options` are the options of ours that change what the student's own yaw is
+    (`config.YAW_OPTIONS_OF_OURS` set away from VS3D's value): with any, the row is not the paper's.
+    """
     if rotation == PAPER_ROTATION:
-        return "paper's method, VS3D" if decode == PAPER_DECODE else "ours"
+        if decode != PAPER_DECODE:
+            return "ours"
+        if yaw_options:
+            return "the student's own yaw with options of ours: " + ", ".join(
+                f"{k}={value_text(v)}" for k, v in yaw_options.items())
+        return "paper's method, VS3D"
     return "diagnostic"
 
 
@@ -154,8 +168,9 @@ def rotation_rows(name: str, student, cfg: Config, val: KittiDataset, cache_dir:
         specs.insert(modes.index(PAPER_ROTATION) + 1, (PAPER_ROTATION, other))
     rows = []
     shared: dict = {}  # the student runs once per frame (and anchor mode) for all the yaw rows
+    yaw_options = options_of_ours(cfg, YAW_OPTIONS_OF_OURS)
     for k, (m, dec) in enumerate(specs):
-        label = rotation_row_label(m, dec)
+        label = rotation_row_label(m, dec, yaw_options)
         suffix = f", {dec} decode" if label == "ours" else ""
         rows.append(student_row(f"{name}, rotation {m}{suffix} ({label})", student, cfg, val,
                                 cache_dir, proposer, results_dir=results_dir if k == 0 else None, rotation=m,
@@ -247,9 +262,10 @@ def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, s
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[Row] = []
-    modules_seen = []
+    modules_seen, notes = [], []
     for v in variants:
         cfg = variant_config(v, overrides)
+        notes.append(f"Variant {v}: {format_options_of_ours(cfg)}")
         cfg.data.root = str(data_root)
         cache = cache_dir_for(cfg, data_root, cache_dir)
         run = out / f"variant{v}"
@@ -271,9 +287,9 @@ def ablate(variants, data_root: str | Path, out_dir: str | Path, teacher=None, s
                 modules_seen.append(cfg.student.proposals)
                 rows.append(proposals_row(f"raw {cfg.student.proposals.upper()} proposals", cfg, val, cache,
                                           cfg.student.proposals))
-        write_tables(rows + paper_rows(), out)  # after each variant, so a crash keeps what is done
+        write_tables(rows + paper_rows(), out, notes=notes)  # after each variant, so a crash keeps what is done
     md = write_tables(rows + paper_rows(), out, extra={"steps": steps, "variants": list(variants),
-                                                       "data_root": str(data_root)})
+                                                       "data_root": str(data_root)}, notes=notes)
     print(md)
     return rows + paper_rows()
 

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wspct3d_tf.config import Config, changed_keys, config_to_dict, load_config, save_config
+from wspct3d_tf.config import (Config, changed_keys, config_to_dict, format_options_of_ours, load_config,
+                               save_config)
 from wspct3d_tf.errors import ConfigError
 from wspct3d_tf.utils.io import atomic_write_json, atomic_write_text
 from wspct3d_tf.variants import variant_spec
@@ -286,7 +287,8 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
                                   cfg.student.proposals))
         if cfg.student.proposals != "upm":
             rows.append(proposals_row("raw UPM proposals", cfg, val, cache, "upm"))
-        md = write_tables(rows + paper_rows(), out, extra={"size": dataclasses.asdict(size), "variant": variant})
+        md = write_tables(rows + paper_rows(), out, extra={"size": dataclasses.asdict(size), "variant": variant},
+                          notes=[format_options_of_ours(cfg)])
         atomic_write_text(out / "table.md", md)
         atomic_write_text(out / "table.json", (out / "ablation.json").read_text())
         stream.write(md)
