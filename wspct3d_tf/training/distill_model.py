@@ -163,7 +163,7 @@ def snap_to_axis(local, axis_ry, boxes):
     ry = losses.local_to_rotation_y(local, x, z)
     axis = ops.cast(axis_ry, "float32")
     pointed = ops.where(ops.cos(ry - axis) >= 0.0, axis, axis + math.pi)
-    return wrap_angle_tf(pointed - 0.5 * math.pi + ops.arctan2(z, x))
+    return losses.rotation_y_to_local(pointed, x, z)
 
 
 def mask_target(xyz_map, xyz_channels, map_boxes, box_indices, velo_to_rect, boxes, viewpoint, mask_size: int):

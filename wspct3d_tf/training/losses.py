@@ -216,5 +216,12 @@ def local_to_rotation_y(local, x, z):
     return ops.mod(ry + math.pi, 2.0 * math.pi) - math.pi
 
 
+def rotation_y_to_local(rotation_y, x, z):
+    """keras.ops twin of geometry.angles.rotation_y_to_local (wrapped to [-pi, pi))."""
+    a = rotation_y - math.pi / 2 + ops.arctan2(z, x)
+    return ops.mod(a + math.pi, 2.0 * math.pi) - math.pi
+
+
 __all__ = ["ROTATION_LOSSES", "rectify_score", "binary_cross_entropy", "class_loss", "soft_bin_target", "rotation_loss",
-           "mask_loss", "l2_penalty", "inside_box_mask", "local_to_rotation_y"]
+           "mask_loss", "l2_penalty", "inside_box_mask", "local_to_rotation_y",
+           "rotation_y_to_local"]
