@@ -55,3 +55,19 @@ def test_fast_conv_round_trips_config_and_graph_mode():
         return tape.gradient(loss, layer.kernel)
 
     assert np.isfinite(grad(x).numpy()).all()
+
+
+def test_teacher_and_student_convs_take_the_fast_paths():
+    """The VS3D teacher's 3 x 3 convs and the student's RoI projection are FastConv2D on a fast path."""
+    from wspct3d_tf.models.teacher_vs3d import build_vs3d_teacher, vs3d_conv_names
+
+    teacher = build_vs3d_teacher(crop_size=32)
+    for name in vs3d_conv_names():
+        layer = teacher.get_layer(name)
+        assert isinstance(layer, FastConv2D) and layer._fast_path(layer.kernel.shape) == "same", name
+    from wspct3d_tf.models.student import StudentNet
+
+    student = StudentNet(map_shape=(16, 64, 3), crop_size=32, mask_size=8, sa_grid=4, backbone_depth=50,
+                         map_roi=True, num_sa_blocks=0)
+    layer = student.get_layer("local_roi_proj")
+    assert isinstance(layer, FastConv2D) and layer._fast_path(layer.kernel.shape) == "matmul"

@@ -215,6 +215,22 @@ def test_teacher_rotation_provider_with_flip(vs3d_teacher, rng):
                                teacher_score({k: keras.ops.convert_to_numpy(v) for k, v in ref.items()}), atol=1e-5)
 
 
+def test_teacher_rotation_provider_traces_once_over_uneven_batches(vs3d_teacher, rng):
+    """Batches of 2 over 5 boxes (the last one smaller): one traced graph, each batch's outputs
+    those of an eager call on that batch (the batch-statistics teacher normalises per batch)."""
+    image = rng.integers(0, 256, (60, 90, 3), dtype=np.uint8)
+    boxes2d = np.array([[0, 0, 40, 30], [10, 5, 80, 55], [50, 20, 89, 59], [5, 5, 30, 50], [20, 10, 60, 40]],
+                       np.float32)
+    provider = TeacherRotation(vs3d_teacher, batch_size=2, flip=True)
+    got = provider.predict(image, boxes2d)
+    assert provider._forward.experimental_get_tracing_count() == 1
+    for start in range(0, 5, 2):
+        ref = teacher_forward(vs3d_teacher, crop_proposals(image, boxes2d[start:start + 2], CROP), flip=True)
+        np.testing.assert_allclose(got["class_prob"][start:start + 2], keras.ops.convert_to_numpy(ref["class_prob"]),
+                                   atol=1e-5)
+        assert _circ_diff(got["viewpoint"][start:start + 2], keras.ops.convert_to_numpy(ref["viewpoint"])).max() < 1e-4
+
+
 # --------------------------------------------------------------------------- training
 
 def _crop_folder(root, n=12, size=CROP, seed=0):

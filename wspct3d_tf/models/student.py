@@ -84,6 +84,7 @@ import math
 
 import keras
 
+from wspct3d_tf.models.fast_conv import FastConv2D
 from wspct3d_tf.models.resnet import ResNetBackbone
 from wspct3d_tf.models.student_layers import (
     CircularMean,
@@ -313,7 +314,8 @@ class StudentNet(keras.Model):
                                name=f"resnet{backbone_depth}")(crops)  # [N, s/32, s/32, 2048]
         if map_roi:
             roi_local = RoIAlign(crop_size // 32, impl=crop_impl, name="local_roi_align")([feat, boxes, box_indices])
-            roi_local = keras.layers.Conv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
+            # 1 x 1 conv as a matmul (FastConv2D): its input gradient was 3.6 % of a demo train step
+            roi_local = FastConv2D(2048, 1, name="local_roi_proj")(roi_local)  # [N, s/32, s/32, 2048]
             local = keras.layers.Add(name="local_roi_add")([local, roi_local])
 
         # Fusion of both branches.

@@ -3,7 +3,7 @@
 Layout (VS3D `teacher/model.py`), input 64 x 64::
 
     RGB 0..255 -> gray / max                       GrayMaxNormalize      [B, 64, 64, 1]
-    conv1_1 32, conv1_2 32, pool1                  each conv: 3x3 same + BatchStatNormalization
+    conv1_1 32, conv1_2 32, pool1                  each conv: 3x3 same (FastConv2D) + BatchStatNormalization
     conv2_1 64, conv2_2 64, pool2                  (eps 0.01, "bta"/"gma") + ReLU;
     conv3_1 128, conv3_2 128, pool3                pools 2x2 stride 2 "same"
     conv4_1..conv4_3 256, pool4
@@ -14,6 +14,10 @@ Layout (VS3D `teacher/model.py`), input 64 x 64::
 
 Keras layer names equal VS3D's scope names (`conv1_1`, `conv1_1_bn`, `fc7_1`, ...),
 which the checkpoint converter below relies on.
+
+The convolutions are `FastConv2D`: Conv2D's maths and weights with gradients computed as
+forward convolutions (ours, for speed only): a demo-sized train step of 64 crops on 2 CPU
+cores took 2.52 s with Conv2D, 1.69 s with FastConv2D (docs/results.md, issue 13).
 
 VS3D checkpoint conversion (`convert_vs3d_checkpoint`, `tools/convert_vs3d_checkpoint.py`).
 VS3D's released teacher is a TF1 `tf.train.Saver` checkpoint; its variables map
@@ -48,6 +52,7 @@ import keras
 import numpy as np
 
 from wspct3d_tf.errors import CheckpointError
+from wspct3d_tf.models.fast_conv import FastConv2D
 from wspct3d_tf.models.layers_common import BatchStatNormalization, GrayMaxNormalize
 
 # (block, number of convs, filters): VS3D teacher backbone.
@@ -83,7 +88,7 @@ def build_vs3d_teacher(crop_size: int = 64, viewpoint_bins: int = 16, dropout: f
     for block, n, filters in VS3D_BLOCKS:
         for i in range(1, n + 1):
             lname = f"conv{block}_{i}"
-            x = keras.layers.Conv2D(filters, 3, padding="same", name=lname)(x)
+            x = FastConv2D(filters, 3, padding="same", name=lname)(x)
             x = BatchStatNormalization(VS3D_BN_EPSILON, name=f"{lname}_bn")(x)
             x = keras.layers.ReLU(name=f"{lname}_relu")(x)
         x = keras.layers.MaxPooling2D(2, padding="same", name=f"pool{block}")(x)
