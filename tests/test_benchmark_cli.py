@@ -60,3 +60,20 @@ def test_benchmark_cli_synthetic(tmp_path):
     data = json.loads(out.read_text())
     assert data["data"].startswith("synthetic") and len(data["frames"]) == 1
     assert data["stages"][1]["stage"] == "plane" and data["stages"][1]["median_ms"] > 0
+
+
+def test_benchmark_teacher_stages(tmp_path):
+    """teacher_train times the config's teacher's train steps (no frames); teacher_crops the provider
+    the distillation scores with, read twice with `distill.teacher_flip`."""
+    out = tmp_path / "bench.json"
+    rc = bench_cli.main(["--synthetic", "--stages", "teacher_train", "teacher_crops", "--frames", "1",
+                         "--repeats", "2", "--set", "teacher.architecture=vs3d", "--set", "teacher.crop_size=32",
+                         "--set", "teacher.batch_size=4", "--set", "distill.teacher_flip=true",
+                         "--json", str(out)])
+    assert rc == 0
+    stages = {s["stage"]: s for s in json.loads(out.read_text())["stages"]}
+    train = stages["teacher_train"]
+    assert train["calls"] == 2 and train["median_ms"] > 0 and train["batch_size"] == 4
+    assert train["architecture"] == "vs3d" and train["params"] > 0
+    crops = stages["teacher_crops"]
+    assert crops["calls"] == 2 and crops["median_ms"] > 0 and "two looks" in crops["input"]

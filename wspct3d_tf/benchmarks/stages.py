@@ -14,7 +14,9 @@ inputs, `evaluation.benchmark.synthetic_annotations`):
     plane          proposals.plane.fit_ground_plane (RANSAC) on the scan
     upm            UPM.propose, test mode (score, rotation, alignment, D_c, NMS)
     uvpm           UVPMProposer.propose (randomly initialised network: speed only)
-    teacher_crops  crop_proposals of the frame's UPM proposals + teacher forward (VGG16, 64 x 64)
+    teacher_crops  the frame's UPM proposals through `TeacherRotation.predict` (crops + the
+                   config's teacher, read twice with `distill.teacher_flip`), as the distillation
+                   scores its training proposals
     student        the config's student on the frame's proposals (padded to max_proposals)
     nms            geometry.nms.nms_2d on the image boxes of the anchors scoring > 0.8
     evaluation     evaluation.kitti_eval.evaluate on `frames` synthetic annotated frames
@@ -25,6 +27,8 @@ inputs, `evaluation.benchmark.synthetic_annotations`):
                    config's `performance` options (benchmarks.train_bench.time_train_step)
     input_pipeline (no frames needed) batches / s of the train input pipeline alone, model
                    replaced by a no-op ("memory" and "tfrecord" on synthetic frames)
+    teacher_train  (no frames needed) the config's teacher, one `train_on_batch` step of
+                   `teacher.batch_size` random crops (teacher_trainer.benchmark_teacher)
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from wspct3d_tf.config import Config
 from wspct3d_tf.utils.memory import reset_peak_memory, vm_hwm_mb
 
 FRAME_STAGES = ("xyz_map", "plane", "upm", "uvpm", "teacher_crops", "student", "nms", "evaluation", "end_to_end")
-TRAIN_STAGES = ("train_step", "input_pipeline")  # synthetic, sized by the config alone
+TRAIN_STAGES = ("train_step", "input_pipeline", "teacher_train")  # synthetic, sized by the config alone
 STAGES = FRAME_STAGES + TRAIN_STAGES
 DEFAULT_IMAGE_SHAPE = (375, 1242)  # KITTI (H, W) when a frame has no image
 
@@ -213,32 +217,23 @@ class _Bench:
         return f"{len(self.frames)} maps, {self.cfg.uvpm.num_input_points} anchor pts", times, {}
 
     def teacher_crops(self):
-        import tensorflow as tf
-
-        from wspct3d_tf.data.crops import crop_proposals
-        from wspct3d_tf.models.teacher import build_teacher
+        from wspct3d_tf.models.teacher import TeacherRotation, build_teacher
 
         tc = self.cfg.teacher
-        teacher = build_teacher(tc.architecture, tc.crop_size, tc.viewpoint_bins)
-        forward = tf.function(lambda x: teacher(x, training=False), reduce_retracing=True)
+        provider = TeacherRotation(build_teacher(tc.architecture, tc.crop_size, tc.viewpoint_bins),
+                                   batch_size=self.cfg.distill.teacher_batch, flip=self.cfg.distill.teacher_flip)
         frames = [f for f in self.frames if f.image is not None]
         if not frames:
             raise ValueError("teacher_crops needs camera images (image_2/)")
-        pad = self.cfg.upm.max_proposals
-
-        def run(f):
-            boxes = np.zeros((pad, 4), np.float32)
-            b = self._props(f).image_boxes[:pad]
-            boxes[:len(b)] = b
-            boxes[len(b):] = [0, 0, 8, 8]  # padding crops (fixed batch, one trace)
-            np.asarray(forward(crop_proposals(f.image, boxes, tc.crop_size))["class_prob"])
-
         for f in frames:
             self._props(f)
         times = []
         for f in frames:
-            times += _time(lambda: run(f), self.repeats)
-        return f"{pad} crops {tc.crop_size}px/frame, {tc.architecture}", times, {}
+            times += _time(lambda: provider.predict(f.image, self._props(f).image_boxes), self.repeats)
+        counts = [len(self._props(f)) for f in frames]
+        looks = "two looks" if provider.flip else "one look"
+        return f"{float(np.median(counts)):.0f} crops {tc.crop_size}px/frame, {tc.architecture}, {looks}", times, {
+            "proposals_median": float(np.median(counts))}
 
     def student(self):
         import tensorflow as tf
@@ -375,6 +370,15 @@ def train_stage_results(name: str, cfg: Config, repeats: int, variants, input_mo
                 f"train_step v{v}", f"crop {s.crop_size}, {r.proposals} props, {p.precision}"
                 f"{', XLA' if p.jit_compile else ''}", r.step_ms, vm_hwm_mb(),
                 {key: val for key, val in r.as_dict().items() if key != "step_ms"}))
+    elif name == "teacher_train":
+        from wspct3d_tf.training.teacher_trainer import benchmark_teacher
+
+        tc = cfg.teacher
+        reset_peak_memory()
+        r = benchmark_teacher(tc.architecture, tc.crop_size, tc.batch_size, repeats=max(1, repeats),
+                              train_steps=max(1, repeats), seed=cfg.seed)
+        out.append(StageResult("teacher_train", f"{tc.batch_size} crops {tc.crop_size}px, {tc.architecture}",
+                               r["train_step_ms"], vm_hwm_mb(), {k: v for k, v in r.items() if k != "train_step_ms"}))
     else:
         for mode in input_modes:
             reset_peak_memory()

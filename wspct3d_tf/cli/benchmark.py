@@ -1,12 +1,12 @@
 """`tools/benchmark.py`: per-stage medians, p90 and peak memory over real or synthetic frames.
 
     tools/benchmark.py [--stages xyz_map plane upm uvpm teacher_crops student nms evaluation
-                                 end_to_end train_step input_pipeline]
+                                 end_to_end train_step input_pipeline teacher_train]
         [--data-root D | --synthetic] [--frames N] [--repeats R] [--json OUT]
         [--variants 0 1 2 3 4 5] [--input-modes memory tfrecord] [--set performance.precision=...]
     tools/benchmark.py --suite gpu [--quick] [--json OUT] [--md OUT]
 
-train_step and input_pipeline need no frames (synthetic, sized by the config: --set
+train_step, input_pipeline and teacher_train need no frames (synthetic, sized by the config: --set
 student.crop_size=32 ...). `--suite gpu` is the prepared GPU check (benchmarks/gpu_suite.py,
 8 minutes on one GPU; --quick: tiny sizes, runs on a CPU in a few minutes).
 

@@ -251,12 +251,12 @@ def benchmark_teacher(architecture: str = "vgg16", crop_size: int = 64, batch_si
 
     Inference: `model(x, training=False)` under `tf.function` on `batch_size` crops
     (VS3D keeps at most 128 proposals per frame), 1 warm-up + `repeats` timed.
-    Training: `train_steps` timed `train_on_batch` steps after one warm-up step.
-    `tools/benchmark.py` can call this as a stage.
+    Training: `train_steps` timed `train_on_batch` steps after one warm-up step
+    (`tools/benchmark.py --stages teacher_train`).
 
     Returns:
         {"architecture", "crop_size", "batch_size", "params", "infer_ms_per_batch",
-         "infer_crops_per_s", "train_crops_per_s"}
+         "infer_crops_per_s", "train_crops_per_s", "train_step_ms": [ms of each timed step]}
     """
     import tensorflow as tf
 
@@ -279,10 +279,13 @@ def benchmark_teacher(architecture: str = "vgg16", crop_size: int = 64, batch_si
         keras.ops.convert_to_numpy(infer(x)["viewpoint"])
     infer_s = (time.perf_counter() - t0) / repeats
     model.train_on_batch(x, y)
-    t0 = time.perf_counter()
+    steps_s = []
     for _ in range(train_steps):
+        t0 = time.perf_counter()
         model.train_on_batch(x, y)
-    train_s = (time.perf_counter() - t0) / train_steps
+        steps_s.append(time.perf_counter() - t0)
+    train_s = float(np.mean(steps_s))
     return {"architecture": architecture, "crop_size": crop_size, "batch_size": batch_size,
             "params": int(model.count_params()), "infer_ms_per_batch": 1000 * infer_s,
-            "infer_crops_per_s": batch_size / infer_s, "train_crops_per_s": batch_size / train_s}
+            "infer_crops_per_s": batch_size / infer_s, "train_crops_per_s": batch_size / train_s,
+            "train_step_ms": [1000 * t for t in steps_s]}
