@@ -317,9 +317,10 @@ class TeacherRotation:
         # does not retrace): on the demo's 2 CPU cores an eager call of the VS3D teacher on 64 crops
         # took 0.99 s, the traced one 0.52 s (same outputs, tested).
         spec = tf.TensorSpec([None, self.crop_size, self.crop_size, 3], tf.float32)
-        self._forward = tf.function(self._forward_eager, input_signature=[spec])
+        self._forward = tf.function(self._forward_batch, input_signature=[spec])
 
-    def _forward_eager(self, crops):
+    def _forward_batch(self, crops):
+        """[B, S, S, 3] crops -> the teacher's output dict (traced once, `__init__`)."""
         out = teacher_forward(self.model, crops, self.flip)
         return {k: out[k] for k in OUTPUT_KEYS}
 

@@ -16,8 +16,9 @@ Keras layer names equal VS3D's scope names (`conv1_1`, `conv1_1_bn`, `fc7_1`, ..
 which the checkpoint converter below relies on.
 
 The convolutions are `FastConv2D`: Conv2D's maths and weights with gradients computed as
-forward convolutions (ours, for speed only): a demo-sized train step of 64 crops on 2 CPU
-cores took 2.52 s with Conv2D, 1.69 s with FastConv2D (docs/results.md, issue 13).
+forward convolutions (ours, for speed only). The demo's 2-epoch teacher fit on 2254 crops
+took 284 s with Conv2D and 158 s with FastConv2D on 2 CPU cores; the forward alone is about
+15% slower, since conv and bias no longer fuse (docs/results.md, issue 13, twenty-sixth session).
 
 VS3D checkpoint conversion (`convert_vs3d_checkpoint`, `tools/convert_vs3d_checkpoint.py`).
 VS3D's released teacher is a TF1 `tf.train.Saver` checkpoint; its variables map
