@@ -230,10 +230,10 @@ class _Bench:
         times = []
         for f in frames:
             times += _time(lambda: provider.predict(f.image, self._props(f).image_boxes), self.repeats)
-        counts = [len(self._props(f)) for f in frames]
+        median = float(np.median([len(self._props(f)) for f in frames]))
         looks = "two looks" if provider.flip else "one look"
-        return f"{float(np.median(counts)):.0f} crops {tc.crop_size}px/frame, {tc.architecture}, {looks}", times, {
-            "proposals_median": float(np.median(counts))}
+        return f"{median:.0f} crops {tc.crop_size}px/frame, {tc.architecture}, {looks}", times, {
+            "proposals_median": median}
 
     def student(self):
         import tensorflow as tf

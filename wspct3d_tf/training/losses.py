@@ -210,16 +210,19 @@ def inside_box_mask(points_rect, centers, sizes, rotation_y):
     return ops.cast(inside, "float32")
 
 
+def _wrap_angle(a):
+    """Angles wrapped to [-pi, pi) (keras.ops)."""
+    return ops.mod(a + math.pi, 2.0 * math.pi) - math.pi
+
+
 def local_to_rotation_y(local, x, z):
     """keras.ops twin of geometry.angles.local_to_rotation_y (wrapped to [-pi, pi))."""
-    ry = local + math.pi / 2 - ops.arctan2(z, x)
-    return ops.mod(ry + math.pi, 2.0 * math.pi) - math.pi
+    return _wrap_angle(local + math.pi / 2 - ops.arctan2(z, x))
 
 
 def rotation_y_to_local(rotation_y, x, z):
     """keras.ops twin of geometry.angles.rotation_y_to_local (wrapped to [-pi, pi))."""
-    a = rotation_y - math.pi / 2 + ops.arctan2(z, x)
-    return ops.mod(a + math.pi, 2.0 * math.pi) - math.pi
+    return _wrap_angle(rotation_y - math.pi / 2 + ops.arctan2(z, x))
 
 
 __all__ = ["ROTATION_LOSSES", "rectify_score", "binary_cross_entropy", "class_loss", "soft_bin_target", "rotation_loss",
