@@ -85,6 +85,22 @@ def test_summarise_hand_computed():
     assert s["positives_per_frame"] == 1.0 and s["negatives_per_frame"] == 1.0 and s["padded_share"] == 0.5
     assert s["true_positives_per_frame"] == 1.0
     assert "teacher s > 0.7" in dg.format_summary(rep)
+    assert "by_range" not in rep  # records without ranges (older callers): no band rows
+
+    # by range: the two true positives of frame a, at 10 m (error 0) and 30 m (error 40 deg)
+    recs[0]["range"], recs[1]["range"] = np.array([10.0, 30.0, 12.0, 50.0]), np.array([20.0, 40.0])
+    recs[0]["student_prob"], recs[1]["student_prob"] = np.full(4, 0.9), np.full(2, 0.9)
+    recs[0]["student_rotation"] = np.array([math.radians(170), 1.0, 0.0, 0.0])  # 170 deg off, then exact
+    recs[1]["student_rotation"] = np.zeros(2)
+    rows = {r["band_m"]: r for r in dg.summarise(recs, cfg)["by_range"]}
+    assert list(rows) == ["0-15", "15-25", "25-35", "35+"]
+    assert rows["0-15"]["teacher"]["n"] == 1 and rows["0-15"]["teacher"]["median_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["0-15"]["student"]["median_deg"] == pytest.approx(170.0)
+    assert rows["0-15"]["student"]["median_mod_pi_deg"] == pytest.approx(10.0)
+    assert rows["25-35"]["teacher"]["median_deg"] == pytest.approx(40.0)
+    assert rows["25-35"]["student"]["median_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["15-25"]["teacher"]["n"] == 0 and rows["35+"]["teacher"]["n"] == 0  # 12 m / 50 m are not TPs
+    assert "0-15 m" in dg.format_summary(dg.summarise(recs, cfg))
 
 
 def _small_cfg(root) -> Config:
@@ -153,6 +169,11 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     assert orep["teacher"]["reading"] == "ORACLE labels"
     assert orep["teacher"]["precision_high"] == 1.0  # within 1 m is within 2 m
     assert orep["teacher"]["viewpoint_true_positives"]["median_deg"] == pytest.approx(0.0, abs=1e-3)
+    # the range bands partition the teacher's true positives; from labels each band's viewpoint is exact
+    bands = orep["by_range"]
+    assert sum(r["teacher"]["n"] for r in bands) == tp_n
+    assert sum(r["student"]["n"] for r in bands) == tp_n
+    assert all(r["teacher"]["median_deg"] == pytest.approx(0.0, abs=1e-3) for r in bands if r["teacher"]["n"])
 
 
 def test_diagnose_cli_writes_json(synthetic_root, prepared, tmp_path, capsys):

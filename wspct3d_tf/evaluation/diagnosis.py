@@ -9,7 +9,11 @@ What the student learns from, checked on a labelled data root (issue 13):
   (median, share within 30 degrees, and modulo pi, which forgives front / back swaps);
 - sampling: positives (> 0.7) and negatives (< 0.4) drawn per frame by the distillation
   (64 + 64 slots, VS3D), and the share of slots left to padding;
-- student (when given): its rotation error and score calibration on the same proposals.
+- student (when given): its rotation error and score calibration on the same proposals;
+- by range: the teacher's viewpoint and the student's yaw error on the teacher's true positives
+  per ground range band (`RANGE_BANDS_M`). Near cars are KITTI's Easy ones, and a teacher that
+  has learnt only the street's prior (cars along the street, seen near +-90 degrees) is right on
+  far cars and wrong on near, oblique ones, which the overall median hides.
 
 It also writes an ORACLE teacher cache (`write_oracle_cache`): the labels in place of
 the teacher (score 0.95 within `ORACLE_RADIUS_M` of a labelled car, else 0.05; the
@@ -42,6 +46,7 @@ RECALL_TYPES = ("Car",)
 SCORE_BANDS = (0.0, 0.1, 0.4, 0.7, 0.9, 1.0 + 1e-6)
 HIGH_SCORE = 0.7               # the distillation's positive threshold (VS3D)
 WITHIN_DEG = 30.0
+RANGE_BANDS_M = (0.0, 15.0, 25.0, 35.0, np.inf)  # ground range bands of the "by range" rows (ours)
 ORACLE_MARKER = "ORACLE_TEACHER.txt"
 ORACLE_WARNING = ("ORACLE teacher cache: the LABELS stand in for the teacher (score 0.95 within 1 m of a "
                   "labelled car, 0.05 otherwise; the label's alpha as viewpoint). An upper bound for the "
@@ -137,7 +142,9 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
         dist, idx = nearest_label(props.boxes, labels)
         alpha = np.where(idx >= 0, np.asarray(labels.alpha, np.float64)[np.maximum(idx, 0)], np.nan) \
             if len(labels) else np.full(len(props), np.nan)
-        rec = {"frame": fid, "n": len(props), "distance": dist, "alpha": alpha}
+        b7 = np.asarray(props.boxes, np.float64).reshape(-1, 7)
+        rec = {"frame": fid, "n": len(props), "distance": dist, "alpha": alpha,
+               "range": np.hypot(b7[:, Box3D.X], b7[:, Box3D.Z])}
         cars = np.nonzero(np.isin(labels.type, list(RECALL_TYPES)))[0]
         if len(cars):
             loc = np.asarray(labels.location, np.float64)[cars]
@@ -217,7 +224,25 @@ def summarise(recs: list[dict], cfg: Config) -> dict:
                           "bands": score_bands(p, positive)}
         if tp is not None:  # the same proposals as the teacher's viewpoint figure: the like-for-like ratio
             rep["student"]["rotation_teacher_true_positives"] = angle_stats(angle_error(rot[tp], alpha[tp]))
+    if tp is not None and all("range" in r for r in recs):
+        student = cat("student_rotation") if "student" in rep else None
+        rep["by_range"] = range_rows(cat("range"), tp, alpha, cat("teacher_viewpoint"), student)
     return rep
+
+
+def range_rows(rng: np.ndarray, tp: np.ndarray, alpha: np.ndarray, teacher: np.ndarray,
+               student: np.ndarray | None = None, edges=RANGE_BANDS_M) -> list[dict]:
+    """Per ground range band [lo, hi) metres: the teacher's viewpoint (and the student's yaw) error
+    on the teacher's true positives in that band (`angle_stats`)."""
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = tp & (rng >= lo) & (rng < hi)
+        row = {"band_m": f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"{lo:g}+",
+               "teacher": angle_stats(angle_error(teacher[m], alpha[m]))}
+        if student is not None:
+            row["student"] = angle_stats(angle_error(student[m], alpha[m]))
+        rows.append(row)
+    return rows
 
 
 def _circular_std(a: np.ndarray) -> float:
@@ -269,6 +294,14 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
             lines.append(_yaw_line("  on teacher TPs", st["rotation_teacher_true_positives"], "the teacher's, "))
         lines.append(f"  student score    precision at 0.5 {_fmt(st['precision_at_0.5'], pct=True)}, "
                      f"calibration error {_fmt(st['calibration_error'], pct=True)}")
+    if rep.get("by_range"):
+        def _cell(v):
+            return f"{_fmt(v['median_deg'], deg=True)} (mod pi {_fmt(v['median_mod_pi_deg'], deg=True)})"
+
+        lines.append("  by range, teacher TPs: teacher yaw" + (" / student yaw" if "student" in rep["by_range"][0] else ""))
+        for r in rep["by_range"]:
+            lines.append(f"    {r['band_m'] + ' m':9s} n {r['teacher']['n']:4d}  {_cell(r['teacher'])}"
+                         + (f" / {_cell(r['student'])}" if "student" in r else ""))
     return "\n".join(lines) + "\n"
 
 
