@@ -11,7 +11,7 @@ What the student learns from, checked on a labelled data root (issue 13):
   (64 + 64 slots, VS3D), and the share of slots left to padding;
 - student (when given): its rotation error and score calibration on the same proposals;
 - by range: the teacher's viewpoint and the student's yaw error on the teacher's true positives
-  per ground range band (`RANGE_BANDS_M`). Near cars are KITTI's Easy ones, and a teacher that
+  per ground range band (`RANGE_BANDS_M`). Near cars are mostly KITTI's Easy ones, and a teacher that
   has learnt only the street's prior (cars along the street, seen near +-90 degrees) is right on
   far cars and wrong on near, oblique ones, which the overall median hides.
 
@@ -298,7 +298,8 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
         def _cell(v):
             return f"{_fmt(v['median_deg'], deg=True)} (mod pi {_fmt(v['median_mod_pi_deg'], deg=True)})"
 
-        lines.append("  by range, teacher TPs: teacher yaw" + (" / student yaw" if "student" in rep["by_range"][0] else ""))
+        with_student = "student" in rep["by_range"][0]
+        lines.append("  by range, teacher TPs: teacher yaw" + (" / student yaw" if with_student else ""))
         for r in rep["by_range"]:
             lines.append(f"    {r['band_m'] + ' m':9s} n {r['teacher']['n']:4d}  {_cell(r['teacher'])}"
                          + (f" / {_cell(r['student'])}" if "student" in r else ""))
