@@ -222,6 +222,8 @@ def test_options_of_ours_names_what_a_run_sets_away_from_the_papers_value(tmp_pa
     demo = demo_config(5, DemoSize(), tmp_path, {"student.crop_frame": "proposal", "distill.rotation_target": "axis"})
     ours = options_of_ours(demo)
     assert ours["student.position_input"] is True and ours["distill.teacher_flip"] is True
+    assert ours["teacher.dropout"] == 0.5  # the demo's VS3D teacher keeps dropout; VS3D's has none
+    assert "teacher.dropout" not in options_of_ours(load_config("variant5"))  # VGG16 teacher: VGG's 0.5
     assert options_of_ours(demo, YAW_OPTIONS_OF_OURS) == {"student.crop_frame": "proposal",
                                                          "distill.rotation_target": "axis"}
     text = format_options_of_ours(demo)

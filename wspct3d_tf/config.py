@@ -41,8 +41,12 @@ OPTIONS_OF_OURS = {
     "distill.world_rotation": 0.0, "distill.teacher_flip": False, "distill.student_flip": False,
     "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
     "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
+    "teacher.dropout": 0.0,
 }
 _VARIANTS_1_5_ONLY = ("student.fusion",)  # VS3D's student (variant 0) has no such choice to make
+# VS3D's teacher (teacher/model.py) has no dropout; WSPCT3D's VGG16 keeps VGG's 0.5, so the key is ours
+# only for `teacher.architecture: vs3d`.
+_VS3D_TEACHER_ONLY = ("teacher.dropout",)
 
 
 @dataclasses.dataclass
@@ -194,7 +198,7 @@ class TeacherConfig:
     learning_rate: float = 2e-5           # Adam; VS3D 1e-5 over 160k steps, 2e-5 for few epochs (1e-4 diverges)
     batch_size: int = 64
     epochs: int = 10
-    dropout: float = 0.5                  # after each hidden FC (vgg16; VS3D's own teacher used none)
+    dropout: float = 0.5                  # after each hidden FC (VGG's; VS3D's teacher has none: ours there)
     class_loss_weight: float = 0.5        # VS3D teacher loss: rot + 0.5 cls + full
     full_loss_weight: float = 1.0         # (VS3D)
     viewpoint_loss_weight: float = 1.0    # (VS3D)
@@ -708,6 +712,8 @@ def options_of_ours(cfg: Config, keys=None) -> dict[str, Any]:
     out = {}
     for key in keys or OPTIONS_OF_OURS:
         if key in _VARIANTS_1_5_ONLY and cfg.student.backbone == "vs3d":
+            continue
+        if key in _VS3D_TEACHER_ONLY and cfg.teacher.architecture != "vs3d":
             continue
         section, name = key.split(".")
         value = getattr(getattr(cfg, section), name)

@@ -61,6 +61,9 @@ class DemoSize:
     # an epoch takes 145-180 s on 2 idle cores, so 2 epochs keep the demo near its 15 min.
     teacher_epochs: int = 2
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
+    # (with `teacher.dropout` 0.5, TeacherConfig's VGG default: ours on this teacher, VS3D's has none; 0 on
+    # seed 0's crops: precision 95 vs 90%, TP viewpoint 12 vs 16 deg, 47 vs 60% of positives above 0.7;
+    # not measured on three seeds, docs/results.md issue 13, twenty-seventh session)
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     # The distillation reads the teacher on each crop and its mirror image (distill.teacher_flip, ours;
