@@ -118,6 +118,13 @@ def test_crop_jitter_must_be_a_share_below_one_half():
             load_config("variant5", {"distill.crop_jitter": bad})
 
 
+def test_teacher_viewpoint_loss_is_checked():
+    assert load_config("variant5").teacher.viewpoint_loss == "categorical"  # ours; tables name it
+    assert load_config("variant5", {"teacher.viewpoint_loss": "vs3d"}).teacher.viewpoint_loss == "vs3d"
+    with pytest.raises(ConfigError, match="teacher.viewpoint_loss"):
+        load_config("variant5", {"teacher.viewpoint_loss": "bce"})
+
+
 def test_proposal_axis_is_checked_and_box_needs_boxes_with_a_yaw():
     """`student.proposal_axis`: a known name; "box" refuses VS3D's unaligned all-anchor training / test
     anchors of a UPM student (yaw 0), "geometric" takes them."""
@@ -217,12 +224,15 @@ def test_options_of_ours_names_what_a_run_sets_away_from_the_papers_value(tmp_pa
     paper = load_config("variant5", dict(OPTIONS_OF_OURS))  # every listed value is one the config takes
     assert options_of_ours(paper) == {}
     assert format_options_of_ours(paper).startswith("Options of ours: none")
-    assert options_of_ours(load_config("variant5")) == {"student.rotation_frame": "local", "student.fusion": "gap"}
+    assert options_of_ours(load_config("variant5")) == {"student.rotation_frame": "local", "student.fusion": "gap",
+                                                        "teacher.viewpoint_loss": "categorical"}
     assert "student.fusion" not in options_of_ours(load_config("variant0"))  # VS3D's student has no fusion choice
     demo = demo_config(5, DemoSize(), tmp_path, {"student.crop_frame": "proposal", "distill.rotation_target": "axis"})
     ours = options_of_ours(demo)
     assert ours["student.position_input"] is True and ours["distill.teacher_flip"] is True
-    assert ours["teacher.dropout"] == 0.5  # the demo's VS3D teacher keeps dropout; VS3D's has none
+    assert "teacher.dropout" not in ours and demo.teacher.dropout == 0.0  # the demo's VS3D teacher: VS3D's none
+    vs3d_half = load_config("variant5", {"teacher.architecture": "vs3d", "teacher.dropout": 0.5})
+    assert options_of_ours(vs3d_half)["teacher.dropout"] == 0.5  # dropout on VS3D's teacher is ours
     assert "teacher.dropout" not in options_of_ours(load_config("variant5"))  # VGG16 teacher: VGG's 0.5
     assert options_of_ours(demo, YAW_OPTIONS_OF_OURS) == {"student.crop_frame": "proposal",
                                                          "distill.rotation_target": "axis"}

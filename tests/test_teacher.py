@@ -301,6 +301,29 @@ def test_train_interrupt_and_resume(tmp_path):
     assert res["metrics"]["full_accuracy"] == pytest.approx(float((full[car] == idx.full[car]).mean()))
 
 
+def test_vs3d_viewpoint_loss_hand_value_and_training(tmp_path):
+    """VS3D's viewpoint loss: the mean element-wise BCE over the bins, averaged over the car rows only.
+    Hand case, 4 bins: car row t = (0.2, 0.8, 0, 0), p = (0.1, 0.7, 0.1, 0.1); a background row (t = 0)
+    adds nothing, so the batch loss is that one row's mean BCE whatever the background predicts."""
+    from wspct3d_tf.models.teacher import VS3DViewpointLoss
+    from wspct3d_tf.training.teacher_trainer import compile_teacher, train_teacher
+
+    t = np.array([[0.2, 0.8, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], np.float32)
+    car = -(0.2 * np.log(0.1 + 1e-6) + 0.8 * np.log(0.9 + 1e-6)  # bin 0: t log p + (1 - t) log(1 - p)
+            + 0.8 * np.log(0.7 + 1e-6) + 0.2 * np.log(0.3 + 1e-6)  # bin 1
+            + 2 * np.log(0.9 + 1e-6)) / 4  # bins 2, 3: t = 0
+    for background in ([0.25] * 4, [0.97, 0.01, 0.01, 0.01]):
+        p = np.array([[0.1, 0.7, 0.1, 0.1], background], np.float32)
+        assert float(VS3DViewpointLoss()(t, p)) == pytest.approx(car, rel=1e-5)
+    cfg = _tiny_cfg(viewpoint_loss="vs3d")
+    model = compile_teacher(build_teacher("vs3d", CROP, 16, dropout=0.0), cfg)
+    assert isinstance(model.loss["viewpoint_prob"], VS3DViewpointLoss)
+    crops = _crop_folder(tmp_path / "crops")
+    res = train_teacher(_tiny_cfg(viewpoint_loss="vs3d", epochs=1), crops, tmp_path / "run", val_crops=crops,
+                        seed=0, verbose=0)
+    assert np.isfinite(res["history"]["viewpoint_prob_loss"]).all()
+
+
 def test_bad_crops_fail_before_training(tmp_path):
     from wspct3d_tf.training.teacher_trainer import train_teacher
 

@@ -41,7 +41,7 @@ OPTIONS_OF_OURS = {
     "distill.world_rotation": 0.0, "distill.teacher_flip": False, "distill.student_flip": False,
     "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
     "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
-    "teacher.dropout": 0.0,
+    "teacher.dropout": 0.0, "teacher.viewpoint_loss": "vs3d",
 }
 _VARIANTS_1_5_ONLY = ("student.fusion",)  # VS3D's student (variant 0) has no such choice to make
 # VS3D's teacher (teacher/model.py) has no dropout; WSPCT3D's VGG16 keeps VGG's 0.5, so the key is ours
@@ -199,6 +199,7 @@ class TeacherConfig:
     batch_size: int = 64
     epochs: int = 10
     dropout: float = 0.5                  # after each hidden FC (VGG's; VS3D's teacher has none: ours there)
+    viewpoint_loss: str = "categorical"   # "categorical" CE (ours) or "vs3d" (mean element-wise BCE over cars)
     class_loss_weight: float = 0.5        # VS3D teacher loss: rot + 0.5 cls + full
     full_loss_weight: float = 1.0         # (VS3D)
     viewpoint_loss_weight: float = 1.0    # (VS3D)
@@ -535,6 +536,9 @@ class Config:
         for key, value in positive.items():
             if value < 1:
                 raise ConfigError(f"{source}: {key} must be >= 1, got {value}")
+        if self.teacher.viewpoint_loss not in ("categorical", "vs3d"):
+            raise ConfigError(f"{source}: teacher.viewpoint_loss must be categorical or vs3d, got "
+                              f"{self.teacher.viewpoint_loss!r}")
         if not 0 <= self.teacher.val_fraction < 1:
             raise ConfigError(f"{source}: teacher.val_fraction must be in [0, 1), got {self.teacher.val_fraction}")
         bad_iou = [t for t in self.eval.iou_thresholds if not 0 < t <= 1]

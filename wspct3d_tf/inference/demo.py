@@ -61,9 +61,11 @@ class DemoSize:
     # an epoch takes 145-180 s on 2 idle cores, so 2 epochs keep the demo near its 15 min.
     teacher_epochs: int = 2
     teacher_architecture: str = "vs3d"  # VS3D's normalised teacher: learns from scratch in minutes
-    # (with `teacher.dropout` 0.5, TeacherConfig's VGG default: ours on this teacher, VS3D's has none; 0 on
-    # seed 0's crops: precision 95 vs 90%, TP viewpoint 12 vs 16 deg, 47 vs 60% of positives above 0.7;
-    # not measured on three seeds, docs/results.md issue 13, twenty-seventh session)
+    # VS3D's teacher has no dropout (teacher/model.py). Until the twenty-seventh session the demo's ran with
+    # TeacherConfig's VGG default 0.5 (ours, unnamed); three fresh demos with 0 (docs/results.md, issue 13):
+    # the paper's method above raw UPM in 9 of 9 seed-difficulty cells (0.5: 8 of 9), the student's yaw on the
+    # teacher's TPs 1.15x / 1.0x / 1.25x (0.5: 1.06x / 1.1x / 1.61x); the teacher scores fewer positives above 0.7.
+    teacher_dropout: float = 0.0
     teacher_lr: float = 1e-4            # (VGG16 without ImageNet weights barely moves in 8 CPU epochs)
     teacher_crops: str = "proposals"    # crop style (data.crops.CROP_STYLES): proposal-like boxes + hard negatives
     # The distillation reads the teacher on each crop and its mirror image (distill.teacher_flip, ours;
@@ -126,7 +128,8 @@ def demo_config(variant: int, size: DemoSize, out: Path, overrides: dict | None 
         "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
         "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
-        "teacher.learning_rate": size.teacher_lr, "distill.learning_rate": size.student_lr,
+        "teacher.learning_rate": size.teacher_lr, "teacher.dropout": size.teacher_dropout,
+        "distill.learning_rate": size.student_lr,
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,

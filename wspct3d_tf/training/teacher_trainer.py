@@ -3,8 +3,10 @@
 Losses (VS3D's teacher trainer, in Keras form):
 - class: categorical cross-entropy (background / car), weight 0.5 (VS3D);
 - full: categorical cross-entropy (partial / whole), weight 1;
-- viewpoint: cross-entropy against the Gaussian soft bin target; background
-  rows of the target are all zero, so background crops add nothing (masked to cars).
+- viewpoint (`teacher.viewpoint_loss`): "categorical" (ours, the default): the categorical
+  cross-entropy against the Gaussian soft bin target, averaged over the batch; background rows
+  of the target are all zero, so background crops add nothing. "vs3d": VS3D's element-wise
+  binary cross-entropy averaged over the bins and over the car rows (`VS3DViewpointLoss`).
 
 Run folder OUT::
 
@@ -32,7 +34,8 @@ import numpy as np
 from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
-from wspct3d_tf.models.teacher import MaskedAngularError, atomic_save_model, build_teacher, load_teacher
+from wspct3d_tf.models.teacher import (MaskedAngularError, VS3DViewpointLoss, atomic_save_model, build_teacher,
+                                      load_teacher)
 from wspct3d_tf.training.callbacks import ResumableBackup
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
@@ -77,7 +80,8 @@ def compile_teacher(model: keras.Model, cfg: TeacherConfig) -> keras.Model:
     cce = keras.losses.CategoricalCrossentropy
     model.compile(
         optimizer=keras.optimizers.Adam(cfg.learning_rate),
-        loss={"class_prob": cce(), "full_prob": cce(), "viewpoint_prob": cce()},
+        loss={"class_prob": cce(), "full_prob": cce(),
+              "viewpoint_prob": VS3DViewpointLoss() if cfg.viewpoint_loss == "vs3d" else cce()},
         loss_weights={"class_prob": cfg.class_loss_weight, "full_prob": cfg.full_loss_weight,
                       "viewpoint_prob": cfg.viewpoint_loss_weight},
         metrics={"class_prob": [keras.metrics.CategoricalAccuracy(name="acc")],
