@@ -305,7 +305,7 @@ def test_vs3d_viewpoint_loss_hand_value_and_training(tmp_path):
     """VS3D's viewpoint loss: the mean element-wise BCE over the bins, averaged over the car rows only.
     Hand case, 4 bins: car row t = (0.2, 0.8, 0, 0), p = (0.1, 0.7, 0.1, 0.1); a background row (t = 0)
     adds nothing, so the batch loss is that one row's mean BCE whatever the background predicts."""
-    from wspct3d_tf.models.teacher import VS3DViewpointLoss
+    from wspct3d_tf.training.losses import VS3DViewpointLoss
     from wspct3d_tf.training.teacher_trainer import compile_teacher, train_teacher
 
     t = np.array([[0.2, 0.8, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], np.float32)

@@ -255,28 +255,6 @@ def teacher_forward(model: keras.Model, crops, flip: bool = False) -> dict:
 
 
 @keras.saving.register_keras_serializable(package="wspct3d")
-class VS3DViewpointLoss(keras.losses.Loss):
-    """VS3D's teacher viewpoint loss (`teacher/trainer.py`): the element-wise binary cross-entropy
-    of the softmax bins against the soft target (`utils.cross_entropy`, eps 1e-6), averaged over
-    the bins, then over the car rows only (rows whose target is all zero, background, are masked).
-
-    Returned per row as bce * mask * B / (cars + 1e-6), so Keras' mean over the batch gives VS3D's
-    masked mean. Call: y_true [B, n] soft targets (zero rows = background), y_pred [B, n] softmax.
-    """
-
-    def __init__(self, name: str = "vs3d_viewpoint_loss", **kwargs):
-        super().__init__(name=name, **kwargs)
-
-    def call(self, y_true, y_pred):
-        t = keras.ops.cast(y_true, "float32")
-        p = keras.ops.cast(y_pred, "float32")
-        bce = -(t * keras.ops.log(p + 1e-6) + (1.0 - t) * keras.ops.log(1.0 - p + 1e-6))  # [B, n]
-        mask = keras.ops.cast(keras.ops.sum(t, axis=-1) > 0.0, "float32")  # [B]
-        batch = keras.ops.cast(keras.ops.shape(t)[0], "float32")
-        return keras.ops.mean(bce, axis=-1) * mask * batch / (keras.ops.sum(mask) + 1e-6)
-
-
-@keras.saving.register_keras_serializable(package="wspct3d")
 class MaskedAngularError(keras.metrics.Metric):
     """Mean absolute circular error in degrees over targets that are finite.
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 
+import keras
 from keras import ops
 
 EPS = 1e-7  # probability clip before log (keras' own epsilon)
@@ -56,6 +57,28 @@ def binary_cross_entropy(prob, target):
     p = ops.clip(ops.cast(prob, "float32"), EPS, 1.0 - EPS)
     t = ops.cast(target, "float32")
     return -(t * ops.log(p) + (1.0 - t) * ops.log(1.0 - p))
+
+
+@keras.saving.register_keras_serializable(package="wspct3d")
+class VS3DViewpointLoss(keras.losses.Loss):
+    """VS3D's teacher viewpoint loss (`teacher/trainer.py`): the element-wise binary cross-entropy
+    (`binary_cross_entropy`, VS3D's `utils.cross_entropy`) of the softmax bins against the soft
+    target, averaged over the bins, then over the car rows only (rows whose target is all zero,
+    background, are masked).
+
+    Returned per row as bce * mask * B / (cars + 1e-6), so Keras' mean over the batch gives VS3D's
+    masked mean. Call: y_true [B, n] soft targets (zero rows = background), y_pred [B, n] softmax.
+    """
+
+    def __init__(self, name: str = "vs3d_viewpoint_loss", **kwargs):
+        super().__init__(name=name, **kwargs)
+
+    def call(self, y_true, y_pred):
+        t = ops.cast(y_true, "float32")
+        bce = ops.mean(binary_cross_entropy(y_pred, t), axis=-1)  # [B]
+        mask = ops.cast(ops.sum(t, axis=-1) > 0.0, "float32")  # [B]
+        batch = ops.cast(ops.shape(t)[0], "float32")
+        return bce * mask * batch / (ops.sum(mask) + 1e-6)
 
 
 def class_loss(car_prob, teacher_score, valid, mu: float = 0.70, sigma: float = 0.15,
@@ -225,6 +248,6 @@ def rotation_y_to_local(rotation_y, x, z):
     return _wrap_angle(rotation_y - math.pi / 2 + ops.arctan2(z, x))
 
 
-__all__ = ["ROTATION_LOSSES", "rectify_score", "binary_cross_entropy", "class_loss", "soft_bin_target", "rotation_loss",
-           "mask_loss", "l2_penalty", "inside_box_mask", "local_to_rotation_y",
+__all__ = ["ROTATION_LOSSES", "rectify_score", "binary_cross_entropy", "VS3DViewpointLoss", "class_loss",
+           "soft_bin_target", "rotation_loss", "mask_loss", "l2_penalty", "inside_box_mask", "local_to_rotation_y",
            "rotation_y_to_local"]

@@ -34,9 +34,9 @@ import numpy as np
 from wspct3d_tf.config import TeacherConfig
 from wspct3d_tf.data.crops import (CropAugment, CropIndex, load_crop_index, make_crop_dataset,
                                    split_crop_index)
-from wspct3d_tf.models.teacher import (MaskedAngularError, VS3DViewpointLoss, atomic_save_model, build_teacher,
-                                      load_teacher)
+from wspct3d_tf.models.teacher import MaskedAngularError, atomic_save_model, build_teacher, load_teacher
 from wspct3d_tf.training.callbacks import ResumableBackup
+from wspct3d_tf.training.losses import VS3DViewpointLoss
 from wspct3d_tf.training.strategy import make_strategy
 from wspct3d_tf.utils.io import atomic_write_bytes, atomic_write_json
 
