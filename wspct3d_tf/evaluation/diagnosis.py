@@ -142,13 +142,12 @@ def frame_records(dataset, cache: Path, cfg: Config, module: str, mode: str = "t
         dist, idx = nearest_label(props.boxes, labels)
         alpha = np.where(idx >= 0, np.asarray(labels.alpha, np.float64)[np.maximum(idx, 0)], np.nan) \
             if len(labels) else np.full(len(props), np.nan)
-        b7 = np.asarray(props.boxes, np.float64).reshape(-1, 7)
+        b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
         rec = {"frame": fid, "n": len(props), "distance": dist, "alpha": alpha,
-               "range": np.hypot(b7[:, Box3D.X], b7[:, Box3D.Z])}
+               "range": np.hypot(b[:, Box3D.X], b[:, Box3D.Z])}
         cars = np.nonzero(np.isin(labels.type, list(RECALL_TYPES)))[0]
         if len(cars):
             loc = np.asarray(labels.location, np.float64)[cars]
-            b = np.asarray(props.boxes, np.float64).reshape(-1, 7)
             d = np.hypot(loc[:, None, 0] - b[None, :, Box3D.X], loc[:, None, 2] - b[None, :, Box3D.Z]) \
                 if len(b) else np.full((len(cars), 1), np.inf)
             rec["cars"], rec["cars_found"] = len(cars), int((d.min(1) <= POSITIVE_RADIUS_M).sum())
