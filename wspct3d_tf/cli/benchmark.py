@@ -92,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
         return run_suite(args)
     try:
         cfg = load_config(args.config, dict(parse_override(o) for o in args.overrides))
+        from wspct3d_tf.training.seeding import seed_run
+
+        seed_run(cfg)  # performance.deterministic: time the stages as a deterministic run runs them
         tmp = None
         from wspct3d_tf.benchmarks.stages import TRAIN_STAGES
 

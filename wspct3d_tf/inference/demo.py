@@ -185,6 +185,7 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
     resumes only with the config it was started with.
     """
     from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.training.seeding import seed_run
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,6 +194,7 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
     cfg = demo_config(variant, size, out, overrides)
     cfg.seed = seed
     _check_resume(out, cfg)
+    seed_run(cfg)  # performance.deterministic turns on op determinism before the first stage
     save_config(cfg, out / "config.yaml")
     data, cache = out / "data", out / "cache"
     st = _Stages(out, stream)

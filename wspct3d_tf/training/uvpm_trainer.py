@@ -52,6 +52,7 @@ from wspct3d_tf.errors import CheckpointError, DataFormatError
 from wspct3d_tf.geometry.angles import local_to_rotation_y, soft_bin_target
 from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.proposals.types import Proposals
+from wspct3d_tf.training.seeding import seed_run
 
 log = logging.getLogger(__name__)
 
@@ -498,7 +499,7 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
                     "proposals, uvpm.standalone_density or the teacher)", len(examples))
     else:
         log.info("%d frames, %.1f pseudo targets per frame", len(examples), sum(n_targets) / len(examples))
-    keras.utils.set_random_seed(cfg.seed)
+    seed_run(cfg)  # the config's seed; op determinism with performance.deterministic
     network = build_uvpm(u)
     trainer = UVPMTrainer(network, dataclasses.asdict(u))
     trainer.compile(optimizer=keras.optimizers.Adam(u.learning_rate))

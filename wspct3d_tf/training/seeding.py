@@ -1,0 +1,25 @@
+"""`seed_run`: every trainer's randomness from the config's seed, and (optionally) TF's op determinism.
+
+`keras.utils.set_random_seed(cfg.seed)` seeds Python, NumPy, TensorFlow and Keras' own
+generator, so a model's initial weights are the config's, not the process's.
+`performance.deterministic: true` (ours) also turns on
+`tf.config.experimental.enable_op_determinism()`: ops whose threads may add floating-point
+numbers in another order on each run (CPU or GPU) use an order-fixed kernel, and tf.data
+keeps its order, so the same config on the same machine gives the same numbers. It is
+process-wide and stays on once set; it may cost speed (`tools/benchmark.py --set
+performance.deterministic=true`).
+"""
+
+from __future__ import annotations
+
+import keras
+import tensorflow as tf
+
+from wspct3d_tf.config import Config
+
+
+def seed_run(cfg: Config) -> None:
+    """Seed every generator from `cfg.seed`; op determinism when `cfg.performance.deterministic`."""
+    keras.utils.set_random_seed(int(cfg.seed))
+    if cfg.performance.deterministic:
+        tf.config.experimental.enable_op_determinism()
