@@ -422,8 +422,8 @@ class PerformanceConfig:
     # ^ "tfrecord" (streamed from TRAIN_CACHE shards, for sets larger than memory) | "files" (per-frame npz reads)
     read_parallelism: int = 4             # TFRecord shards read at once / parallel map calls
     prefetch_batches: int = 4             # batches prepared ahead of the train step
-    # TF's op determinism in the UVPM and student trainers and the demo (training/seeding.py; ours): the same
-    # config on the same machine gives the same numbers, where threads would otherwise sum in another order.
+    # TF's op determinism in the UVPM and student trainers, the demo and the benchmark (training/seeding.py;
+    # ours): a student training on the same inputs repeats to the bit; UVPM's training still varies.
     deterministic: bool = False
 
 

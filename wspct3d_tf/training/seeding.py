@@ -5,9 +5,9 @@ generator, so a model's initial weights are the config's, not the process's.
 `performance.deterministic: true` (ours) also turns on
 `tf.config.experimental.enable_op_determinism()`: ops whose threads may add floating-point
 numbers in another order on each run (CPU or GPU) use an order-fixed kernel, and tf.data
-keeps its order, so the same config on the same machine gives the same numbers. It is
-process-wide and stays on once set; it may cost speed (`tools/benchmark.py --set
-performance.deterministic=true`).
+keeps its order. Measured (docs/results.md, twenty-eighth session): a student training on the
+same inputs then repeats to the bit, while UVPM's training still varies between runs (cause
+not found). It is process-wide and stays on once set; about 6% of a demo student step on a CPU.
 """
 
 from __future__ import annotations
