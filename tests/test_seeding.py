@@ -83,8 +83,12 @@ _DETERMINISTIC_UVPM = textwrap.dedent("""
 """)
 
 
-def test_deterministic_option_turns_on_op_determinism_and_repeats_a_uvpm_training(synthetic_root, tmp_path):
+def test_deterministic_option_turns_on_op_determinism_and_uvpm_trains_under_it(synthetic_root, tmp_path):
     # A subprocess: op determinism is process-wide and stays on, so it must not leak into other tests.
+    # It fails if the flag leaves determinism off, or if UVPM's training has an op TF refuses to run
+    # deterministically. This tiny training repeats without the flag too, so the equality below only
+    # checks that determinism does not break it. The demo-sized UVPM does not repeat even with the flag
+    # (docs/results.md, twenty-eighth session).
     ids = sorted(p.stem for p in (synthetic_root / "training" / "velodyne").glob("*.bin"))[:2]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
                TF_CPP_MIN_LOG_LEVEL="2")

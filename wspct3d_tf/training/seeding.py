@@ -8,6 +8,8 @@ numbers in another order on each run (CPU or GPU) use an order-fixed kernel, and
 keeps its order. Measured (docs/results.md, twenty-eighth session): a student training on the
 same inputs then repeats to the bit, while UVPM's training still varies between runs (cause
 not found). It is process-wide and stays on once set; about 6% of a demo student step on a CPU.
+On a GPU, TF raises for ops without a deterministic GPU kernel (its list includes
+`crop_and_resize`'s gradient, which the student's RoIAlign uses): not tried here, no GPU lent.
 """
 
 from __future__ import annotations
