@@ -194,7 +194,7 @@ def run_demo(out_dir: str | Path, variant: int = 5, size: DemoSize | None = None
     cfg = demo_config(variant, size, out, overrides)
     cfg.seed = seed
     _check_resume(out, cfg)
-    seed_run(cfg)  # performance.deterministic turns on op determinism before the first stage
+    seed_run(cfg)  # performance.deterministic: op determinism and one inter-op thread before the first stage
     save_config(cfg, out / "config.yaml")
     data, cache = out / "data", out / "cache"
     st = _Stages(out, stream)

@@ -52,7 +52,7 @@ from wspct3d_tf.errors import CheckpointError, DataFormatError
 from wspct3d_tf.geometry.angles import local_to_rotation_y, soft_bin_target
 from wspct3d_tf.geometry.boxes import Box3D
 from wspct3d_tf.proposals.types import Proposals
-from wspct3d_tf.training.seeding import seed_run
+from wspct3d_tf.training.seeding import seed_run, use_deterministic_ops
 
 log = logging.getLogger(__name__)
 
@@ -475,6 +475,7 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
     from wspct3d_tf.utils.io import atomic_write_json
     from wspct3d_tf.utils.progress import progress
 
+    use_deterministic_ops(cfg)  # before the teacher loads: TF fixes its thread count when it starts
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
@@ -499,7 +500,7 @@ def train_uvpm(cfg: Config, data_root: str | Path, out_dir: str | Path, split: s
                     "proposals, uvpm.standalone_density or the teacher)", len(examples))
     else:
         log.info("%d frames, %.1f pseudo targets per frame", len(examples), sum(n_targets) / len(examples))
-    seed_run(cfg)  # the config's seed; op determinism with performance.deterministic
+    seed_run(cfg)  # the config's seed (the initial weights, the shuffling)
     network = build_uvpm(u)
     trainer = UVPMTrainer(network, dataclasses.asdict(u))
     trainer.compile(optimizer=keras.optimizers.Adam(u.learning_rate))
