@@ -1,4 +1,5 @@
-"""Seeds come from the config: a student's initial weights, and (performance.deterministic) the same numbers twice."""
+"""Seeds come from the config: a student's initial weights, and (performance.deterministic) the same numbers twice:
+op determinism, and one inter-op thread for UVPM's gradients."""
 
 import os
 import subprocess
@@ -87,8 +88,7 @@ def test_deterministic_option_turns_on_op_determinism_and_uvpm_trains_under_it(s
     # A subprocess: op determinism is process-wide and stays on, so it must not leak into other tests.
     # It fails if the flag leaves determinism off, or if UVPM's training has an op TF refuses to run
     # deterministically. This tiny training repeats without the flag too, so the equality below only
-    # checks that determinism does not break it. The demo-sized UVPM does not repeat even with the flag
-    # (docs/results.md, twenty-eighth session).
+    # checks that determinism does not break it; the test below catches the demo-sized race.
     ids = sorted(p.stem for p in (synthetic_root / "training" / "velodyne").glob("*.bin"))[:2]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
                TF_CPP_MIN_LOG_LEVEL="2")
@@ -96,6 +96,83 @@ def test_deterministic_option_turns_on_op_determinism_and_uvpm_trains_under_it(s
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "identical" in proc.stdout
+
+
+_UVPM_GRADIENTS = textwrap.dedent("""
+    import hashlib
+    import numpy as np
+    import tensorflow as tf
+    from wspct3d_tf.config import load_config
+    from wspct3d_tf.models.uvpm import build_uvpm
+    from wspct3d_tf.training.seeding import seed_run
+    from wspct3d_tf.training.uvpm_trainer import uvpm_losses
+
+    cfg = load_config(overrides={"performance.deterministic": True})
+    seed_run(cfg)
+    assert tf.config.threading.get_inter_op_parallelism_threads() == 1
+    u = cfg.uvpm  # the demo's UVPM size: the race needs a graph this big (a tiny one repeats anyway)
+    net = build_uvpm(u)
+    rng = np.random.default_rng(0)
+    b, n, t = 4, u.num_input_points, u.max_targets
+    centres = rng.uniform([-15, 0, 5], [15, 1.5, 45], (b, 8, 3))
+    xyz = centres[:, rng.integers(0, 8, n)] + rng.normal(0, 1.0, (b, n, 3))
+    x = {"xyz": xyz.astype(np.float32),
+         "features": rng.normal(size=(b, n, u.feature_channels)).astype(np.float32),
+         "mask": (rng.uniform(size=(b, n)) < 0.9).astype(np.float32)}
+    y = {"center": np.zeros((b, t, 3), np.float32), "score": np.zeros((b, t), np.float32),
+         "rotation_bins": np.full((b, t, u.rotation_bins), 1 / u.rotation_bins, np.float32),
+         "mask": np.zeros((b, t), np.float32)}
+    y["center"][:, :8], y["score"][:, :8], y["mask"][:, :8] = centres, 0.9, 1.0
+
+    @tf.function
+    def gradients(x, y):
+        with tf.GradientTape() as tape:
+            loss = uvpm_losses(net(x, training=True), y, u)["total"]
+        return tape.gradient(loss, net.trainable_weights)
+
+    digests = {hashlib.md5(b"".join(np.asarray(g).tobytes() for g in gradients(x, y))).hexdigest()
+               for _ in range(12)}
+    print("distinct", len(digests))
+""")
+
+
+def test_deterministic_option_repeats_uvpm_weight_gradients():
+    # Without one inter-op thread, the demo-sized UVPM's weight gradients of one batch took 2-3 values in
+    # 8 calls, op determinism on (docs/results.md, twenty-ninth session); a regression shows in most runs
+    # of this test, not in every one. A subprocess: the settings are process-wide and fixed once TF starts.
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+               TF_CPP_MIN_LOG_LEVEL="2")
+    proc = subprocess.run([sys.executable, "-c", _UVPM_GRADIENTS], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "distinct 1" in proc.stdout, proc.stdout[-2000:]
+
+
+def test_deterministic_option_warns_when_tensorflow_started_first(caplog):
+    # In this (pytest) process TF runs already with its default thread count: the option cannot take
+    # effect any more, and says so instead of promising repeatable runs. Op determinism is left off here
+    # (it would leak into every later test), so only the thread half is exercised.
+    import logging
+
+    import tensorflow as tf
+
+    from wspct3d_tf.training import seeding
+
+    tf.constant(1.0)  # the runtime has started
+    if tf.config.threading.get_inter_op_parallelism_threads() == 1:
+        pytest.skip("this process already runs with one inter-op thread; the warning cannot be provoked")
+    cfg = load_config(overrides={"performance.deterministic": True})
+    calls = []
+    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"), \
+            pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tf.config.experimental, "enable_op_determinism", lambda: calls.append("on"))
+        seeding.use_deterministic_ops(cfg)
+    assert calls == ["on"]
+    assert "cannot change now" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"):
+        seeding.use_deterministic_ops(load_config())  # off: touches nothing, says nothing
+    assert caplog.text == ""
 
 
 def test_deterministic_is_a_checked_bool():

@@ -422,8 +422,8 @@ class PerformanceConfig:
     # ^ "tfrecord" (streamed from TRAIN_CACHE shards, for sets larger than memory) | "files" (per-frame npz reads)
     read_parallelism: int = 4             # TFRecord shards read at once / parallel map calls
     prefetch_batches: int = 4             # batches prepared ahead of the train step
-    # TF's op determinism in the UVPM and student trainers, the demo and the benchmark (training/seeding.py;
-    # ours): a student training on the same inputs repeats to the bit; UVPM's training still varies.
+    # TF's op determinism and one inter-op thread in the UVPM and student trainers, the demo and the benchmark
+    # (training/seeding.py; ours): UVPM's and the student's training repeat to the bit on one CPU.
     deterministic: bool = False
 
 
