@@ -138,8 +138,8 @@ _UVPM_GRADIENTS = textwrap.dedent("""
 
 def test_deterministic_option_repeats_uvpm_weight_gradients():
     # Without one inter-op thread, the demo-sized UVPM's weight gradients of one batch took 2-3 values in
-    # 8 calls, op determinism on (docs/results.md, twenty-ninth session); a regression shows in most runs
-    # of this test, not in every one. A subprocess: the settings are process-wide and fixed once TF starts.
+    # 8-10 calls, with or without op determinism (docs/results.md, twenty-ninth session); a regression shows
+    # in most runs of this test, not in every one. A subprocess: the settings are process-wide and fixed once TF starts.
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
                TF_CPP_MIN_LOG_LEVEL="2")
     proc = subprocess.run([sys.executable, "-c", _UVPM_GRADIENTS], capture_output=True, text=True, env=env,
@@ -170,9 +170,11 @@ def test_deterministic_option_warns_when_tensorflow_started_first(caplog):
     assert calls == ["on"]
     assert "cannot change now" in caplog.text
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"):
+    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"), \
+            pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tf.config.experimental, "enable_op_determinism", lambda: calls.append("on"))
         seeding.use_deterministic_ops(load_config())  # off: touches nothing, says nothing
-    assert caplog.text == ""
+    assert calls == ["on"] and caplog.text == ""
 
 
 def test_deterministic_is_a_checked_bool():

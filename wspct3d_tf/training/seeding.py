@@ -9,10 +9,10 @@ generator, so a model's initial weights are the config's, not the process's.
   Without it a student training on the same inputs differs from the first steps.
 - one inter-op thread (`tf.config.threading.set_inter_op_parallelism_threads(1)`): TF then runs
   a graph's ops one at a time, each still on every intra-op thread. Without it UVPM's weight
-  gradients take one of two or three values from one call to the next, even with op determinism;
-  so do they with every Grappler pass but the meta optimizer's own off, and they repeat with one
-  inter-op thread (docs/results.md, twenty-ninth session). Which op races is not found; the
-  setting is TF's own lever for it.
+  gradients of one fixed batch take one of two or three values from one call to the next, even
+  with op determinism and with Grappler's passes off; with one inter-op thread they repeat
+  (docs/results.md, twenty-ninth session). Which ops race is not found; the setting is TF's own
+  lever for it.
 Both repeat a demo-sized UVPM and student training to the bit across processes on one CPU. TF
 fixes the thread count when its runtime starts, so `use_deterministic_ops` must run first: the
 trainers, the demo and the CLIs call it before they touch TF, and it warns when it comes too
