@@ -59,6 +59,17 @@ def test_student_initial_weights_come_from_the_config_seed(synthetic_root, tmp_p
     assert not all(np.array_equal(a, b) for a, b in zip(first, other))
 
 
+def _run_script(script: str, *args: str) -> str:
+    """Run `script` in a fresh Python process (the settings under test are process-wide); its stdout.
+    A non-zero exit fails the test with the script's output."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+               TF_CPP_MIN_LOG_LEVEL="2")
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc.stdout
+
+
 _DETERMINISTIC_UVPM = textwrap.dedent("""
     import sys
     import numpy as np
@@ -90,12 +101,7 @@ def test_deterministic_option_turns_on_op_determinism_and_uvpm_trains_under_it(s
     # deterministically. This tiny training repeats without the flag too, so the equality below only
     # checks that determinism does not break it; the test below catches the demo-sized race.
     ids = sorted(p.stem for p in (synthetic_root / "training" / "velodyne").glob("*.bin"))[:2]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-               TF_CPP_MIN_LOG_LEVEL="2")
-    proc = subprocess.run([sys.executable, "-c", _DETERMINISTIC_UVPM, str(synthetic_root), str(tmp_path), *ids],
-                          capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    assert "identical" in proc.stdout
+    assert "identical" in _run_script(_DETERMINISTIC_UVPM, str(synthetic_root), str(tmp_path), *ids)
 
 
 _UVPM_GRADIENTS = textwrap.dedent("""
@@ -140,15 +146,11 @@ def test_deterministic_option_repeats_uvpm_weight_gradients():
     # Without one inter-op thread, the demo-sized UVPM's weight gradients of one batch took 2-3 values in
     # 8-10 calls, with or without op determinism (docs/results.md, twenty-ninth session); a regression shows
     # in most runs of this test, not in every one. A subprocess: the settings are process-wide and fixed once TF starts.
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-               TF_CPP_MIN_LOG_LEVEL="2")
-    proc = subprocess.run([sys.executable, "-c", _UVPM_GRADIENTS], capture_output=True, text=True, env=env,
-                          timeout=600)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    assert "distinct 1" in proc.stdout, proc.stdout[-2000:]
+    out = _run_script(_UVPM_GRADIENTS)
+    assert "distinct 1" in out, out[-2000:]
 
 
-def test_deterministic_option_warns_when_tensorflow_started_first(caplog):
+def test_deterministic_option_warns_when_tensorflow_started_first(caplog, monkeypatch):
     # In this (pytest) process TF runs already with its default thread count: the option cannot take
     # effect any more, and says so instead of promising repeatable runs. Op determinism is left off here
     # (it would leak into every later test), so only the thread half is exercised.
@@ -161,19 +163,14 @@ def test_deterministic_option_warns_when_tensorflow_started_first(caplog):
     tf.constant(1.0)  # the runtime has started
     if tf.config.threading.get_inter_op_parallelism_threads() == 1:
         pytest.skip("this process already runs with one inter-op thread; the warning cannot be provoked")
-    cfg = load_config(overrides={"performance.deterministic": True})
     calls = []
-    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"), \
-            pytest.MonkeyPatch.context() as mp:
-        mp.setattr(tf.config.experimental, "enable_op_determinism", lambda: calls.append("on"))
-        seeding.use_deterministic_ops(cfg)
+    monkeypatch.setattr(tf.config.experimental, "enable_op_determinism", lambda: calls.append("on"))
+    caplog.set_level(logging.WARNING, logger="wspct3d_tf.training.seeding")
+    seeding.use_deterministic_ops(load_config(overrides={"performance.deterministic": True}))
     assert calls == ["on"]
     assert "cannot change now" in caplog.text
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="wspct3d_tf.training.seeding"), \
-            pytest.MonkeyPatch.context() as mp:
-        mp.setattr(tf.config.experimental, "enable_op_determinism", lambda: calls.append("on"))
-        seeding.use_deterministic_ops(load_config())  # off: touches nothing, says nothing
+    seeding.use_deterministic_ops(load_config())  # off: touches nothing, says nothing
     assert calls == ["on"] and caplog.text == ""
 
 

@@ -34,7 +34,7 @@ from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger,
 from wspct3d_tf.training.distill_model import DistillationModel
 from wspct3d_tf.training.pipeline import cache_dir_for, precompute_teacher_targets, train_cue_statistics
 from wspct3d_tf.training.precision import compile_distillation, resolve_for_xla, student_policy
-from wspct3d_tf.training.seeding import seed_run, use_deterministic_ops
+from wspct3d_tf.training.seeding import seed_run
 from wspct3d_tf.training.train_cache import make_cached_train_dataset
 
 log = logging.getLogger(__name__)
@@ -210,9 +210,10 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
     cfg.data.root = str(root)
     if force:
         clear_run(out)
-    use_deterministic_ops(cfg)  # first: TF fixes its thread count when it starts (training/seeding.py)
+    # first: initial weights from the config's seed (not the process's), and TF's thread count, which is
+    # fixed once TF starts (training/seeding.py)
+    seed_run(cfg)
     check_resume(cfg, out)  # before anything in the run folder is touched
-    seed_run(cfg)  # initial weights from the config's seed (not the process's); see training/seeding.py
     cache = cache_dir_for(cfg, root, cache_dir)
     module = cfg.student.proposals
     dataset = KittiDataset(root, split=cfg.data.train_split)  # never opens label_2
