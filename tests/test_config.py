@@ -105,6 +105,19 @@ def test_parse_override():
         parse_override("nonsense")
 
 
+def test_exponent_floats_read_as_numbers_in_overrides_and_files(tmp_path):
+    """YAML 1.1 reads `1e-3` (no dot) as a string, which the number check refused: `--set distill.l2=1e-3`
+    and `l2: 1e-5` in a config file failed. Both read as floats now; strings stay strings."""
+    assert parse_override("distill.l2=1e-3") == ("distill.l2", 0.001)
+    assert parse_override("distill.l2=-2E+2")[1] == -200.0 and parse_override("x=.5e1")[1] == 5.0
+    assert parse_override("data.root=1e")[1] == "1e" and parse_override("a=abc")[1] == "abc"
+    assert load_config("variant5", {"distill.l2": parse_override("distill.l2=1e-3")[1]}).distill.l2 == 0.001
+    p = tmp_path / "c.yaml"
+    p.write_text(f"_base_: {CONFIG_DIR / 'variant5.yaml'}\ndistill:\n  l2: 1e-4\n  learning_rate: 3e-4\n")
+    cfg = load_config(p)
+    assert cfg.distill.l2 == 1e-4 and cfg.distill.learning_rate == 3e-4
+
+
 def test_every_config_file_loads():
     for p in sorted(CONFIG_DIR.glob("*.yaml")):
         assert isinstance(load_config(p), Config)

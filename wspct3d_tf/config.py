@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -37,7 +38,7 @@ YAW_OPTIONS_OF_OURS = {"student.crop_frame": "velodyne", "student.direction_cue"
 OPTIONS_OF_OURS = {
     **YAW_OPTIONS_OF_OURS,
     "student.rotation_frame": "rotation_y", "student.fusion": "flatten", "student.position_input": False,
-    "student.map_roi": True, "distill.crop_jitter": 0.0, "distill.mirror_augment": 0.0,
+    "student.map_roi": True, "student.rotation_dropout": 0.0, "distill.crop_jitter": 0.0, "distill.mirror_augment": 0.0,
     "distill.world_rotation": 0.0, "distill.teacher_flip": False, "distill.student_flip": False,
     "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
     "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
@@ -261,6 +262,8 @@ class StudentConfig:
     cue_head: bool = False                # with crop_frame "proposal" and direction_cue (ours, a probe): the front /
     # ^ back about the axis decided by a linear logit of the cue alone, the crop's features deciding only the axis
     # ^ and its residual (models/student_layers.CueDirection), so the direction cannot come from memorised cars
+    rotation_dropout: float = 0.0         # variants 1-5: dropout before each layer of the rotation head, training only
+    # ^ (ours, a probe; 0 = the paper): against a head that memorises the training cars' headings
 
 
 @dataclasses.dataclass
@@ -482,6 +485,11 @@ class Config:
         if s.position_input and s.backbone == "vs3d":
             raise ConfigError(f"{source}: student.position_input is for variants 1-5; VS3D's student (variant 0) "
                               "has no position input")
+        if not 0.0 <= s.rotation_dropout < 1.0:
+            raise ConfigError(f"{source}: student.rotation_dropout must be in [0, 1), got {s.rotation_dropout!r}")
+        if s.rotation_dropout and s.backbone == "vs3d":
+            raise ConfigError(f"{source}: student.rotation_dropout is for variants 1-5; VS3D's student (variant 0) "
+                              "has no such option")
         if s.rotation_frame not in ROTATION_FRAMES:
             raise ConfigError(f"{source}: student.rotation_frame must be one of {list(ROTATION_FRAMES)}, "
                               f"got {s.rotation_frame!r}")
@@ -562,6 +570,21 @@ class Config:
 
 # --------------------------------------------------------------------------- loading
 
+class _ConfigLoader(yaml.SafeLoader):
+    """YAML 1.1's SafeLoader, but reading `1e-5` as a float (YAML 1.2), not the string '1e-5'."""
+
+
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"""),
+    list("-+0123456789."))
+
+
+def load_yaml_text(text: str) -> Any:
+    """YAML text as config values (`_ConfigLoader`): what config files and `--set` values go through."""
+    return yaml.load(text, Loader=_ConfigLoader)
+
+
 def _check_type(value: Any, tp: Any, key: str, source: str) -> Any:
     origin = typing.get_origin(tp)
     if tp is Any:
@@ -618,7 +641,7 @@ def _merge_into(obj: Any, data: dict, source: str, prefix: str = "") -> None:
 
 def _load_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = load_yaml_text(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: invalid YAML: {e}") from None
     if not isinstance(data, dict):
@@ -749,4 +772,4 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ConfigError(f"override {text!r} must look like key.sub=value")
     key, value = text.split("=", 1)
-    return key.strip(), yaml.safe_load(value)
+    return key.strip(), load_yaml_text(value)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import keras
 
-from wspct3d_tf.config import Config, changed_keys, save_config
+from wspct3d_tf.config import Config, changed_keys, load_yaml_text, save_config
 from wspct3d_tf.data.dataset import KittiDataset
 from wspct3d_tf.errors import CheckpointError, ConfigError
 from wspct3d_tf.training.callbacks import AtomicModelCheckpoint, ProgressLogger, ResumableBackup, make_eval_callback
@@ -89,7 +89,7 @@ def check_resume(cfg: Config, out_dir: str | Path) -> None:
     if run_state(out) != "interrupted" or not saved_path.is_file():
         return
     try:
-        saved = yaml.safe_load(saved_path.read_text()) or {}
+        saved = load_yaml_text(saved_path.read_text()) or {}
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise ConfigError(f"{saved_path}: unreadable ({type(e).__name__}); cannot check the resume") from None
     changed = changed_model_keys(cfg, saved)
