@@ -345,6 +345,36 @@ def test_position_input_feeds_the_bottom_centre_to_the_heads_and_round_trips(bat
         load_config("variant0", {"student.position_input": True})  # VS3D's student has no such input
 
 
+def test_rotation_dropout_acts_on_the_rotation_head_in_training_only_and_round_trips(batch, tmp_path):
+    """`student.rotation_dropout` (ours, a probe; 0 = the paper): dropout before each rotation FC layer. In
+    training two calls give other rotation bins while the class head is untouched; at inference it is off."""
+    assert load_config("variant5").student.rotation_dropout == 0.0
+    keras.utils.set_random_seed(0)
+    off = build_student(load_config("variant4", TINY).student, MAP_SHAPE)
+    assert not any("rotation_dropout" in layer.name for layer in _walk(off))
+    # Variant 3 has no SA block, whose attention dropout would make the class head differ between calls too.
+    on = build_student(load_config("variant3", {**TINY, "student.rotation_dropout": 0.5}).student, MAP_SHAPE)
+    assert [layer.name for layer in _walk(on) if "rotation_dropout" in layer.name] == [
+        "rotation_dropout1", "rotation_dropout2"]
+    a, b = on(batch, training=True), on(batch, training=True)
+    assert not np.allclose(np.asarray(a["rotation_logits"]), np.asarray(b["rotation_logits"]))
+    np.testing.assert_allclose(np.asarray(a["class_logits"]), np.asarray(b["class_logits"]), atol=1e-6)
+    inf1, inf2 = on(batch, training=False), on(batch, training=False)
+    np.testing.assert_array_equal(np.asarray(inf1["rotation_prob"]), np.asarray(inf2["rotation_prob"]))
+    path = tmp_path / "rot_dropout.keras"
+    on.save(path)
+    loaded = keras.saving.load_model(path, safe_mode=True)
+    assert loaded.get_config()["rotation_dropout"] == 0.5
+    np.testing.assert_allclose(np.asarray(loaded(batch, training=False)["rotation_prob"]),
+                               np.asarray(inf1["rotation_prob"]), atol=1e-6)
+    old = {k: v for k, v in on.get_config().items() if k != "rotation_dropout"}
+    assert type(on).from_config(old).rotation_dropout == 0.0  # students saved before the option: the paper's
+    with pytest.raises(ConfigError, match="rotation_dropout"):
+        load_config("variant4", {"student.rotation_dropout": 1.0})
+    with pytest.raises(ConfigError, match="rotation_dropout"):
+        load_config("variant0", {"student.rotation_dropout": 0.5})  # VS3D's student has no such option
+
+
 def test_map_roi_off_reads_only_the_centred_crop_and_round_trips(batch, tmp_path):
     """`student.map_roi: false` (ours, a probe; on = the paper): no RoIAlign of the map backbone (whose
     features carry the map's absolute coordinates) in either branch, so the outputs depend on the map only

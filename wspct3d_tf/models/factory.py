@@ -48,7 +48,7 @@ def _build_wspct3d(cfg: StudentConfig, map_shape, xyz_channels) -> keras.Model:
         rotation_bins=cfg.rotation_bins, mask_size=cfg.mask_size, crop_impl=cfg.crop_impl,
         fusion=cfg.fusion, rotation_frame=cfg.rotation_frame, position_input=cfg.position_input,
         map_roi=cfg.map_roi, crop_frame=cfg.crop_frame, direction_cue=cfg.direction_cue,
-        cue_head=cfg.cue_head,
+        cue_head=cfg.cue_head, rotation_dropout=cfg.rotation_dropout,
         name=f"student_variant{cfg.variant}")
 
 

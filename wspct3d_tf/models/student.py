@@ -76,6 +76,9 @@ Architecture (paper Fig. 2 a; what the paper leaves open is marked "ours"):
                    folded half-turn symmetric and their front / back set by one linear logit of the
                    cue alone, standardised over the training proposals' cues (`CueStandardize`,
                    `CueDirection`), trained also by its own loss (`distill.direction_weight`).
+    rotation dropout `rotation_dropout > 0` (ours, a probe; 0 = the paper): dropout before each layer of
+                   the rotation head, in training only, against a head that memorises the training cars'
+                   headings.
 """
 
 from __future__ import annotations
@@ -158,7 +161,8 @@ def student_feed(student, xyz_map, boxes, box_indices, bottom_centers, proposal_
     return feed
 
 
-def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str = "", turn=None) -> dict:
+def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str = "", turn=None,
+                  rotation_dropout: float = 0.0) -> dict:
     """Class / rotation / mask outputs shared by all students.
 
     Args:
@@ -170,14 +174,20 @@ def student_heads(fused, mask_logits, rotation_bins: int, fc_units, prefix: str 
         turn: None, or (bottom_centers, proposal_axes, rotation_frame, cue_logit): the head's bins measure
             the heading relative to the proposal's axis and are turned into `rotation_frame` (`TurnBins`);
             a cue_logit [N, 1] (not None) decides their front / back (`CueDirection`).
+        rotation_dropout: dropout rate before each layer of the rotation head (ours; 0 = the paper: none),
+            in training only; the class head is left alone.
 
     Returns:
         The output dict of the module docstring.
     """
     rot = cls = fused
     for k, units in enumerate(fc_units, start=1):
+        if rotation_dropout:
+            rot = keras.layers.Dropout(rotation_dropout, name=f"{prefix}rotation_dropout{k}")(rot)
         rot = keras.layers.Dense(units, activation="relu", name=f"{prefix}rotation_fc{k}")(rot)
         cls = keras.layers.Dense(units, activation="relu", name=f"{prefix}class_fc{k}")(cls)
+    if rotation_dropout:
+        rot = keras.layers.Dropout(rotation_dropout, name=f"{prefix}rotation_dropout{len(fc_units) + 1}")(rot)
     rotation_logits = keras.layers.Dense(rotation_bins, name=f"{prefix}rotation_logits")(rot)  # [N, n]
     class_logits = keras.layers.Dense(2, name=f"{prefix}class_logits")(cls)  # [N, 2]
     # Outputs in float32 whatever the dtype policy (training/precision.py): softmax and the
@@ -234,8 +244,8 @@ class StudentNet(keras.Model):
         rotation_frame: what the rotation bins measure, "rotation_y" (VS3D) or "local" (the
             teacher's local angle, the default, and what students saved before the frame was
             recorded were); recorded so that detectors read a saved student right.
-        position_input, map_roi, crop_frame, direction_cue, cue_head: options of ours (module
-            docstring; the paper: False, True, "velodyne", False, False).
+        position_input, map_roi, crop_frame, direction_cue, cue_head, rotation_dropout: options of ours
+            (module docstring; the paper: False, True, "velodyne", False, False, 0.0).
     """
 
     def __init__(self, map_shape=(64, 512, 5), backbone_depth: int = 50, num_sa_blocks: int = 4,
@@ -245,7 +255,7 @@ class StudentNet(keras.Model):
                  rotation_bins: int = 16, mask_size: int = 32, crop_impl: str = "crop_and_resize",
                  fusion: str = "gap", rotation_frame: str = "local", position_input: bool = False,
                  map_roi: bool = True, crop_frame: str = "velodyne", direction_cue: bool = False,
-                 cue_head: bool = False,
+                 cue_head: bool = False, rotation_dropout: float = 0.0,
                  name: str = "student", **kwargs):
         map_shape = tuple(int(s) for s in map_shape)
         xyz_channels = tuple(int(c) for c in (xyz_channels or ()))
@@ -338,7 +348,8 @@ class StudentNet(keras.Model):
             cue = CueStandardize(name="cue_standardize", dtype="float32")(inputs[CUE_INPUT])
             cue_logit = keras.layers.Dense(1, kernel_initializer="zeros", name="cue_direction", dtype="float32")(cue)
         turn = (inputs["bottom_centers"], inputs[AXES_INPUT], rotation_frame, cue_logit) if axes_in else None
-        outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn)
+        outputs = student_heads(fused, mask_logits, rotation_bins, [fc_units], turn=turn,
+                                rotation_dropout=float(rotation_dropout))
         if cue_logit is not None:  # the direction's own logit, for its loss (distill.direction_weight)
             outputs["direction_logit"] = keras.layers.Rescaling(CUE_GAIN, name="direction_logit",
                                                                 dtype="float32")(cue_logit)  # [N, 1]
@@ -367,6 +378,7 @@ class StudentNet(keras.Model):
         self.crop_frame = crop_frame
         self.direction_cue = bool(direction_cue)
         self.cue_head = bool(cue_head)
+        self.rotation_dropout = float(rotation_dropout)
 
     def get_config(self):
         return {
@@ -380,7 +392,7 @@ class StudentNet(keras.Model):
             "mask_size": self.mask_size, "crop_impl": self.crop_impl, "fusion": self.fusion,
             "rotation_frame": self.rotation_frame, "position_input": self.position_input,
             "map_roi": self.map_roi, "crop_frame": self.crop_frame, "direction_cue": self.direction_cue,
-            "cue_head": self.cue_head,
+            "cue_head": self.cue_head, "rotation_dropout": self.rotation_dropout,
             "name": self.name, "trainable": self.trainable,
         }
 
