@@ -175,6 +175,12 @@ def test_demo_config_carries_the_demo_sizes_into_the_student_config(tmp_path):
     assert demo_config(5, DemoSize(), tmp_path / "d").distill.teacher_flip is True  # the demo reads both looks
     assert demo_config(5, DemoSize(teacher_flip=False), tmp_path / "e").distill.teacher_flip is False
     assert load_config("variant5").distill.teacher_flip is False  # the configs keep VS3D's one look
+    assert demo_config(5, DemoSize(), tmp_path / "d").distill.rotation_weight == DemoSize().student_rotation_weight
+    assert demo_config(5, DemoSize(student_rotation_weight=5.0), tmp_path / "f").distill.rotation_weight == 5.0
+    assert load_config("variant5").distill.rotation_weight == 5.0  # the configs keep VS3D's 1 / 5 / 2
+    for key in ("distill.rotation_weight", "distill.class_weight", "distill.mask_weight"):
+        with pytest.raises(ConfigError, match=key):
+            load_config("variant5", {key: -1.0})
 
 
 def test_demo_config_carries_the_students_mirror_settings(tmp_path):
@@ -243,10 +249,14 @@ def test_options_of_ours_names_what_a_run_sets_away_from_the_papers_value(tmp_pa
     demo = demo_config(5, DemoSize(), tmp_path, {"student.crop_frame": "proposal", "distill.rotation_target": "axis"})
     ours = options_of_ours(demo)
     assert ours["student.position_input"] is True and ours["distill.teacher_flip"] is True
+    assert ours["distill.rotation_weight"] == DemoSize().student_rotation_weight != 5.0  # the demo's 25 is ours
     assert "teacher.dropout" not in ours and demo.teacher.dropout == 0.0  # the demo's VS3D teacher: VS3D's none
     vs3d_half = load_config("variant5", {"teacher.architecture": "vs3d", "teacher.dropout": 0.5})
     assert options_of_ours(vs3d_half)["teacher.dropout"] == 0.5  # dropout on VS3D's teacher is ours
     assert "teacher.dropout" not in options_of_ours(load_config("variant5"))  # VGG16 teacher: VGG's 0.5
+    heavier = load_config("variant5", {"distill.rotation_weight": 25})  # VS3D's 1 / 5 / 2 loss weights: 5 is VS3D's
+    assert options_of_ours(heavier)["distill.rotation_weight"] == 25
+    assert "distill.rotation_weight" not in options_of_ours(load_config("variant5", {"distill.rotation_weight": 5}))
     assert options_of_ours(demo, YAW_OPTIONS_OF_OURS) == {"student.crop_frame": "proposal",
                                                          "distill.rotation_target": "axis"}
     text = format_options_of_ours(demo)

@@ -39,7 +39,7 @@ OPTIONS_OF_OURS = {
     **YAW_OPTIONS_OF_OURS,
     "student.rotation_frame": "rotation_y", "student.fusion": "flatten", "student.position_input": False,
     "student.map_roi": True, "student.rotation_dropout": 0.0, "distill.crop_jitter": 0.0, "distill.mirror_augment": 0.0,
-    "distill.world_rotation": 0.0, "distill.teacher_flip": False, "distill.student_flip": False,
+    "distill.world_rotation": 0.0, "distill.rotation_weight": 5.0, "distill.teacher_flip": False, "distill.student_flip": False,
     "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
     "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
     "teacher.dropout": 0.0, "teacher.viewpoint_loss": "vs3d",
@@ -273,7 +273,7 @@ class DistillConfig:
     ambiguous_low: float = 0.4            # sampled negatives: teacher < 0.4 (VS3D neg_thres; VS3D thresholds
     ambiguous_high: float = 0.7           # the class probability, we min(class, full)); positives > 0.7 (VS3D)
     class_weight: float = 1.0             # VS3D loss weights 1 / 5 / 2
-    rotation_weight: float = 5.0
+    rotation_weight: float = 5.0          # (VS3D); the demo trains 25 (ours, DemoSize.student_rotation_weight)
     mask_weight: float = 2.0
     direction_weight: float = 1.0         # students with student.cue_head only (ours): its direction logit's own
     # ^ loss, BCE against the teacher's front / back about the proposal's axis, x s' (0 = the folded bins' share alone)
@@ -528,8 +528,9 @@ class Config:
         if d.rotation_target == "axis" and s.crop_frame != "proposal":
             raise ConfigError(f"{source}: distill.rotation_target 'axis' needs student.crop_frame 'proposal' (the "
                               "student's proposal axes)")
-        if not float(d.direction_weight) >= 0.0:
-            raise ConfigError(f"{source}: distill.direction_weight must be >= 0, got {d.direction_weight}")
+        for key in ("class_weight", "rotation_weight", "mask_weight", "direction_weight"):
+            if not float(getattr(d, key)) >= 0.0:  # `not >=` also catches NaN
+                raise ConfigError(f"{source}: distill.{key} must be >= 0, got {getattr(d, key)}")
         if not 0.0 <= float(d.crop_jitter) < 0.5:
             raise ConfigError(f"{source}: distill.crop_jitter must be in [0, 0.5), got {d.crop_jitter}")
         if not 0.0 <= float(d.ema_momentum) < 1.0:

@@ -88,6 +88,13 @@ class DemoSize:
     # 24.01 / 34.29 / 29.71 AP3D@0.5; 1e-3 broke the class head (every AP 0).
     student_lr: float = 3e-4
     student_samples: int = 32         # positives and as many negatives sampled a step (VS3D 64 + 64)
+    # distill.rotation_weight (ours; VS3D's loss weights 1 / 5 / 2). At 5 the student's yaw on the teacher's
+    # true positives reached 1.65x the teacher's (seed 2, twenty-ninth session; issue 13 asks at most 1.5x) and
+    # the paper's method led raw UVPM by 0.63 points on seed 0 Easy. 25, the same three folders' student stage
+    # (thirtieth session): 1.24x / 0.96x / 1.19x, every cell above raw by 4.99 or more. Three fresh demos with 25
+    # (thirty-first session, docs/results.md issue 13): 1.02x / 1.16x / 1.12x, 9 of 9 cells above both raw rows,
+    # by 3.15 or more; the mean 43.86 / 50.75 / 41.81 AP3D@0.5 against 40.32 / 46.33 / 40.80 at 5.
+    student_rotation_weight: float = 25.0
     student_crop_jitter: float = 0.0  # distill.crop_jitter (ours; 0 = VS3D's fixed crops)
     # No mirrored frames (distill.mirror_augment 0, VS3D): a mirror turns right-hand traffic into
     # left-hand traffic, against the position input below. Thirteenth session (no position input), seed 0:
@@ -129,7 +136,7 @@ def demo_config(variant: int, size: DemoSize, out: Path, overrides: dict | None 
         "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr, "teacher.dropout": size.teacher_dropout,
-        "distill.learning_rate": size.student_lr,
+        "distill.learning_rate": size.student_lr, "distill.rotation_weight": size.student_rotation_weight,
         "distill.num_positives": size.student_samples, "distill.num_negatives": size.student_samples,
         "distill.crop_jitter": size.student_crop_jitter, "distill.teacher_flip": size.teacher_flip,
         "distill.mirror_augment": size.student_mirror, "distill.student_flip": size.student_flip,
