@@ -91,9 +91,10 @@ class DemoSize:
     # distill.rotation_weight (ours; VS3D's loss weights 1 / 5 / 2). At 5 the student's yaw on the teacher's
     # true positives reached 1.65x the teacher's (seed 2, twenty-ninth session; issue 13 asks at most 1.5x) and
     # the paper's method led raw UVPM by 0.63 points on seed 0 Easy. 25, the same three folders' student stage
-    # (thirtieth session): 1.24x / 0.96x / 1.19x, every cell above raw by 4.99 or more. Three fresh demos with 25
-    # (thirty-first session, docs/results.md issue 13): 1.02x / 1.16x / 1.12x, 9 of 9 cells above both raw rows,
-    # by 3.15 or more; the mean 43.86 / 50.75 / 41.81 AP3D@0.5 against 40.32 / 46.33 / 40.80 at 5.
+    # (thirtieth session): 1.24x / 0.96x / 1.19x, every cell above raw by 4.99 or more. Two rounds of three fresh
+    # demos with 25 (thirty-first session, docs/results.md issue 13): ratios 0.96x-1.16x (1.0x-1.43x over three
+    # rounds at 5), 18 of 18 cells above both raw rows, by 1.68 or more. The AP gain on the mean (about 1-2
+    # points) is within the rounds' own spread; the ratio's is not.
     student_rotation_weight: float = 25.0
     student_crop_jitter: float = 0.0  # distill.crop_jitter (ours; 0 = VS3D's fixed crops)
     # No mirrored frames (distill.mirror_augment 0, VS3D): a mirror turns right-hand traffic into
