@@ -818,7 +818,8 @@ def test_saved_models_get_normal_modes_are_fsynced_and_use_unique_temporaries(tm
              tmp_path / "checkpoints" / "last.weights.h5", tmp_path / "checkpoints" / "epoch_0001.weights.h5"]
     for f in files:
         assert f.stat().st_mode & 0o777 == 0o644, f  # not mkstemp's 0600
-    assert len(synced) == len(files)  # each fsynced before its rename
+    assert os.path.samefile(files[3], files[4])  # last: a hard link to the epoch file, written once
+    assert len(synced) == len(files) - 1  # each written file fsynced before its rename
     assert other.read_bytes() == b"another run's temporary"  # not overwritten, not deleted
     assert sorted(p.name for p in tmp_path.iterdir()) == [".uvpm.tmp.keras", "checkpoints", "student.keras",
                                                           "teacher.keras", "uvpm.keras"]

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from wspct3d_tf.utils.io import atomic_open, atomic_save_npy, atomic_write_json, atomic_write_text
+from wspct3d_tf.utils.io import atomic_link, atomic_open, atomic_save_npy, atomic_write_json, atomic_write_text
 
 
 def test_atomic_write_creates_file_and_folders(tmp_path):
@@ -78,3 +78,37 @@ def test_atomic_files_get_the_usual_mode(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)
+
+
+def test_atomic_link_names_the_same_file_and_replaces_the_old_one(tmp_path):
+    src, dst = tmp_path / "epoch_0002.weights.h5", tmp_path / "last.weights.h5"
+    src.write_bytes(b"epoch 2")
+    dst.write_bytes(b"epoch 1")
+    atomic_link(src, dst)
+    assert os.path.samefile(src, dst)  # one inode: the bytes were not written again
+    assert dst.read_bytes() == b"epoch 2"
+    src.unlink()  # the checkpoint callback drops old epoch files: the link keeps the data
+    assert dst.read_bytes() == b"epoch 2"
+    assert sorted(os.listdir(tmp_path)) == ["last.weights.h5"]  # no temporaries
+
+
+def test_atomic_link_copies_where_the_file_system_has_no_hard_links(tmp_path, monkeypatch):
+    def no_link(src, dst):
+        raise OSError(errno.EPERM, "hard links not supported")
+
+    monkeypatch.setattr(os, "link", no_link)
+    src, dst = tmp_path / "a.h5", tmp_path / "sub" / "b.h5"
+    src.write_bytes(b"weights")
+    atomic_link(src, dst)
+    assert dst.read_bytes() == b"weights"
+    assert not os.path.samefile(src, dst)
+    assert os.listdir(dst.parent) == ["b.h5"]
+
+
+def test_atomic_link_of_a_missing_file_raises_and_keeps_the_old_one(tmp_path):
+    dst = tmp_path / "last.h5"
+    dst.write_bytes(b"old")
+    with pytest.raises(FileNotFoundError):
+        atomic_link(tmp_path / "missing.h5", dst)
+    assert dst.read_bytes() == b"old"
+    assert os.listdir(tmp_path) == ["last.h5"]

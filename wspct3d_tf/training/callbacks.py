@@ -10,7 +10,7 @@ from pathlib import Path
 
 import keras
 
-from wspct3d_tf.utils.io import atomic_path
+from wspct3d_tf.utils.io import atomic_link, atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -18,9 +18,10 @@ log = logging.getLogger(__name__)
 class AtomicModelCheckpoint(keras.callbacks.Callback):
     """Weights (student + optimizer state) after every epoch, written atomically.
 
-    Files: `DIR/epoch_{NNNN}.weights.h5` and `DIR/last.weights.h5`; each is written to a
-    temporary file in DIR and renamed, so a crash never leaves a half-written checkpoint.
-    (Keras' ModelCheckpoint writes in place, hence this small subclass of Callback.)
+    Files: `DIR/epoch_{NNNN}.weights.h5`, written to a temporary file in DIR and renamed, so a
+    crash never leaves a half-written checkpoint (Keras' ModelCheckpoint writes in place, hence
+    this small subclass of Callback), and `DIR/last.weights.h5`, a hard link to the newest epoch
+    file (`utils.io.atomic_link`: the demo's 308 MB are written once an epoch, not twice).
 
     Args:
         directory: checkpoint folder.
@@ -40,7 +41,7 @@ class AtomicModelCheckpoint(keras.callbacks.Callback):
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.directory / f"epoch_{epoch + 1:04d}.weights.h5"
         self._save(path)
-        self._save(self.directory / "last.weights.h5")
+        atomic_link(path, self.directory / "last.weights.h5")
         if self.keep > 0:
             old = sorted(self.directory.glob("epoch_*.weights.h5"))[: -self.keep]
             for p in old:

@@ -11,6 +11,8 @@ import contextlib
 import io
 import json
 import os
+import secrets
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -51,6 +53,28 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_link(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Make `dst` another name of the finished file `src`, atomically: a hard link (no second
+    write of the bytes; the checkpoints' `last.weights.h5` is one), or an atomic copy where the
+    file system has no hard links. `dst` is replaced if it exists; `src` must not change after.
+    """
+    src, dst = Path(src), Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.parent / f".{dst.name}.{secrets.token_hex(8)}.tmp{''.join(dst.suffixes) or '.tmp'}"
+    try:
+        os.link(src, tmp)
+    except OSError:  # no hard links here (some network and FAT file systems): copy
+        with atomic_path(dst) as tmp_copy:
+            shutil.copyfile(src, tmp_copy)
+        return
+    try:
+        os.replace(tmp, dst)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
