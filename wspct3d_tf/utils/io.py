@@ -44,8 +44,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = "".join(path.suffixes) or ".tmp"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+    prefix, suffix = _temporary_affixes(path)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -66,7 +66,8 @@ def atomic_link(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     """
     src, dst = Path(src), Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.parent / f".{dst.name}.{secrets.token_hex(8)}.tmp{''.join(dst.suffixes) or '.tmp'}"
+    prefix, suffix = _temporary_affixes(dst)
+    tmp = dst.parent / f"{prefix}{secrets.token_hex(8)}{suffix}"  # os.link needs a name that does not exist yet
     try:
         os.link(src, tmp)
     except OSError:  # no hard links here (some network and FAT file systems): copy
@@ -79,6 +80,11 @@ def atomic_link(src: str | os.PathLike, dst: str | os.PathLike) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _temporary_affixes(path: Path) -> tuple[str, str]:
+    """Prefix and suffix of a temporary beside `path`: hidden, and ending in `path`'s own suffix."""
+    return f".{path.name}.", f".tmp{''.join(path.suffixes) or '.tmp'}"
 
 
 def _umask() -> int:
