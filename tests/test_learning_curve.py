@@ -53,6 +53,10 @@ def test_format_curves_by_hand():
                  rotation_axial_median_deg=25.0, rotation_axial_mod_pi_deg=10.0)
     line = lc.format_curves({"v0": [axial]}).strip().splitlines()[2]
     assert line == "| 400 | 20.00 / 21.00 / 22.00, 30 (15), 0.75; axial: 40.00 / 41.00 / -, 25 (10) |"
+    held_out = dict(_point(600, 20.0, 30.0, 0.75), val_rotation_median_deg=64.6, val_rotation_mod_pi_deg=9.4,
+                    val_direction_right=0.58)
+    line = lc.format_curves({"v0": [held_out]}).strip().splitlines()[2]
+    assert line == "| 600 | 20.00 / 21.00 / 22.00, 30 (15), 0.75; val: 65 (9), 58% |"
 
 
 def test_line_chart_draws_each_series_in_its_colour():
@@ -107,6 +111,9 @@ def test_tiny_curves_teacher_and_oracle_end_to_end(synthetic_root, tmp_path):
             assert 0.0 <= p["rotation_median_deg"] <= 180.0 and p["protocol"].startswith("R11")
             assert all(0.0 <= p[f"ap3d_axial_{d}"] <= 100.0 for d in ("easy", "moderate", "hard"))
             assert 0.0 <= p["rotation_axial_mod_pi_deg"] <= 90.0
+            # the val yaw: on the val split's test proposals near a car (none would leave it None)
+            assert 0.0 <= p["val_rotation_median_deg"] <= 180.0 and 0.0 <= p["val_rotation_mod_pi_deg"] <= 90.0
+            assert 0.0 <= p["val_direction_right"] <= 1.0
         assert (out / f"v0_{signal}" / "run" / "student.keras").is_file()
     assert (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file()
     md = (out / "curves.md").read_text()

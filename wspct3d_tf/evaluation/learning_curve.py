@@ -12,7 +12,11 @@ after every `every` steps (and before the first) a point is measured:
   axial decode (ours, `distill.rotation_decode`; one student pass serves both);
 * on the training proposals (`evaluation.diagnosis`, labels read for diagnosis only): the
   student's rotation median error on the positives (and modulo pi; both decodes), its class
-  precision at 0.5.
+  precision at 0.5;
+* on the val split's test-time proposals near a labelled car (the demo's "val yaw",
+  `wspct3d diagnose --mode test --split val`): the paper's yaw median error, modulo pi, and
+  the share with the direction right, so that a reader sees whether the heading learnt on
+  the training cars carries to unseen ones.
 
 Signals: "teacher" (the demo's teacher; weak supervision) and "oracle" (labels in place of
 the teacher, `diagnosis.write_oracle_cache`; an upper bound of the student side, always
@@ -39,6 +43,7 @@ MEASURES = (  # key, plot title, y max (None: from the data)
     ("ap3d_axial_moderate", "AP3D@0.5 R11 Moderate (val, student yaw, axial decode, ours)", 100.0),
     ("rotation_median_deg", "student yaw median error, deg (train positives)", 180.0),
     ("precision_at_0.5", "student class precision at 0.5 (train proposals)", 1.0),
+    ("val_rotation_median_deg", "student yaw median error, deg (val proposals near a car, paper's yaw)", 180.0),
 )
 
 
@@ -57,10 +62,14 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
     st = diagnose(train, cache, cfg, student=student).get("student", {})
     by_decode = st.get("rotation_positives_by_decode", {})
     rot, axial = by_decode.get(PAPER_DECODE, {}), by_decode.get("axial", {})
+    held_out = diagnose(val, cache, cfg, mode="test", student=student).get("student", {})
+    val_rot = held_out.get("rotation_positives_by_decode", {}).get(PAPER_DECODE, {})
     return {**point, "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
             "rotation_axial_median_deg": axial.get("median_deg"),
             "rotation_axial_mod_pi_deg": axial.get("median_mod_pi_deg"),
-            "precision_at_0.5": st.get("precision_at_0.5"), "protocol": "R11, IoU 0.5, val"}
+            "precision_at_0.5": st.get("precision_at_0.5"),
+            "val_rotation_median_deg": val_rot.get("median_deg"), "val_rotation_mod_pi_deg": val_rot.get("median_mod_pi_deg"),
+            "val_direction_right": val_rot.get("direction_right"), "protocol": "R11, IoU 0.5, val"}
 
 
 def read_curve(path: Path) -> list[dict]:
@@ -94,7 +103,8 @@ def format_curves(curves: dict) -> str:
     names = list(curves)
     steps = sorted({p["step"] for pts in curves.values() for p in pts})
     head = "| step | " + " | ".join(f"{n}: AP3D@0.5 R11 E / M / H, yaw median (mod pi) deg, precision@0.5"
-                                     f" [; axial decode (ours): AP3D, yaw]" for n in names) + " |"
+                                     f" [; axial decode (ours): AP3D, yaw] [; val yaw (mod pi), direction right]"
+                                     for n in names) + " |"
     lines = [head, "| --- |" + " --- |" * len(names)]
 
     def cell(p):
@@ -109,6 +119,10 @@ def format_curves(curves: dict) -> str:
                                                                  "ap3d_axial_hard"))
             text += (f"; axial: {axial}, {f(p.get('rotation_axial_median_deg'), '{:.0f}')} "
                      f"({f(p.get('rotation_axial_mod_pi_deg'), '{:.0f}')})")
+        if p.get("val_rotation_median_deg") is not None:  # points measured before the val yaw lack it
+            right = p.get("val_direction_right")
+            text += (f"; val: {p['val_rotation_median_deg']:.0f} ({f(p.get('val_rotation_mod_pi_deg'), '{:.0f}')}), "
+                     f"{'-' if right is None else f'{100 * right:.0f}%'}")
         return text
 
     for s in steps:
