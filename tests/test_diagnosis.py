@@ -52,6 +52,29 @@ def test_angle_stats_hand_values():
     assert dg.angle_stats(np.zeros(0))["direction_right"] is None
 
 
+def test_match_detections_greedy_by_score_one_to_one_hand_case():
+    labels = _labels(["Car", "Car", "Van"], [(0, 10), (0, 14), (5, 10)], [0.0, 0.0, 0.0])
+    dets = _labels(["Car"] * 5, [(0, 11), (0, 10.5), (0, 13), (5, 10), (20, 20)], [0.0] * 5)
+    dets.score[:] = [0.5, 0.9, 0.3, 0.8, 0.7]
+    dets.rotation_y[:] = [0.1, math.pi, 0.2, 0.0, 0.0]
+    di, li = dg.match_detections(dets, labels)
+    # 0.9 takes car 0 (0.5 m); 0.8 sits on the Van, 5 m from car 0: none; 0.7 is far; 0.5 finds car 0
+    # taken and car 1 3 m away: none; 0.3 takes car 1 (1 m)
+    np.testing.assert_array_equal(di, [1, 2])
+    np.testing.assert_array_equal(li, [0, 1])
+
+    class _Data:
+        def labels(self, fid):
+            return labels
+
+    m = dg.matched_detection_yaw(_Data(), {"a": dets, "b": _labels([], np.zeros((0, 2)), [])})
+    # errors 180 (the car turned round) and 0.2 rad = 11.46 deg; frame b has no detections
+    assert m["n"] == 2 and m["cars"] == 4 and m["matched_share"] == pytest.approx(0.5)
+    assert m["median_deg"] == pytest.approx((180.0 + math.degrees(0.2)) / 2)
+    assert m["direction_right"] == pytest.approx(0.5)
+    assert m["median_mod_pi_deg"] == pytest.approx(math.degrees(0.1))  # 0 and 11.46 mod pi -> their mean
+
+
 def test_calibration_error_hand_value():
     prob = np.array([0.05, 0.05, 0.95, 0.95])
     pos = np.array([0.0, 0.0, 1.0, 0.0])
@@ -174,6 +197,32 @@ def test_oracle_cache_and_diagnosis(synthetic_root, prepared, tmp_path):
     assert sum(r["teacher"]["n"] for r in bands) == tp_n
     assert sum(r["student"]["n"] for r in bands) == tp_n
     assert all(r["teacher"]["median_deg"] == pytest.approx(0.0, abs=1e-3) for r in bands if r["teacher"]["n"])
+
+
+def test_diagnose_test_mode_reports_matched_detections(synthetic_root, tmp_path):
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.inference.detector import Detector
+
+    cfg = _small_cfg(synthetic_root)
+    cache = tmp_path / "cache"
+    prepare_cache(synthetic_root, cache, cfg, modes=("test",))
+    ds = KittiDataset(synthetic_root, split="train")
+    student = tiny_student((64, 512, 5))
+    rep = dg.diagnose(ds, cache, cfg, "upm", mode="test", student=student)
+    m = rep["student"]["rotation_matched_detections"]
+    cars = sum(int((ds.labels(f).type == "Car").sum()) for f in ds.frame_ids)
+    assert m["cars"] == cars > 0 and m["matched_share"] == pytest.approx(m["n"] / cars)
+    assert (m["rotation"], m["decode"]) == (cfg.distill.detect_rotation, cfg.distill.rotation_decode)
+    # the same figure from the detector's result files' content, matched by hand
+    dets = Detector(student, cfg, cache_dir=cache).detect(ds, show_progress=False)
+    err = []
+    for fid in ds.frame_ids:
+        di, li = dg.match_detections(dets[fid], ds.labels(fid))
+        assert len(set(li)) == len(li) <= len(dets[fid])
+        err += list(dg.angle_error(dets[fid].rotation_y[di], ds.labels(fid).rotation_y[li]))
+    assert m["n"] == len(err) > 0
+    assert m["median_deg"] == pytest.approx(math.degrees(float(np.median(err))))
+    assert "detections" in dg.format_summary(rep)
 
 
 def test_diagnose_cli_writes_json(synthetic_root, prepared, tmp_path, capsys):

@@ -57,6 +57,9 @@ def test_format_curves_by_hand():
                     val_direction_right=0.58)
     line = lc.format_curves({"v0": [held_out]}).strip().splitlines()[2]
     assert line == "| 600 | 20.00 / 21.00 / 22.00, 30 (15), 0.75; val: 65 (9), 58% |"
+    held_out.update(val_matched_median_deg=12.4, val_matched_mod_pi_deg=None, val_matched_direction_right=0.8)
+    line = lc.format_curves({"v0": [held_out]}).strip().splitlines()[2]
+    assert line.endswith("; val: 65 (9), 58%; matched: 12 (-), 80% |")
 
 
 def test_line_chart_draws_each_series_in_its_colour():
@@ -114,6 +117,7 @@ def test_tiny_curves_teacher_and_oracle_end_to_end(synthetic_root, tmp_path):
             # the val yaw: on the val split's test proposals near a car (none would leave it None)
             assert 0.0 <= p["val_rotation_median_deg"] <= 180.0 and 0.0 <= p["val_rotation_mod_pi_deg"] <= 90.0
             assert 0.0 <= p["val_direction_right"] <= 1.0
+            assert 0.0 <= p["val_matched_median_deg"] <= 180.0 and 0.0 <= p["val_matched_direction_right"] <= 1.0
         assert (out / f"v0_{signal}" / "run" / "student.keras").is_file()
     assert (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file()
     md = (out / "curves.md").read_text()

@@ -9,7 +9,9 @@ What the student learns from, checked on a labelled data root (issue 13):
   (median, share within 30 degrees, and modulo pi, which forgives front / back swaps);
 - sampling: positives (> 0.7) and negatives (< 0.4) drawn per frame by the distillation
   (64 + 64 slots, VS3D), and the share of slots left to padding;
-- student (when given): its rotation error and score calibration on the same proposals;
+- student (when given): its rotation error and score calibration on the same proposals; in test
+  mode also on its matched detections (`matched_detection_yaw`: the detector's output, each
+  labelled Car taking the highest-scoring detection within 2 m), the yaw a user of its results sees;
 - by range: the teacher's viewpoint and the student's yaw error on the teacher's true positives
   per ground range band (`RANGE_BANDS_M`). Near cars are mostly KITTI's Easy ones, and a teacher that
   has learnt only the street's prior (cars along the street, seen near +-90 degrees) is right on
@@ -73,6 +75,49 @@ def nearest_label(boxes: np.ndarray, labels, types=POSITIVE_TYPES) -> tuple[np.n
     d = np.hypot(boxes[:, None, Box3D.X] - loc[None, :, 0], boxes[:, None, Box3D.Z] - loc[None, :, 2])  # [P, M]
     j = d.argmin(1)
     return d[np.arange(len(boxes)), j], sel[j]
+
+
+def match_detections(detections, labels, types=RECALL_TYPES,
+                     radius: float = POSITIVE_RADIUS_M) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one BEV centre matches of detections to labelled objects of `types` (ours).
+
+    Greedy by descending detection score: each detection takes the nearest still unmatched
+    label within `radius` metres, so each labelled car keeps the best-scored detection on it,
+    the one AP counts. The match ignores the yaw, which is what it is used to measure.
+
+    Returns:
+        detection indices [K], label indices [K] (into `detections` / `labels`).
+    """
+    sel = np.nonzero(np.isin(labels.type, list(types)))[0]
+    if len(detections) == 0 or len(sel) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    det_loc = np.asarray(detections.location, np.float64).reshape(-1, 3)
+    loc = np.asarray(labels.location, np.float64)[sel]
+    d = np.hypot(det_loc[:, None, 0] - loc[None, :, 0], det_loc[:, None, 2] - loc[None, :, 2])  # [D, M]
+    free = np.ones(len(sel), bool)
+    di, li = [], []
+    for i in np.argsort(-np.asarray(detections.score, np.float64), kind="stable"):
+        cand = np.where(free & (d[i] <= radius), d[i], np.inf)
+        j = int(cand.argmin())
+        if np.isfinite(cand[j]):
+            free[j] = False
+            di.append(int(i))
+            li.append(int(sel[j]))
+    return np.asarray(di, np.int64), np.asarray(li, np.int64)
+
+
+def matched_detection_yaw(dataset, detections: dict, frame_ids=None) -> dict:
+    """The yaw error (rotation_y against the label's) on matched detections over frames (`angle_stats`),
+    with the labelled cars and how many were matched; `detections` = {frame id: ObjectLabels}."""
+    errs, cars = [], 0
+    for fid in frame_ids if frame_ids is not None else list(detections):
+        labels, dets = dataset.labels(fid), detections[fid]
+        cars += int(np.isin(labels.type, list(RECALL_TYPES)).sum())
+        di, li = match_detections(dets, labels)
+        errs.append(angle_error(np.asarray(dets.rotation_y, np.float64)[di],
+                                np.asarray(labels.rotation_y, np.float64)[li]))
+    err = np.concatenate(errs) if errs else np.zeros(0)
+    return {**angle_stats(err), "cars": cars, "matched_share": float(len(err) / cars) if cars else None}
 
 
 def angle_error(a, b) -> np.ndarray:
@@ -291,6 +336,10 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
             lines.append(_yaw_line(f"  {mode} decode".ljust(16), w, ""))
         if st.get("rotation_teacher_true_positives"):
             lines.append(_yaw_line("  on teacher TPs", st["rotation_teacher_true_positives"], "the teacher's, "))
+        m = st.get("rotation_matched_detections")
+        if m:
+            lines.append(_yaw_line("  detections    ", m, f"matched to {_fmt(m['matched_share'], pct=True)} of "
+                                                          f"{m['cars']} cars, yaw {m['rotation']}, {m['decode']} decode, "))
         lines.append(f"  student score    precision at 0.5 {_fmt(st['precision_at_0.5'], pct=True)}, "
                      f"calibration error {_fmt(st['calibration_error'], pct=True)}")
     if rep.get("by_range"):
@@ -327,6 +376,10 @@ def diagnose(dataset, cache: str | Path, cfg: Config, module: str | None = None,
     recs = frame_records(dataset, Path(cache), cfg, module, mode,
                          None if teacher_cache is None else Path(teacher_cache), det)
     rep = summarise(recs, cfg)
+    if det is not None and mode == "test" and "student" in rep:  # the detector's own output, matched to the cars
+        rep["student"]["rotation_matched_detections"] = {
+            **matched_detection_yaw(dataset, det.detect(dataset, show_progress=False), dataset.frame_ids),
+            "rotation": det.rotation, "decode": det.decode}
     rep.update({"module": module, "mode": mode, "cache": str(cache),
                 "oracle_teacher": is_oracle_cache(teacher_cache or cache)})
     if rep["oracle_teacher"] and "teacher" in rep:

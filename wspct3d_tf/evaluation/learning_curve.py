@@ -16,7 +16,8 @@ after every `every` steps (and before the first) a point is measured:
 * on the val split's test-time proposals near a labelled car (the demo's "val yaw",
   `wspct3d diagnose --mode test --split val`): the paper's yaw median error, modulo pi, and
   the share with the direction right, so that a reader sees whether the heading learnt on
-  the training cars carries to unseen ones.
+  the training cars carries to unseen ones; and the same on the paper's detections matched
+  to the val cars (`diagnosis.matched_detection_yaw`, from the AP pass's student outputs).
 
 Signals: "teacher" (the demo's teacher; weak supervision) and "oracle" (labels in place of
 the teacher, `diagnosis.write_oracle_cache`; an upper bound of the student side, always
@@ -44,6 +45,7 @@ MEASURES = (  # key, plot title, y max (None: from the data)
     ("rotation_median_deg", "student yaw median error, deg (train positives)", 180.0),
     ("precision_at_0.5", "student class precision at 0.5 (train proposals)", 1.0),
     ("val_rotation_median_deg", "student yaw median error, deg (val proposals near a car, paper's yaw)", 180.0),
+    ("val_matched_median_deg", "yaw median error, deg (paper's detections matched to the val cars)", 180.0),
 )
 
 
@@ -52,6 +54,9 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
     from wspct3d_tf.evaluation.diagnosis import diagnose
     from wspct3d_tf.inference.ablation import PAPER_DECODE, PAPER_ROTATION, student_row
 
+    from wspct3d_tf.evaluation.diagnosis import matched_detection_yaw
+    from wspct3d_tf.inference.detector import Detector
+
     shared: dict = {}
     point = {"step": int(step)}
     for decode, tag in ((PAPER_DECODE, ""), ("axial", "axial_")):
@@ -59,6 +64,8 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
                           decode=decode)
         for d, v in zip(("easy", "moderate", "hard"), row.values["R11"]["AP3D@0.5"]):
             point[f"ap3d_{tag}{d}"] = v
+    paper = Detector(student, cfg, cache_dir=cache, rotation=PAPER_ROTATION, predictions=shared, decode=PAPER_DECODE)
+    matched = matched_detection_yaw(val, paper.detect(val, show_progress=False), val.frame_ids)  # no new student pass
     st = diagnose(train, cache, cfg, student=student).get("student", {})
     by_decode = st.get("rotation_positives_by_decode", {})
     rot, axial = by_decode.get(PAPER_DECODE, {}), by_decode.get("axial", {})
@@ -69,7 +76,9 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
             "rotation_axial_mod_pi_deg": axial.get("median_mod_pi_deg"),
             "precision_at_0.5": st.get("precision_at_0.5"),
             "val_rotation_median_deg": val_rot.get("median_deg"), "val_rotation_mod_pi_deg": val_rot.get("median_mod_pi_deg"),
-            "val_direction_right": val_rot.get("direction_right"), "protocol": "R11, IoU 0.5, val"}
+            "val_direction_right": val_rot.get("direction_right"),
+            "val_matched_median_deg": matched["median_deg"], "val_matched_mod_pi_deg": matched["median_mod_pi_deg"],
+            "val_matched_direction_right": matched["direction_right"], "protocol": "R11, IoU 0.5, val"}
 
 
 def read_curve(path: Path) -> list[dict]:
@@ -103,7 +112,7 @@ def format_curves(curves: dict) -> str:
     names = list(curves)
     steps = sorted({p["step"] for pts in curves.values() for p in pts})
     head = "| step | " + " | ".join(f"{n}: AP3D@0.5 R11 E / M / H, yaw median (mod pi) deg, precision@0.5"
-                                     f" [; axial decode (ours): AP3D, yaw] [; val yaw (mod pi), direction right]"
+                                     f" [; axial decode (ours): AP3D, yaw] [; val yaw (mod pi), direction right] [; matched val detections: the same]"
                                      for n in names) + " |"
     lines = [head, "| --- |" + " --- |" * len(names)]
 
@@ -122,6 +131,10 @@ def format_curves(curves: dict) -> str:
         if p.get("val_rotation_median_deg") is not None:  # points measured before the val yaw lack it
             right = p.get("val_direction_right")
             text += (f"; val: {p['val_rotation_median_deg']:.0f} ({f(p.get('val_rotation_mod_pi_deg'), '{:.0f}')}), "
+                     f"{'-' if right is None else f'{100 * right:.0f}%'}")
+        if p.get("val_matched_median_deg") is not None:
+            right = p.get("val_matched_direction_right")
+            text += (f"; matched: {p['val_matched_median_deg']:.0f} ({f(p.get('val_matched_mod_pi_deg'), '{:.0f}')}), "
                      f"{'-' if right is None else f'{100 * right:.0f}%'}")
         return text
 
