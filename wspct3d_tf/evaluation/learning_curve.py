@@ -44,8 +44,8 @@ MEASURES = (  # key, plot title, y max (None: from the data)
     ("ap3d_axial_moderate", "AP3D@0.5 R11 Moderate (val, student yaw, axial decode, ours)", 100.0),
     ("rotation_median_deg", "student yaw median error, deg (train positives)", 180.0),
     ("precision_at_0.5", "student class precision at 0.5 (train proposals)", 1.0),
-    ("val_rotation_median_deg", "student yaw median error, deg (val proposals near a car, paper's yaw)", 180.0),
-    ("val_matched_median_deg", "yaw median error, deg (paper's detections matched to the val cars)", 180.0),
+    ("val_rotation_median_deg", "val yaw median error, deg (proposals near a car)", 180.0),
+    ("val_matched_median_deg", "val yaw median error, deg (matched detections)", 180.0),
 )
 
 
