@@ -223,6 +223,9 @@ def test_diagnose_test_mode_reports_matched_detections(synthetic_root, tmp_path)
     assert m["n"] == len(err) > 0
     assert m["median_deg"] == pytest.approx(math.degrees(float(np.median(err))))
     assert "detections" in dg.format_summary(rep)
+    # a ready detector (the learning curve's, sharing its student passes) gives the same report
+    again = dg.diagnose(ds, cache, cfg, "upm", mode="test", detector=Detector(student, cfg, cache_dir=cache))
+    assert again["student"]["rotation_matched_detections"] == m
 
 
 def test_diagnose_cli_writes_json(synthetic_root, prepared, tmp_path, capsys):

@@ -117,7 +117,13 @@ def test_tiny_curves_teacher_and_oracle_end_to_end(synthetic_root, tmp_path):
             # the val yaw: on the val split's test proposals near a car (none would leave it None)
             assert 0.0 <= p["val_rotation_median_deg"] <= 180.0 and 0.0 <= p["val_rotation_mod_pi_deg"] <= 90.0
             assert 0.0 <= p["val_direction_right"] <= 1.0
-            assert 0.0 <= p["val_matched_median_deg"] <= 180.0 and 0.0 <= p["val_matched_direction_right"] <= 1.0
+            # matched detections exist wherever the AP pass found any (a 1-step student may score none above
+            # the threshold: then AP is 0 and the figure None)
+            if p["val_matched_median_deg"] is None:
+                assert p["ap3d_moderate"] == 0.0 and p["val_matched_direction_right"] is None
+            else:
+                assert 0.0 <= p["val_matched_median_deg"] <= 180.0 and 0.0 <= p["val_matched_direction_right"] <= 1.0
+            assert doc["points"][0]["val_matched_median_deg"] is not None  # the seeded untrained student has some
         assert (out / f"v0_{signal}" / "run" / "student.keras").is_file()
     assert (out / "oracle_cache" / "ORACLE_TEACHER.txt").is_file()
     md = (out / "curves.md").read_text()

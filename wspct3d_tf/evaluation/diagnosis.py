@@ -355,15 +355,16 @@ def format_summary(rep: dict, title: str = "signal diagnosis") -> str:
 
 
 def diagnose(dataset, cache: str | Path, cfg: Config, module: str | None = None, mode: str = "train",
-             teacher_cache: str | Path | None = None, student=None) -> dict:
-    """The report of a labelled split (see module docstring); `student` = model or `.keras` path."""
+             teacher_cache: str | Path | None = None, student=None, detector=None) -> dict:
+    """The report of a labelled split (see module docstring); `student` = model or `.keras` path, or a
+    ready `detector` (an `inference.detector.Detector`, e.g. one sharing its student passes)."""
     if not dataset.has_labels:
         from wspct3d_tf.errors import MissingDataError
 
         raise MissingDataError(f"{dataset.dir / 'label_2'}: the diagnosis needs labels (it never trains)")
     module = module or cfg.student.proposals
-    det = None
-    if student is not None:
+    det = detector
+    if det is None and student is not None:
         from wspct3d_tf.inference.detector import Detector
 
         det = Detector(student, cfg, cache_dir=cache)

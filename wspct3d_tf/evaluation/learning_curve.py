@@ -53,8 +53,6 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
     """One point of the curve (see module docstring); labels are read for evaluation only."""
     from wspct3d_tf.evaluation.diagnosis import diagnose
     from wspct3d_tf.inference.ablation import PAPER_DECODE, PAPER_ROTATION, student_row
-
-    from wspct3d_tf.evaluation.diagnosis import matched_detection_yaw
     from wspct3d_tf.inference.detector import Detector
 
     shared: dict = {}
@@ -64,21 +62,22 @@ def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
                           decode=decode)
         for d, v in zip(("easy", "moderate", "hard"), row.values["R11"]["AP3D@0.5"]):
             point[f"ap3d_{tag}{d}"] = v
-    paper = Detector(student, cfg, cache_dir=cache, rotation=PAPER_ROTATION, predictions=shared, decode=PAPER_DECODE)
-    matched = matched_detection_yaw(val, paper.detect(val, show_progress=False), val.frame_ids)  # no new student pass
     st = diagnose(train, cache, cfg, student=student).get("student", {})
     by_decode = st.get("rotation_positives_by_decode", {})
     rot, axial = by_decode.get(PAPER_DECODE, {}), by_decode.get("axial", {})
-    held_out = diagnose(val, cache, cfg, mode="test", student=student).get("student", {})
+    # the paper's detections reuse the AP pass's student outputs (`shared`): no new pass on the test anchors
+    paper = Detector(student, cfg, cache_dir=cache, rotation=PAPER_ROTATION, predictions=shared, decode=PAPER_DECODE)
+    held_out = diagnose(val, cache, cfg, mode="test", detector=paper).get("student", {})
     val_rot = held_out.get("rotation_positives_by_decode", {}).get(PAPER_DECODE, {})
+    matched = held_out.get("rotation_matched_detections", {})
     return {**point, "rotation_median_deg": rot.get("median_deg"), "rotation_mod_pi_deg": rot.get("median_mod_pi_deg"),
             "rotation_axial_median_deg": axial.get("median_deg"),
             "rotation_axial_mod_pi_deg": axial.get("median_mod_pi_deg"),
             "precision_at_0.5": st.get("precision_at_0.5"),
             "val_rotation_median_deg": val_rot.get("median_deg"), "val_rotation_mod_pi_deg": val_rot.get("median_mod_pi_deg"),
             "val_direction_right": val_rot.get("direction_right"),
-            "val_matched_median_deg": matched["median_deg"], "val_matched_mod_pi_deg": matched["median_mod_pi_deg"],
-            "val_matched_direction_right": matched["direction_right"], "protocol": "R11, IoU 0.5, val"}
+            "val_matched_median_deg": matched.get("median_deg"), "val_matched_mod_pi_deg": matched.get("median_mod_pi_deg"),
+            "val_matched_direction_right": matched.get("direction_right"), "protocol": "R11, IoU 0.5, val"}
 
 
 def read_curve(path: Path) -> list[dict]:
