@@ -127,14 +127,11 @@ def format_curves(curves: dict) -> str:
                                                                  "ap3d_axial_hard"))
             text += (f"; axial: {axial}, {f(p.get('rotation_axial_median_deg'), '{:.0f}')} "
                      f"({f(p.get('rotation_axial_mod_pi_deg'), '{:.0f}')})")
-        if p.get("val_rotation_median_deg") is not None:  # points measured before the val yaw lack it
-            right = p.get("val_direction_right")
-            text += (f"; val: {p['val_rotation_median_deg']:.0f} ({f(p.get('val_rotation_mod_pi_deg'), '{:.0f}')}), "
-                     f"{'-' if right is None else f'{100 * right:.0f}%'}")
-        if p.get("val_matched_median_deg") is not None:
-            right = p.get("val_matched_direction_right")
-            text += (f"; matched: {p['val_matched_median_deg']:.0f} ({f(p.get('val_matched_mod_pi_deg'), '{:.0f}')}), "
-                     f"{'-' if right is None else f'{100 * right:.0f}%'}")
+        for label, key in (("val", "val_rotation"), ("matched", "val_matched")):  # older points lack them
+            if p.get(f"{key}_median_deg") is not None:
+                right = p.get("val_direction_right" if key == "val_rotation" else f"{key}_direction_right")
+                text += (f"; {label}: {p[f'{key}_median_deg']:.0f} ({f(p.get(f'{key}_mod_pi_deg'), '{:.0f}')}), "
+                         f"{'-' if right is None else f'{100 * right:.0f}%'}")
         return text
 
     for s in steps:
