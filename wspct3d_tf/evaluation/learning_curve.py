@@ -47,6 +47,10 @@ MEASURES = (  # key, plot title, y max (None: from the data)
     ("val_rotation_median_deg", "val yaw median error, deg (proposals near a car)", 180.0),
     ("val_matched_median_deg", "val yaw median error, deg (matched detections)", 180.0),
 )
+VAL_YAW_CELLS = (  # label, median, modulo-pi and direction-right keys of a point's two val-yaw cells
+    ("val", "val_rotation_median_deg", "val_rotation_mod_pi_deg", "val_direction_right"),
+    ("matched", "val_matched_median_deg", "val_matched_mod_pi_deg", "val_matched_direction_right"),
+)
 
 
 def curve_point(student, cfg, train, val, cache: Path, step: int) -> dict:
@@ -127,10 +131,10 @@ def format_curves(curves: dict) -> str:
                                                                  "ap3d_axial_hard"))
             text += (f"; axial: {axial}, {f(p.get('rotation_axial_median_deg'), '{:.0f}')} "
                      f"({f(p.get('rotation_axial_mod_pi_deg'), '{:.0f}')})")
-        for label, key in (("val", "val_rotation"), ("matched", "val_matched")):  # older points lack them
-            if p.get(f"{key}_median_deg") is not None:
-                right = p.get("val_direction_right" if key == "val_rotation" else f"{key}_direction_right")
-                text += (f"; {label}: {p[f'{key}_median_deg']:.0f} ({f(p.get(f'{key}_mod_pi_deg'), '{:.0f}')}), "
+        for label, median, mod_pi, right_key in VAL_YAW_CELLS:  # older points lack them
+            if p.get(median) is not None:
+                right = p.get(right_key)
+                text += (f"; {label}: {p[median]:.0f} ({f(p.get(mod_pi), '{:.0f}')}), "
                          f"{'-' if right is None else f'{100 * right:.0f}%'}")
         return text
 
