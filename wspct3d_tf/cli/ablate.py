@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 
 from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.config import parse_override
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("ablate")
 
@@ -50,11 +48,7 @@ def run(args: argparse.Namespace) -> int:
     variants = sorted(set(args.variant) | (set(range(1, 6)) if args.all else set()))
     from wspct3d_tf.inference.ablation import ablate
 
-    try:
-        ablate(variants, args.data_root, args.out, teacher=args.teacher, steps=args.steps, reuse=args.reuse,
-               overrides=dict(parse_override(o) for o in args.overrides), cache_dir=args.cache_dir,
-               uvpm_model=args.uvpm, baselines=not args.no_baselines)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    ablate(variants, args.data_root, args.out, teacher=args.teacher, steps=args.steps, reuse=args.reuse,
+           overrides=dict(parse_override(o) for o in args.overrides), cache_dir=args.cache_dir,
+           uvpm_model=args.uvpm, baselines=not args.no_baselines)
     return 0

@@ -11,7 +11,6 @@ import argparse
 import sys
 
 from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("convert-vs3d")
 
@@ -31,13 +30,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from wspct3d_tf.models.teacher_vs3d import convert_vs3d_checkpoint
+    from wspct3d_tf.models.teacher_vs3d import convert_vs3d_checkpoint
 
-        model = convert_vs3d_checkpoint(args.ckpt, args.out, args.crop_size, args.viewpoint_bins)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    model = convert_vs3d_checkpoint(args.ckpt, args.out, args.crop_size, args.viewpoint_bins)
     print(f"wrote {args.out} ({model.count_params()} parameters)")
     return 0
 

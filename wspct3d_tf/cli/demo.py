@@ -11,11 +11,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import sys
 
 from wspct3d_tf.cli.common import positive_int, prog, run_tool
 from wspct3d_tf.config import parse_override
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("demo")
 
@@ -51,10 +49,6 @@ def run(args: argparse.Namespace) -> int:
         size = dataclasses.replace(size, student_steps=args.steps)
     if args.oracle:
         size = dataclasses.replace(size, oracle=True)
-    try:
-        overrides = dict(parse_override(o) for o in args.overrides)
-        run_demo(args.out, variant=args.variant, size=size, seed=args.seed, overrides=overrides)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    overrides = dict(parse_override(o) for o in args.overrides)
+    run_demo(args.out, variant=args.variant, size=size, seed=args.seed, overrides=overrides)
     return 0

@@ -17,7 +17,6 @@ import argparse
 import sys
 
 from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("export")
 
@@ -77,13 +76,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        if args.end_to_end:
-            return run_end_to_end_export(args)
-        return run_student_export(args)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    if args.end_to_end:
+        return run_end_to_end_export(args)
+    return run_student_export(args)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ import argparse
 import sys
 
 from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("make-crops")
 
@@ -45,17 +44,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from wspct3d_tf.data.crops import CropGenConfig, generate_crops_from_scenes
+    from wspct3d_tf.data.crops import CropGenConfig, generate_crops_from_scenes
 
-        cfg = CropGenConfig(crops_per_car=args.crops_per_car, partial_per_car=args.partial_per_car,
-                            background_per_frame=args.background_per_frame)
-        idx = generate_crops_from_scenes(args.data_root, args.out, None if args.split == "all" else args.split,
-                                         seed=args.seed, crop_size=args.crop_size, cfg=cfg, style=args.style,
-                                         proposal_cache=args.cache, proposal_module=args.module)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    cfg = CropGenConfig(crops_per_car=args.crops_per_car, partial_per_car=args.partial_per_car,
+                        background_per_frame=args.background_per_frame)
+    idx = generate_crops_from_scenes(args.data_root, args.out, None if args.split == "all" else args.split,
+                                     seed=args.seed, crop_size=args.crop_size, cfg=cfg, style=args.style,
+                                     proposal_cache=args.cache, proposal_module=args.module)
     car = idx.cls == 1
     print(f"wrote {len(idx)} crops to {args.out}: {int((car & (idx.full == 1)).sum())} whole cars, "
           f"{int((car & (idx.full == 0)).sum())} partial cars, {int((~car).sum())} background")

@@ -6,11 +6,9 @@ Labels (when `label_2/` exists) are drawn for diagnostics only.
 from __future__ import annotations
 
 import argparse
-import sys
 
 from wspct3d_tf.cli.common import prog, run_tool
 from wspct3d_tf.data.dataset import KittiDataset
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("show-frame")
 from wspct3d_tf.visualization.overlay import frame_picture, save_picture
@@ -39,16 +37,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        ds = KittiDataset(args.root, split=None, subset=args.subset, frame_ids=[args.frame_id], require_images=True)
-        fid = ds.frame_ids[0]
-        labels = ds.labels(fid) if (ds.has_labels and not args.no_labels) else None
-        img = frame_picture(ds.points(fid), ds.image(fid), ds.calib(fid), labels, width=args.width,
-                            x_range=tuple(args.x_range), z_range=tuple(args.z_range), px_per_m=args.px_per_m,
-                            points_on_image=args.points_on_image)
-        out = save_picture(args.out, img, args.color_bits)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    ds = KittiDataset(args.root, split=None, subset=args.subset, frame_ids=[args.frame_id], require_images=True)
+    fid = ds.frame_ids[0]
+    labels = ds.labels(fid) if (ds.has_labels and not args.no_labels) else None
+    img = frame_picture(ds.points(fid), ds.image(fid), ds.calib(fid), labels, width=args.width,
+                        x_range=tuple(args.x_range), z_range=tuple(args.z_range), px_per_m=args.px_per_m,
+                        points_on_image=args.points_on_image)
+    out = save_picture(args.out, img, args.color_bits)
     print(f"wrote {out} ({img.shape[1]}x{img.shape[0]})")
     return 0

@@ -14,7 +14,6 @@ import dataclasses
 import sys
 
 from wspct3d_tf.cli.common import fraction, positive_float, positive_int, prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("train-teacher")
 
@@ -59,15 +58,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from wspct3d_tf.training.teacher_trainer import train_teacher
+    from wspct3d_tf.training.teacher_trainer import train_teacher
 
-        teacher, seed = resolve(args)
-        res = train_teacher(teacher, args.crops, args.out, val_crops=args.val_crops, strategy=args.strategy,
-                            seed=seed, verbose=2 if args.quiet else 1)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    teacher, seed = resolve(args)
+    res = train_teacher(teacher, args.crops, args.out, val_crops=args.val_crops, strategy=args.strategy,
+                        seed=seed, verbose=2 if args.quiet else 1)
     m = res["metrics"]
     print(f"teacher: {args.out}/teacher.keras  held-out n={m['n']} class accuracy {m['class_accuracy']:.3f}  "
           f"viewpoint median error {m['viewpoint_median_error_deg']:.1f} deg  "

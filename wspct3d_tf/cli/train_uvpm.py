@@ -17,7 +17,6 @@ import argparse
 import sys
 
 from wspct3d_tf.cli.common import positive_int, prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("train-uvpm")
 
@@ -47,41 +46,37 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from wspct3d_tf.config import load_config, parse_override
-        from wspct3d_tf.data.dataset import KittiDataset
-        from wspct3d_tf.training.uvpm_trainer import train_uvpm
+    from wspct3d_tf.config import load_config, parse_override
+    from wspct3d_tf.data.dataset import KittiDataset
+    from wspct3d_tf.training.uvpm_trainer import train_uvpm
 
-        cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
-        ids = None
-        if args.max_frames:
-            ids = KittiDataset(args.data_root, split=args.split).frame_ids[: args.max_frames]
-        res = train_uvpm(cfg, args.data_root, args.out, split=args.split, teacher_path=args.teacher,
-                         epochs=args.epochs, cache_dir=args.cache_dir, frame_ids=ids,
-                         proposal_cache=args.proposal_cache)
-        loss = res["history"].get("loss", [float("nan")])
-        print(f"trained UVPM on {res['frames']} frames "
-              f"({sum(res['targets_per_frame']) / max(res['frames'], 1):.1f} pseudo targets/frame), "
-              f"final loss {loss[-1]:.4f}")
-        print(f"wrote {res['model_path']} (objectness threshold "
-              f"{res['calibration']['objectness_threshold']:.4f}, calibrated on the training frames)")
-        if not args.teacher:
-            print("note: stand-alone pseudo targets (no --teacher) are right less often than teacher-scored ones",
-                  file=sys.stderr)
-        if args.write_proposals:
-            from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
-            from wspct3d_tf.proposals.uvpm_module import cache_uvpm_proposals, make_uvpm_proposer
+    cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+    ids = None
+    if args.max_frames:
+        ids = KittiDataset(args.data_root, split=args.split).frame_ids[: args.max_frames]
+    res = train_uvpm(cfg, args.data_root, args.out, split=args.split, teacher_path=args.teacher,
+                     epochs=args.epochs, cache_dir=args.cache_dir, frame_ids=ids,
+                     proposal_cache=args.proposal_cache)
+    loss = res["history"].get("loss", [float("nan")])
+    print(f"trained UVPM on {res['frames']} frames "
+          f"({sum(res['targets_per_frame']) / max(res['frames'], 1):.1f} pseudo targets/frame), "
+          f"final loss {loss[-1]:.4f}")
+    print(f"wrote {res['model_path']} (objectness threshold "
+          f"{res['calibration']['objectness_threshold']:.4f}, calibrated on the training frames)")
+    if not args.teacher:
+        print("note: stand-alone pseudo targets (no --teacher) are right less often than teacher-scored ones",
+              file=sys.stderr)
+    if args.write_proposals:
+        from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
+        from wspct3d_tf.proposals.uvpm_module import cache_uvpm_proposals, make_uvpm_proposer
 
-            cache = FrameCache(default_cache_dir(args.data_root, args.proposal_cache or cfg.data.cache_dir),
-                               source=KittiDataset(args.data_root, split=None))
-            proposer = make_uvpm_proposer(res["model_path"], cfg)
-            for split in args.write_proposals.split(","):
-                ds = KittiDataset(args.data_root, split=split.strip())
-                n = cache_uvpm_proposals(ds, cfg, cache, proposer, overwrite=True)
-                print(f"cached {n} UVPM proposal files of split {split.strip()} under {cache.root}")
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+        cache = FrameCache(default_cache_dir(args.data_root, args.proposal_cache or cfg.data.cache_dir),
+                           source=KittiDataset(args.data_root, split=None))
+        proposer = make_uvpm_proposer(res["model_path"], cfg)
+        for split in args.write_proposals.split(","):
+            ds = KittiDataset(args.data_root, split=split.strip())
+            n = cache_uvpm_proposals(ds, cfg, cache, proposer, overwrite=True)
+            print(f"cached {n} UVPM proposal files of split {split.strip()} under {cache.root}")
     return 0
 
 

@@ -14,7 +14,6 @@ import argparse
 import sys
 
 from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("visualize")
 
@@ -46,16 +45,12 @@ def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.inference.detect_tool import visualize_frames
 
-    try:
-        cfg = load_config(args.config)
-        ds = KittiDataset(args.data_root, split=None, subset=args.subset, frame_ids=args.frames,
-                          require_images=True)
-        paths = visualize_frames(ds, ds.frame_ids, args.out, cfg, results_dir=args.results,
-                                 show_proposals=args.proposals, cache_dir=args.cache_dir, module=args.module,
-                                 color_bits=args.color_bits, width=args.width)
-    except WSPCT3DError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 1
+    cfg = load_config(args.config)
+    ds = KittiDataset(args.data_root, split=None, subset=args.subset, frame_ids=args.frames,
+                      require_images=True)
+    paths = visualize_frames(ds, ds.frame_ids, args.out, cfg, results_dir=args.results,
+                             show_proposals=args.proposals, cache_dir=args.cache_dir, module=args.module,
+                             color_bits=args.color_bits, width=args.width)
     print(f"wrote {len(paths)} pictures to {args.out}")
     return 0
 
