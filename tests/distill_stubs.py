@@ -65,6 +65,26 @@ def tiny_student(map_shape=(8, 32, 5), mask_size: int = 4) -> keras.Model:
     return keras.Model(inputs, outputs, name="tiny_student")
 
 
+def save_tiny_student(path, map_shape=(64, 512, 5), seed: int = 0):
+    """A tiny student of the KITTI map's shape saved to `path` with weights fixed by `seed`, so that the
+    detection counts a test asserts on it are reproducible."""
+    keras.utils.set_random_seed(seed)
+    tiny_student(map_shape).save(path)
+    return path
+
+
+class KillAtStep(keras.callbacks.Callback):
+    """Raises once the optimizer has made `step` updates: a training run killed mid-epoch."""
+
+    def __init__(self, step: int):
+        super().__init__()
+        self.step = step
+
+    def on_train_batch_end(self, batch, logs=None):
+        if int(self.model.optimizer.iterations.numpy()) == self.step:
+            raise RuntimeError("killed")
+
+
 @keras.saving.register_keras_serializable(package="wspct3d_test")
 class TinyTeacherHead(keras.layers.Layer):
     """Mean colour -> class / full / viewpoint, the teacher's output dict."""

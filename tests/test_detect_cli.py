@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 
-import keras
 import numpy as np
 import pytest
 
-from distill_stubs import tiny_student
+from distill_stubs import save_tiny_student
 from wspct3d_tf.cli import detect as detect_cli
 from wspct3d_tf.cli import evaluate as evaluate_cli
 from wspct3d_tf.data.kitti import read_image, read_labels
@@ -20,10 +19,7 @@ FRAMES = ["000002", "000003"]  # one car each (34 m, 13 m)
 
 @pytest.fixture(scope="module")
 def student_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("student") / "tiny.keras"
-    keras.utils.set_random_seed(0)  # fixed weights: the detection counts asserted below are reproducible
-    tiny_student((64, 512, 5)).save(path)
-    return path
+    return save_tiny_student(tmp_path_factory.mktemp("student") / "tiny.keras")
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,10 @@ from __future__ import annotations
 import errno
 import os
 
-import keras
 import numpy as np
 import pytest
 
-from distill_stubs import tiny_student
+from distill_stubs import KillAtStep, save_tiny_student, tiny_student
 from wspct3d_tf.cli import detect as detect_cli
 from wspct3d_tf.cli import export as export_cli
 from wspct3d_tf.config import Config, load_config
@@ -36,10 +35,7 @@ def _cfg() -> Config:
 
 @pytest.fixture(scope="module")
 def student_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("student") / "tiny.keras"
-    keras.utils.set_random_seed(0)  # fixed weights: the detection counts asserted below are reproducible
-    tiny_student((64, 512, 5)).save(path)
-    return path
+    return save_tiny_student(tmp_path_factory.mktemp("student") / "tiny.keras")
 
 
 @pytest.fixture(scope="module")
@@ -480,16 +476,6 @@ def _student_cfg(root):
     return cfg
 
 
-class _KillAt(keras.callbacks.Callback):
-    def __init__(self, step):
-        super().__init__()
-        self.step = step
-
-    def on_train_batch_end(self, batch, logs=None):
-        if int(self.model.optimizer.iterations.numpy()) == self.step:
-            raise RuntimeError("killed")
-
-
 @pytest.fixture
 def killed_run(syn_root, tmp_path):
     """A student run killed in epoch 3 of 3 (backups after epochs 1 and 2)."""
@@ -502,7 +488,7 @@ def killed_run(syn_root, tmp_path):
     run = tmp_path / "run"
     kw = dict(teacher=tiny_teacher(8), cache_dir=cache, steps=6, verbose=0, evaluate=False)
     with pytest.raises(RuntimeError, match="killed"):
-        train_student(cfg, run, student=tiny_student((64, 512, 5)), extra_callbacks=[_KillAt(5)], **kw)
+        train_student(cfg, run, student=tiny_student((64, 512, 5)), extra_callbacks=[KillAtStep(5)], **kw)
     return cfg, run, kw
 
 

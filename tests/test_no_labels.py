@@ -8,7 +8,7 @@ import keras
 import numpy as np
 import pytest
 
-from distill_stubs import prepare_cache, tiny_student, tiny_teacher
+from distill_stubs import KillAtStep, prepare_cache, tiny_student, tiny_teacher
 from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.data import dataset as dataset_mod
 from wspct3d_tf.data import kitti as kitti_mod
@@ -79,16 +79,6 @@ def test_cli_train_student_without_labels(unlabelled_root, tmp_path):
     assert rc == 1
 
 
-class _CrashAt(keras.callbacks.Callback):
-    def __init__(self, step):
-        super().__init__()
-        self.step = step
-
-    def on_train_batch_end(self, batch, logs=None):
-        if int(self.model.optimizer.iterations.numpy()) == self.step:
-            raise RuntimeError("killed")
-
-
 @pytest.mark.parametrize("schedule", ["exponential", "cosine"])
 def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path, schedule):
     from wspct3d_tf.training.student_trainer import train_student
@@ -102,7 +92,7 @@ def test_train_student_resumes_after_a_kill(unlabelled_root, tmp_path, schedule)
     run = tmp_path / "run"
     kw = dict(teacher=teacher, cache_dir=cache, steps=6, verbose=0)
     with pytest.raises(RuntimeError, match="killed"):
-        train_student(cfg, run, student=tiny_student((64, 512, 5)), extra_callbacks=[_CrashAt(3)], **kw)
+        train_student(cfg, run, student=tiny_student((64, 512, 5)), extra_callbacks=[KillAtStep(3)], **kw)
     assert (run / "backup").is_dir()
     result = train_student(cfg, run, student=tiny_student((64, 512, 5)), **kw)
     assert result.steps == 6  # resumed at the epoch-1 backup (step 2), not from 0 (would be 6 too, but:)
