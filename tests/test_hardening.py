@@ -830,3 +830,32 @@ def test_float64_bin_and_out_of_range_cloud_warn_naming_the_file(syn_root, tmp_p
         read_velodyne(far)
     assert "double.bin: looks like float64" in caplog.text
     assert "millimetres.bin: all" in caplog.text and "beyond 120 m" in caplog.text
+
+
+def test_every_model_loader_names_a_missing_foreign_or_corrupt_file(tmp_path, student_file):
+    import zipfile
+
+    from wspct3d_tf.models.student_export import load_student_checkpoint
+    from wspct3d_tf.models.teacher import load_teacher
+    from wspct3d_tf.training.uvpm_trainer import load_uvpm
+
+    text = tmp_path / "notes.keras"
+    text.write_text("I am text\n")
+    foreign = tmp_path / "foreign.keras"  # a zip archive, but not one Keras wrote
+    with zipfile.ZipFile(foreign, "w") as z:
+        z.writestr("readme.txt", "hello")
+    loaders = {"teacher": load_teacher, "UVPM": load_uvpm, "student": load_student,
+               "student (export)": load_student_checkpoint}
+    for what, load in loaders.items():
+        kind = what.split()[0]
+        with pytest.raises(CheckpointError, match=f"{kind} model file not found: .*missing.keras"):
+            load(tmp_path / "missing.keras")
+        with pytest.raises(CheckpointError, match="notes.keras: not a .keras archive"):
+            load(text)
+        with pytest.raises(CheckpointError, match=f"foreign.keras: cannot load {kind} model: "):
+            load(foreign)
+    # a readable file of the wrong model is named by each loader's own contract check
+    with pytest.raises(CheckpointError, match="not a teacher"):
+        load_teacher(student_file)
+    with pytest.raises(CheckpointError, match="not a UVPM network"):
+        load_uvpm(student_file)

@@ -559,29 +559,15 @@ def proposal_detections(dataset: KittiDataset, frame_id: str, cfg: Config, cache
 
 def load_student(path: str | Path) -> keras.Model:
     """Load a saved student (`.keras`, safe_mode=True); CheckpointError names the file."""
-    from wspct3d_tf.errors import CheckpointError
-
-    import zipfile
-
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"student model file not found: {p}")
-    if not zipfile.is_zipfile(p):
-        raise CheckpointError(f"{p}: not a .keras archive (expected a zip file saved by keras)")
     import wspct3d_tf.models.factory  # noqa: F401  (registers the student layers)
     import wspct3d_tf.models.teacher  # noqa: F401  (and the teachers', so a teacher given here is named as one)
     import wspct3d_tf.models.teacher_vs3d  # noqa: F401
+    from wspct3d_tf.errors import CheckpointError
+    from wspct3d_tf.models.loading import load_model_file, model_input_names
 
-    try:
-        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
-    except Exception as e:  # keras raises many types for a bad file
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise CheckpointError(f"{p}: cannot load student model: {type(e).__name__}: {first}") from e
-    try:
-        inputs = model.input
-    except AttributeError:  # a model never called on a tensor
-        inputs = None
-    names = sorted(inputs) if isinstance(inputs, dict) else []
+    p = Path(path)
+    model = load_model_file(p, "student")
+    names = model_input_names(model)
     if not {"xyz_map", "boxes", "box_indices", "bottom_centers"} <= set(names):  # e.g. the teacher
         raise CheckpointError(f"{p}: not a student model (inputs {names or type(model).__name__}); "
                               "give the student.keras that tools/train_student.py wrote")

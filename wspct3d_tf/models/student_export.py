@@ -23,7 +23,6 @@ import contextlib
 import os
 import shutil
 import tempfile
-import zipfile
 from pathlib import Path
 
 import keras
@@ -52,24 +51,15 @@ def load_student_checkpoint(path: str | os.PathLike) -> keras.Model:
         CheckpointError: the file is missing, not a `.keras` archive, corrupt, or not a
             student (lacks the named inputs of `wspct3d_tf.models.student`).
     """
+    from wspct3d_tf.models.loading import load_model_file, model_input_names
+
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a .keras archive (expected a zip file)")
     _register_custom_objects()
-    try:
-        model = keras.saving.load_model(path, safe_mode=True)
-    except Exception as e:  # Keras raises many types for corrupt archives; all mean "bad checkpoint"
-        raise CheckpointError(f"{path}: cannot load the model: {type(e).__name__}: {e}") from e
-    try:
-        inputs = model.input
-    except AttributeError:  # e.g. a Sequential model never called on a tensor
-        inputs = None
-    if not isinstance(inputs, dict) or set(inputs) - {AXES_INPUT, CUE_INPUT} != set(INPUT_NAMES):
-        names = sorted(inputs) if isinstance(inputs, dict) else type(model).__name__
-        raise CheckpointError(f"{path}: not a student model (inputs: {names}); expected named inputs "
-                              f"{list(INPUT_NAMES)}")
+    model = load_model_file(path, "student", compile=True)
+    names = model_input_names(model)
+    if set(names) - {AXES_INPUT, CUE_INPUT} != set(INPUT_NAMES):
+        raise CheckpointError(f"{path}: not a student model (inputs: {names or type(model).__name__}); expected "
+                              f"named inputs {list(INPUT_NAMES)}")
     return model
 
 

@@ -162,14 +162,10 @@ def load_teacher(path: str | Path) -> keras.Model:
         CheckpointError: missing or unreadable file, or not a teacher (names it).
     """
     import wspct3d_tf.models.teacher_vs3d  # noqa: F401  (registers the layers)
+    from wspct3d_tf.models.loading import load_model_file
 
     p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"teacher model file not found: {p}")
-    try:
-        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
-    except Exception as e:
-        raise CheckpointError(f"{p}: cannot load teacher model: {e}") from e
+    model = load_model_file(p, "teacher")
     names = set(model.output.keys()) if isinstance(model.output, dict) else set()
     if not set(OUTPUT_KEYS) <= names:
         raise CheckpointError(f"{p}: not a teacher: outputs {sorted(names)}, expected {list(OUTPUT_KEYS)}")

@@ -542,14 +542,10 @@ def load_uvpm(path: str | Path) -> keras.Model:
         CheckpointError: missing or unreadable file, or not a UVPM network.
     """
     import wspct3d_tf.models.uvpm  # noqa: F401  (registers the layers)
+    from wspct3d_tf.models.loading import load_model_file
 
     p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"UVPM model file not found: {p}")
-    try:
-        model = keras.saving.load_model(str(p), safe_mode=True, compile=False)
-    except Exception as e:
-        raise CheckpointError(f"{p}: cannot load UVPM model: {e}") from e
+    model = load_model_file(p, "UVPM")
     names = set(model.output.keys()) if isinstance(model.output, dict) else set()
     if not {"center", "objectness", "rotation_prob"} <= names:
         raise CheckpointError(f"{p}: not a UVPM network: outputs {sorted(names)}")
