@@ -29,3 +29,25 @@ def test_subcommand_help_exits_cleanly(capsys):
         main(["evaluate", "--help"])
     assert e.value.code == 0
     assert "--label-dir" in capsys.readouterr().out
+
+
+
+def test_every_config_tool_reads_set_the_same_way():
+    import argparse
+
+    from wspct3d_tf.cli.common import config_overrides
+    from wspct3d_tf.errors import ConfigError
+
+    parsers = {m: importlib.import_module(f"wspct3d_tf.cli.{m}").build_parser()
+               for m in sorted(set(SUBCOMMANDS.values()))}
+    tools = {m: p for m, p in parsers.items() if "--set" in p._option_string_actions}
+    assert {"demo", "detect", "prepare_data", "train_student", "train_teacher", "train_uvpm"} <= set(tools)
+    for module, parser in tools.items():
+        action = parser._option_string_actions["--set"]
+        assert (action.dest, action.default, action.metavar) == ("overrides", [], "KEY=VALUE"), module
+        ns = argparse.Namespace(overrides=[])
+        for text in ("student.crop_size=64", "eval.iou_thresholds=[0.5]"):
+            action(parser, ns, text)  # what argparse does for each --set on the command line
+        assert config_overrides(ns) == {"student.crop_size": 64, "eval.iou_thresholds": [0.5]}, module
+    with pytest.raises(ConfigError, match="key.sub=value"):
+        config_overrides(argparse.Namespace(overrides=["nonsense"]))

@@ -12,8 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
-from wspct3d_tf.config import parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
 
 PROG = prog("ablate")
 
@@ -30,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, help="training steps per variant")
     p.add_argument("--reuse", action="store_true", help="reuse OUT/variantN/student.keras when present")
     p.add_argument("--no-baselines", action="store_true", help="skip untrained-student / raw-proposal rows")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_set_argument(p)
     p.add_argument("--out", required=True, help="ablation folder")
     return p
 
@@ -49,6 +48,6 @@ def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.inference.ablation import ablate
 
     ablate(variants, args.data_root, args.out, teacher=args.teacher, steps=args.steps, reuse=args.reuse,
-           overrides=dict(parse_override(o) for o in args.overrides), cache_dir=args.cache_dir,
+           overrides=config_overrides(args), cache_dir=args.cache_dir,
            uvpm_model=args.uvpm, baselines=not args.no_baselines)
     return 0

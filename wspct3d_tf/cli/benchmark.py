@@ -24,8 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.config import load_config, parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, prog, run_tool
+from wspct3d_tf.config import load_config
 from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("benchmark")
@@ -49,8 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-frames", type=int, default=3769, help="synthetic annotated frames for the "
                    "evaluation stage (default 3769, KITTI val)")
     p.add_argument("--config", default=None, help="config file or name (default: package defaults)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. student.crop_size=64 (repeatable)")
+    add_set_argument(p, "config override, e.g. student.crop_size=64 (repeatable)")
     p.add_argument("--json", default=None, help="write the results here (atomic)")
     p.add_argument("--variants", type=int, nargs="+", default=None,
                    help="train_step: variants to time (default: the config's)")
@@ -91,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if args.suite:
         return run_suite(args)
     try:
-        cfg = load_config(args.config, dict(parse_override(o) for o in args.overrides))
+        cfg = load_config(args.config, config_overrides(args))
         from wspct3d_tf.training.seeding import seed_run
 
         seed_run(cfg)  # performance.deterministic: time the stages as a deterministic run runs them

@@ -72,3 +72,15 @@ def fraction(text: str) -> float:
 def iou_threshold(text: str) -> float:
     """argparse type: an IoU threshold in (0, 1]."""
     return _number(float, text, lambda v: 0 < v <= 1, "an IoU threshold in (0, 1]")
+
+
+def add_set_argument(p: argparse.ArgumentParser, help: str = "config override (repeatable)") -> None:
+    """`--set KEY=VALUE`, repeatable: a config value over the config file's (read by `config_overrides`)."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
+def config_overrides(args: argparse.Namespace) -> dict:
+    """The `--set` values as {key: value} (`config.parse_override`; a malformed one is a ConfigError)."""
+    from wspct3d_tf.config import parse_override
+
+    return dict(parse_override(o) for o in args.overrides)

@@ -12,8 +12,7 @@ import argparse
 import dataclasses
 import logging
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
-from wspct3d_tf.config import parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
 
 PROG = prog("demo")
 
@@ -28,8 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", action="store_true",
                    help="also train an ORACLE student (labels in place of the teacher; an upper bound, labelled)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override over the demo's own, e.g. student.crop_frame=proposal (repeatable)")
+    add_set_argument(p, "config override over the demo's own, e.g. student.crop_frame=proposal (repeatable)")
     return p
 
 
@@ -49,6 +47,6 @@ def run(args: argparse.Namespace) -> int:
         size = dataclasses.replace(size, student_steps=args.steps)
     if args.oracle:
         size = dataclasses.replace(size, oracle=True)
-    overrides = dict(parse_override(o) for o in args.overrides)
+    overrides = config_overrides(args)
     run_demo(args.out, variant=args.variant, size=size, seed=args.seed, overrides=overrides)
     return 0

@@ -15,8 +15,7 @@ import argparse
 import logging
 import sys
 
-from wspct3d_tf.cli.common import prog, run_tool
-from wspct3d_tf.config import parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("detect")
@@ -28,8 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="student .keras, or a train_student run folder "
                    "(student.keras + config.yaml)")
     p.add_argument("--config", help="config file or name (default: the run folder's config.yaml, else defaults)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override (repeatable)")
+    add_set_argument(p, "config override (repeatable)")
     p.add_argument("--proposals", choices=["upm", "uvpm"], help="proposal module (default: student.proposals)")
     p.add_argument("--uvpm-model", help="trained uvpm.keras for --proposals uvpm (default: uvpm.model_path)")
     p.add_argument("--data-root", help="KITTI object folder")
@@ -63,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     report = run_detect(args.model, args.out, data_root=args.data_root, split=args.split,
                         frame_ids=args.frames, subset=args.subset, bin_path=args.bin,
                         calib_path=args.calib, image_path=args.image, config=args.config,
-                        overrides=dict(parse_override(o) for o in args.overrides),
+                        overrides=config_overrides(args),
                         proposals=args.proposals, cache_dir=args.cache_dir, uvpm_model=args.uvpm_model,
                         pictures=args.pictures, show_progress=not args.quiet)
     n = sum(report.detections.values())

@@ -7,8 +7,8 @@ import json
 import sys
 import time
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
-from wspct3d_tf.config import SyntheticConfig, load_config, parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
+from wspct3d_tf.config import SyntheticConfig, load_config
 from wspct3d_tf.data.synthetic import benchmark_generator, generate_dataset
 from wspct3d_tf.errors import WSPCT3DError
 
@@ -23,8 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=None, help="share of frames in val.txt (default 0.5)")
     p.add_argument("--workers", type=positive_int, default=1, help="processes (frames are independent)")
     p.add_argument("--config", default=None, help="YAML config (its synthetic: section is used)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --set synthetic.cars_per_frame=[2,6]")
+    add_set_argument(p, "config override, e.g. --set synthetic.cars_per_frame=[2,6]")
     p.add_argument("--benchmark", type=int, default=0, metavar="N",
                    help="time N frames in this process (no files) and print JSON")
     p.add_argument("--no-render", action="store_true", help="with --benchmark: LiDAR + labels only")
@@ -41,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        overrides = dict(parse_override(s) for s in args.set)
+        overrides = config_overrides(args)
         cfg: SyntheticConfig = load_config(args.config, overrides or None).synthetic
         seed = cfg.seed if args.seed is None else args.seed
         if args.benchmark:

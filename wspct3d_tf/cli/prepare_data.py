@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("prepare-data")
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive_int, default=1, help="parallel processes over frames")
     p.add_argument("--teacher", help="saved teacher (.keras): its viewpoint gives the proposals' yaw")
     p.add_argument("--config", help="YAML config (path or name under configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+    add_set_argument(p, "config override, repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -42,12 +42,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from wspct3d_tf.config import load_config, parse_override
+    from wspct3d_tf.config import load_config
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.proposals.cache import default_cache_dir
     from wspct3d_tf.proposals.prepare import default_modes, prepare_dataset
 
-    cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+    cfg = load_config(args.config, config_overrides(args))
     split = None if args.split == "all" else args.split
     ds = KittiDataset(args.data_root, split=split, subset=args.subset)
     cache_dir = default_cache_dir(args.data_root, args.cache_dir or cfg.data.cache_dir)

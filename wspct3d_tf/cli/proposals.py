@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from wspct3d_tf.cli.common import prog, run_tool
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, prog, run_tool
 from wspct3d_tf.errors import WSPCT3DError
 
 PROG = prog("proposals")
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--near-points", type=int, default=50, help="min LiDAR points of 'near' cars (default 50)")
     p.add_argument("--json", help="also write the numbers here")
     p.add_argument("--config", help="YAML config (path or name under configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+    add_set_argument(p, "config override, repeatable")
     return p
 
 
@@ -45,14 +45,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        from wspct3d_tf.config import load_config, parse_override
+        from wspct3d_tf.config import load_config
         from wspct3d_tf.data.dataset import KittiDataset
         from wspct3d_tf.errors import MissingDataError
         from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
         from wspct3d_tf.proposals.recall import PROPOSAL_MODULES, proposal_recall, save_proposals_bev
         from wspct3d_tf.utils.io import atomic_write_json
 
-        cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+        cfg = load_config(args.config, config_overrides(args))
         ds = KittiDataset(args.data_root, split=None if args.split == "all" else args.split)
         if not ds.has_labels:
             raise MissingDataError(f"{ds.dir / 'label_2'} not found: recall needs labels")

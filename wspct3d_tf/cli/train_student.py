@@ -15,8 +15,8 @@ import argparse
 import logging
 import sys
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
-from wspct3d_tf.config import load_config, parse_override
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
+from wspct3d_tf.config import load_config
 
 PROG = prog("train-student")
 
@@ -30,8 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strategy", default="default", choices=["default", "mirrored", "multiworker"])
     p.add_argument("--steps", type=positive_int, help="optimizer steps (default: config distill.steps)")
     p.add_argument("--epochs", type=positive_int, help="epochs of distill.steps_per_epoch steps")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. student.crop_size=64 (repeatable)")
+    add_set_argument(p, "config override, e.g. student.crop_size=64 (repeatable)")
     p.add_argument("--no-eval", action="store_true", help="skip the val-AP callback")
     p.add_argument("--force", action="store_true",
                    help="train again from scratch although RUN_DIR holds a finished (or interrupted) run")
@@ -48,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 def run(args: argparse.Namespace) -> int:
     from wspct3d_tf.training.student_trainer import STUDENT_FILE, run_state, train_student
 
-    cfg = load_config(args.config, dict(parse_override(o) for o in args.overrides))  # validated first
+    cfg = load_config(args.config, config_overrides(args))  # validated first
     if run_state(args.out) == "finished" and not args.force:
         print(f"{args.out} is a finished run ({args.out}/{STUDENT_FILE}); nothing to do "
               "(--force trains it again from scratch, or give another --out)")

@@ -13,7 +13,8 @@ import argparse
 import dataclasses
 import sys
 
-from wspct3d_tf.cli.common import fraction, positive_float, positive_int, prog, run_tool
+from wspct3d_tf.cli.common import (add_set_argument, config_overrides, fraction, positive_float, positive_int, prog,
+                                    run_tool)
 
 PROG = prog("train-teacher")
 
@@ -35,16 +36,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tf.distribute strategy")
     p.add_argument("--seed", type=int, help="seed (config: seed)")
     p.add_argument("--config", help="YAML config (path or name under configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+    add_set_argument(p, "config override, repeatable")
     p.add_argument("--quiet", action="store_true", help="one line per epoch instead of a progress bar")
     return p
 
 
 def resolve(args: argparse.Namespace):
     """Config + flags -> (TeacherConfig, seed)."""
-    from wspct3d_tf.config import load_config, parse_override
+    from wspct3d_tf.config import load_config
 
-    cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+    cfg = load_config(args.config, config_overrides(args))
     flags = {"epochs": args.epochs, "val_fraction": args.val_fraction, "imagenet_weights": args.imagenet_weights,
              "architecture": args.architecture, "crop_size": args.crop_size, "batch_size": args.batch_size,
              "learning_rate": args.learning_rate}

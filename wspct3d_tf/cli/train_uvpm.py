@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from wspct3d_tf.cli.common import positive_int, prog, run_tool
+from wspct3d_tf.cli.common import add_set_argument, config_overrides, positive_int, prog, run_tool
 
 PROG = prog("train-uvpm")
 
@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proposal-cache", help="tools/prepare_data.py cache (XYZ maps, planes, UPM proposals are "
                                             "read from it; UVPM proposals written to it); default DATA_ROOT/cache")
     p.add_argument("--config", help="YAML config (path or name under configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+    add_set_argument(p, "config override, repeatable")
     return p
 
 
@@ -46,11 +46,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from wspct3d_tf.config import load_config, parse_override
+    from wspct3d_tf.config import load_config
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.training.uvpm_trainer import train_uvpm
 
-    cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+    cfg = load_config(args.config, config_overrides(args))
     ids = None
     if args.max_frames:
         ids = KittiDataset(args.data_root, split=args.split).frame_ids[: args.max_frames]

@@ -237,6 +237,8 @@ def compare_modules(dataset, cfg: Config, proposer, frame_ids=None, cache=None, 
 
 
 def main(argv=None) -> int:
+    from wspct3d_tf.cli.common import add_set_argument, run_tool
+
     p = argparse.ArgumentParser(prog="python -m wspct3d_tf.proposals.uvpm_eval", description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True)
     p.add_argument("--split", default="val")
@@ -247,20 +249,19 @@ def main(argv=None) -> int:
     p.add_argument("--no-cache", action="store_true", help="ignore DATA_ROOT/cache")
     p.add_argument("--json")
     p.add_argument("--config")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_set_argument(p)
     args = p.parse_args(argv)
-    from wspct3d_tf.cli.common import run_tool
-
     return run_tool(p.prog, lambda: _run(args))  # bad input: one line naming the file, exit 1
 
 
 def _run(args) -> int:
-    from wspct3d_tf.config import load_config, parse_override
+    from wspct3d_tf.cli.common import config_overrides
+    from wspct3d_tf.config import load_config
     from wspct3d_tf.data.dataset import KittiDataset
     from wspct3d_tf.proposals.cache import FrameCache, default_cache_dir
     from wspct3d_tf.utils.io import atomic_write_json
 
-    cfg = load_config(args.config, dict(parse_override(s) for s in args.set))
+    cfg = load_config(args.config, config_overrides(args))
     cdir = default_cache_dir(args.data_root, cfg.data.cache_dir)
     source = KittiDataset(args.data_root, split=None)  # the frames' fingerprints (any split: same files)
     cache = FrameCache(cdir, source=source) if (cdir.is_dir() and not args.no_cache) else None
