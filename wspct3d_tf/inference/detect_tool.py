@@ -96,8 +96,6 @@ def make_detector(model: str | Path, cfg: Config, cache_dir: str | Path | None =
             from wspct3d_tf.proposals.uvpm_module import UVPMProposer
             from wspct3d_tf.training.uvpm_trainer import load_uvpm
 
-            if not Path(path).is_file():
-                raise CheckpointError(f"UVPM model file not found: {path}")
             proposer = UVPMProposer(load_uvpm(path), cfg.uvpm, UPM(cfg.upm, cfg.xyz_map))
         elif cache_dir is None:
             raise MissingDataError("UVPM proposals (student.proposals = uvpm) need --uvpm-model (a trained "
