@@ -15,9 +15,12 @@ import pytest
 import tensorflow as tf
 
 from distill_stubs import tiny_student, tiny_teacher
-from wspct3d_tf.config import Config
+from wspct3d_tf.config import Config, load_config
 from wspct3d_tf.geometry.boxes import points_in_boxes
-from wspct3d_tf.training.distill_model import DistillationModel, fill_slots, mask_target
+from wspct3d_tf.errors import ConfigError
+from wspct3d_tf.training.distill_model import (DistillationModel, compact_slots, fill_slots, mask_target,
+                                                 sample_proposals)
+from wspct3d_tf.training.precision import resolve_for_xla
 
 H, W, M = 12, 24, 6  # map rows, columns; mask side
 
@@ -75,8 +78,9 @@ def _numpy_mask_target(batch, viewpoint=VIEWPOINT, atan_sign=-1.0):
     return np.stack(out).astype(np.float32)
 
 
-def _model(mask_size=M, num=2, map_shape=(H, W, 5), teacher=None, student=None):
+def _model(mask_size=M, num=2, map_shape=(H, W, 5), teacher=None, student=None, student_batch="compact"):
     cfg = Config()
+    cfg.distill.student_batch = student_batch
     cfg.distill.num_positives = num
     cfg.distill.num_negatives = num
     model = DistillationModel.from_cfg(student or tiny_student(map_shape, mask_size), cfg, teacher=teacher)
@@ -183,6 +187,43 @@ def test_fill_slots_hand_values():
     np.testing.assert_array_equal(first.numpy(), [0, 0, 0])
 
 
+def test_compact_slots_hand_values():
+    source, first = compact_slots(tf.constant([1, 0, 1, 0, 0, 1], tf.float32), 2, 3)
+    np.testing.assert_array_equal(source.numpy(), [0, 2, 5])
+    np.testing.assert_array_equal(first.numpy(), [1, 1, 1])
+    source, first = compact_slots(tf.constant([0, 0, 0, 0, 0, 0], tf.float32), 2, 3)  # none drawn
+    np.testing.assert_array_equal(source.numpy(), [0, 3])  # each frame's slot 0, counted by no loss
+    np.testing.assert_array_equal(first.numpy(), [0, 0])
+
+
+def test_compact_and_fixed_batches_give_the_same_losses_at_inference_statistics():
+    """The losses count each drawn anchor once in both layouts; only BatchNorm's training-mode
+    statistics can tell them apart (next tests)."""
+    keras.utils.set_random_seed(1)
+    batch = {k: tf.constant(v) for k, v in _batch().items()}
+    student = tiny_student((H, W, 5), M)
+    compact = _model(num=3, student=student).compute_losses(batch)  # 2 drawn of 6 slots
+    fixed = _model(num=3, student=student, student_batch="fixed").compute_losses(batch)
+    for name in ("class_loss", "rotation_loss", "mask_loss", "loss"):
+        assert float(compact[name]) == pytest.approx(float(fixed[name]), rel=1e-6), name
+    assert float(compact["rotation_loss"]) > 0
+
+
+def test_xla_gets_a_fixed_student_batch_and_a_bad_name_is_a_config_error(tmp_path):
+    cfg = Config()
+    assert cfg.distill.student_batch == "compact"  # the default
+    cfg.performance.jit_compile = True
+    assert resolve_for_xla(cfg).distill.student_batch == "fixed"
+    path = tmp_path / "c.yaml"
+    path.write_text("distill:\n  student_batch: padded\n")
+    with pytest.raises(ConfigError, match="student_batch"):
+        load_config(path)
+    model = _model()
+    model.compile(optimizer=keras.optimizers.Adam(1e-3), jit_compile=True)
+    with pytest.raises(ValueError, match="XLA"):
+        model.compute_losses({k: tf.constant(v) for k, v in _batch().items()})
+
+
 class _PooledBN(keras.layers.Layer):
     """crop -> per-box channel means -> BatchNorm -> heads: BN statistics are per-box features."""
 
@@ -206,7 +247,12 @@ class _PooledBN(keras.layers.Layer):
                 "mask_prob": tf.sigmoid(tf.reduce_mean(crops, -1))}
 
 
-def test_batchnorm_statistics_come_from_drawn_anchors_only():
+@pytest.mark.parametrize("student_batch", ["compact", "fixed"])
+@pytest.mark.parametrize("drawn", [4, 3])
+def test_batchnorm_statistics_come_from_drawn_anchors_only(student_batch, drawn):
+    """BatchNorm's batch statistics: the drawn anchors, each once ("compact"), or repeated in order to
+    fill the 8 slots ("fixed": with 3 drawn, anchors 0 and 2 count three times, 3 twice); never the
+    padding or the undrawn ambiguous anchor."""
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(1, H, W, 5)).astype(np.float32)
     xyz[0, :, 19:] = 100.0  # columns >= 0.8 (W - 1): where the padding and the ambiguous anchor point
@@ -214,24 +260,30 @@ def test_batchnorm_statistics_come_from_drawn_anchors_only():
     x = rng.uniform(0, 0.4, size=8)
     map_boxes = np.stack([y, x, y + 0.3, x + 0.3], -1).astype(np.float32)
     map_boxes[4:] = [0.0, 0.8, 1.0, 1.0]  # ambiguous anchor 4, padded slots 5-7: the 100 region
+    score = np.array([[0.95, 0.9 if drawn == 4 else 0.5, 0.1, 0.2, 0.5, 0.99, 0.99, 0.99]], np.float32)
     batch = {"xyz_map": xyz, "map_boxes": map_boxes[None], "bottom_centers": np.zeros((1, 8, 3), np.float32),
              "boxes": np.tile(BOXES[:1], (1, 8, 1)).astype(np.float32),
              "valid": np.array([[1, 1, 1, 1, 1, 0, 0, 0]], np.float32),
              "velo_to_rect": _velo_to_rect()[None].astype(np.float32),
-             "teacher_score": np.array([[0.95, 0.9, 0.1, 0.2, 0.5, 0.99, 0.99, 0.99]], np.float32),
-             "teacher_viewpoint": np.zeros((1, 8), np.float32)}
+             "teacher_score": score, "teacher_viewpoint": np.zeros((1, 8), np.float32)}
     inputs = {"xyz_map": keras.Input((H, W, 5), name="xyz_map"), "boxes": keras.Input((4,), name="boxes"),
               "box_indices": keras.Input((), dtype="int32", name="box_indices"),
               "bottom_centers": keras.Input((3,), name="bottom_centers")}
     student = keras.Model(inputs, _PooledBN(name="head")(inputs))
-    model = _model(num=4, student=student)  # 8 slots, 4 drawn anchors: each twice
+    model = _model(num=4, student=student, student_batch=student_batch)  # 8 slots
     model.compile(optimizer=keras.optimizers.Adam(1e-3), jit_compile=False)
+    idx, sel = sample_proposals(score, batch["valid"], model._seed(), 4, 4)  # the step's own draw
+    anchors = idx.numpy()[0][sel.numpy()[0] > 0]  # in slot order: positives, then negatives
+    assert sorted(anchors) == ([0, 1, 2, 3] if drawn == 4 else [0, 2, 3])
     model.train_on_batch({k: tf.constant(v) for k, v in batch.items()})
     bn = student.get_layer("head").bn
-    feats = tf.reduce_mean(tf.image.crop_and_resize(xyz, map_boxes[:4], np.zeros(4, np.int32), [M, M]),
-                           axis=(1, 2)).numpy()  # the 4 drawn anchors (0, 1 positive; 2, 3 negative)
-    np.testing.assert_allclose(bn.moving_mean.numpy(), 0.5 * feats.mean(0), atol=1e-5)
-    np.testing.assert_allclose(bn.moving_variance.numpy(), 0.5 + 0.5 * feats.var(0), atol=1e-4)
-    # copies of anchor 0 in the empty slots (the old behaviour) would have shifted the mean
-    old = np.concatenate([feats, np.repeat(feats[:1], 4, 0)]).mean(0)
-    assert np.abs(0.5 * old - 0.5 * feats.mean(0)).max() > 1e-2
+    feats = tf.reduce_mean(tf.image.crop_and_resize(xyz, map_boxes[anchors], np.zeros(drawn, np.int32), [M, M]),
+                           axis=(1, 2)).numpy()
+    seen = feats if student_batch == "compact" else feats[np.arange(8) % drawn]  # what BatchNorm averaged
+    np.testing.assert_allclose(bn.moving_mean.numpy(), 0.5 * seen.mean(0), atol=1e-5)
+    np.testing.assert_allclose(bn.moving_variance.numpy(), 0.5 + 0.5 * seen.var(0), atol=1e-4)
+    # copies of anchor 0 in the empty slots (the first build) would have shifted the mean
+    old = np.concatenate([feats, np.repeat(feats[:1], 8 - drawn, 0)]).mean(0)
+    assert np.abs(0.5 * old - 0.5 * seen.mean(0)).max() > 1e-2
+    if drawn == 3:  # the two layouts differ where the slots do not hold every drawn anchor equally often
+        assert np.abs(feats.mean(0) - feats[np.arange(8) % 3].mean(0)).max() > 1e-2

@@ -92,6 +92,7 @@ def test_xla_train_step_matches_graph_mode(fixed_batch, reference):
         student = _student(crop_impl="gather" if jit else "crop_and_resize")  # resolve_for_xla's choice
         student.set_weights(weights)
         cfg = _cfg(jit_compile=jit)
+        cfg.distill.student_batch = "fixed"  # resolve_for_xla's under XLA; graph mode the same, to compare
         model = DistillationModel.from_cfg(student, cfg)
         compile_distillation(model, cfg)
         assert model.jit_compile is jit

@@ -42,7 +42,7 @@ OPTIONS_OF_OURS = {
     "distill.world_rotation": 0.0, "distill.rotation_weight": 5.0, "distill.teacher_flip": False,
     "distill.student_flip": False,
     "distill.ema_momentum": 0.0, "distill.lr_schedule": "exponential", "distill.rotation_loss": "vs3d",
-    "distill.train_anchors": "all", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
+    "distill.train_anchors": "all", "distill.student_batch": "compact", "distill.detect_anchors": "all", "distill.teacher_stages": 2,
     "teacher.dropout": 0.0, "teacher.viewpoint_loss": "vs3d",
 }
 _VARIANTS_1_5_ONLY = ("student.fusion",)  # VS3D's student (variant 0) has no such choice to make
@@ -292,6 +292,9 @@ class DistillConfig:
     max_anchors: int = 1024               # at most 1024 anchors > 0.9 per frame (VS3D random_keep 1024)
     num_positives: int = 64               # teacher > 0.7 (VS3D: 128 // 2)
     num_negatives: int = 64               # teacher < 0.4 (VS3D: 128 // 2)
+    student_batch: str = "compact"        # "compact": the student's batch is the drawn anchors, each once (VS3D's
+    # ^ balanced set, a varying count); "fixed" (ours): repeated to batch_frames x (P + N) slots, one shape for XLA
+    # ^ (performance.jit_compile sets it, precision.resolve_for_xla); the losses and BatchNorm see the same anchors
     crop_jitter: float = 0.0              # training crops shifted / scaled by up to +-this share of their size
     # ^ (ours; 0 = VS3D: fixed crops; measured in docs/results.md, issue 13, eighth session)
     mirror_augment: float = 0.0           # share of training frames the student sees mirrored (map columns
@@ -505,7 +508,8 @@ class Config:
                                     ("lr_schedule", d.lr_schedule, LR_SCHEDULES),
                                     ("train_anchors", d.train_anchors, ("all", "proposals")),
                                     ("detect_anchors", d.detect_anchors, ("all", "proposals")),
-                                    ("rotation_decode", d.rotation_decode, ("mean", "axial"))):
+                                    ("rotation_decode", d.rotation_decode, ("mean", "axial")),
+                                    ("student_batch", d.student_batch, ("compact", "fixed"))):
             if value not in allowed:
                 raise ConfigError(f"{source}: distill.{key} must be one of {list(allowed)}, got {value!r}")
         for key, value, allowed in (("candidates", self.uvpm.candidates, ("clusters", "clusters+seeds", "anchors")),

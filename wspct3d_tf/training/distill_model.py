@@ -9,12 +9,15 @@ One training step on a batch of B frames, each with up to A anchors (padded, `va
    (teacher < 0.4), drawn uniformly by a counter hash (`hash_uniform`) seeded by
    (config seed, `optimizer.iterations`, replica id): reproducible, resumable, and the
    same draw with and without XLA (TF's stateless RNG kernels differ under XLA).
-3. The student's batch has a fixed size (B x 128, no retracing) but holds drawn
-   anchors only: the n drawn anchors of the whole batch, repeated in order to fill
-   the slots (`fill_slots`). Padding and undrawn slots never reach BatchNorm statistics;
-   the losses count each drawn anchor once (its first copy). With no anchor drawn in
-   the batch the slots hold each frame's anchor 0 (a real anchor: empty frames are
-   dropped by the pipeline) and every loss but L2 is 0.
+3. The student's batch holds drawn anchors only (`distill.student_batch`). "compact" (the
+   default): the n drawn anchors of the whole batch, each once, a batch of varying size as
+   VS3D's balanced set (`compact_slots`); a frame short of positives costs less. "fixed"
+   (ours; what XLA needs, `precision.resolve_for_xla` sets it): B x (P + N) slots, the n
+   drawn anchors repeated in order to fill them (`fill_slots`; no retracing). Padding and
+   undrawn slots never reach BatchNorm statistics; the losses count each drawn anchor once
+   (its first copy). With no anchor drawn in the batch the student sees each frame's
+   anchor 0 (a real anchor: empty frames are dropped by the pipeline) and every loss but
+   L2 is 0.
 4. Student forward; mask targets from the XYZ map: the velodyne x, y, z channels are
    cropped at the mask resolution (nearest cell) over the student's own crop box, moved
    to the camera frame and tested against `boxes` (the aligned box) turned to the
@@ -75,6 +78,7 @@ from wspct3d_tf.models.teacher import teacher_forward, wrap_angle_tf
 from wspct3d_tf.training import losses
 
 LOSS_NAMES = ("loss", "class_loss", "rotation_loss", "mask_loss", "l2_loss")
+STUDENT_BATCHES = ("compact", "fixed")  # DistillConfig.student_batch (module docstring, item 3)
 DIRECTION_LOSS = "direction_loss"  # logged too where the student has a cue head (student.cue_head)
 
 
@@ -154,6 +158,26 @@ def fill_slots(selected):
     j = ops.arange(count, dtype="int32")
     source = ops.where(n > 0, ops.take(drawn, ops.mod(j, ops.maximum(n, 1))), j)
     return source, ops.cast(j < n, "float32")
+
+
+def compact_slots(selected, frames, slots_per_frame: int):
+    """Slot sources of a student batch of the drawn anchors, each once (`student_batch: compact`).
+
+    Args:
+        selected: [B * S] float32, 1 where slot j holds a drawn anchor (S = `slots_per_frame`).
+        frames: B, the frames of the batch.
+
+    Returns:
+        source: [n] int32, the drawn slots in order; [B] (each frame's slot 0) when none is drawn.
+        first: [n] float32 ones (each drawn anchor counted once); [B] zeros when none is drawn.
+    """
+    sel = ops.cast(selected, "float32")
+    drawn = ops.cast(tf.reshape(tf.where(sel > 0), (-1,)), "int32")
+    anchor0 = ops.arange(frames, dtype="int32") * slots_per_frame
+    none = ops.equal(ops.shape(drawn)[0], 0)
+    source = tf.cond(none, lambda: anchor0, lambda: drawn)
+    first = tf.cond(none, lambda: ops.zeros_like(anchor0, "float32"), lambda: ops.ones_like(drawn, "float32"))
+    return source, first
 
 
 def snap_to_axis(local, axis_ry, boxes):
@@ -239,7 +263,7 @@ class DistillationModel(keras.Model):
                  num_positives: int = 64, num_negatives: int = 64, crop_jitter: float = 0.0,
                  teacher_flip: bool = False, mirror_augment: float = 0.0, world_rotation: float = 0.0,
                  azimuth_resolution: float = 1.0 / 400.0, direction_weight: float = 1.0,
-                 rotation_target: str = "teacher", **kwargs):
+                 rotation_target: str = "teacher", student_batch: str = "compact", **kwargs):
         super().__init__(**kwargs)
         self.student = student
         self.teacher = teacher
@@ -278,6 +302,9 @@ class DistillationModel(keras.Model):
         if rotation_target not in ROTATION_TARGETS:
             raise ValueError(f"rotation_target must be one of {ROTATION_TARGETS}, got {rotation_target!r}")
         self.rotation_target = rotation_target  # "axis": the teacher's heading snapped to the proposal axis (ours)
+        if student_batch not in STUDENT_BATCHES:
+            raise ValueError(f"student_batch must be one of {STUDENT_BATCHES}, got {student_batch!r}")
+        self.student_batch = student_batch  # "compact": the drawn anchors once; "fixed": repeated to B x (P + N)
         self.azimuth_resolution = float(azimuth_resolution)  # rad per map column (xyz_map.h_res)
         self.rotation_frame = student_rotation_frame(student)  # what the rotation target is (VS3D: rotation_y)
         self.trackers = {name: keras.metrics.Mean(name=name) for name in self._loss_names()}
@@ -299,7 +326,7 @@ class DistillationModel(keras.Model):
                    num_negatives=d.num_negatives, crop_jitter=d.crop_jitter, teacher_flip=d.teacher_flip,
                    mirror_augment=d.mirror_augment, world_rotation=d.world_rotation,
                    azimuth_resolution=cfg.xyz_map.h_res, direction_weight=d.direction_weight,
-                   rotation_target=d.rotation_target)
+                   rotation_target=d.rotation_target, student_batch=d.student_batch)
 
     # ------------------------------------------------------------------ keras API
 
@@ -326,7 +353,8 @@ class DistillationModel(keras.Model):
             "num_negatives": self.num_negatives, "crop_jitter": self.crop_jitter,
             "teacher_flip": self.teacher_flip, "mirror_augment": self.mirror_augment,
             "world_rotation": self.world_rotation, "azimuth_resolution": self.azimuth_resolution,
-            "direction_weight": self.direction_weight, "rotation_target": self.rotation_target})
+            "direction_weight": self.direction_weight, "rotation_target": self.rotation_target,
+            "student_batch": self.student_batch})
         return config
 
     @classmethod
@@ -368,8 +396,14 @@ class DistillationModel(keras.Model):
                                     self.num_negatives, self.ambiguous_high, self.ambiguous_low)
         b = ops.shape(idx)[0]
         s_count = idx.shape[1]
-        # Fixed-size student batch of drawn anchors only (fill_slots): never padding.
-        source, counted = fill_slots(ops.reshape(sel, (-1,)))  # [N]
+        # The student's batch: drawn anchors only, never padding (module docstring, item 3).
+        if self.student_batch == "compact":
+            if getattr(self, "_jit_compile", None):
+                raise ValueError("student_batch 'compact' varies the batch size, which XLA cannot compile: "
+                                 "use 'fixed' with jit_compile (precision.resolve_for_xla does)")
+            source, counted = compact_slots(ops.reshape(sel, (-1,)), b, s_count)  # [n]
+        else:
+            source, counted = fill_slots(ops.reshape(sel, (-1,)))  # [B * S]
 
         def pick(x):  # [B, A, ...] -> [N, ...] at the slots' sources
             return ops.take(_flatten(_gather(ops.cast(x, "float32"), idx)), source, axis=0)

@@ -50,9 +50,12 @@ def student_policy(precision: str):
 
 def resolve_for_xla(cfg: Config) -> Config:
     """With `jit_compile`, the student's crops use the "gather" RoIAlign (same maths; XLA has no
-    CropAndResize kernel). Call before the student is built; returns `cfg` (changed in place)."""
+    CropAndResize kernel) and its batch has one shape (`distill.student_batch: fixed`: the drawn
+    anchors repeated to fill the slots; XLA cannot compile a batch whose size varies). Call before
+    the student is built; returns `cfg` (changed in place)."""
     if cfg.performance.jit_compile:
         cfg.student.crop_impl = "gather"
+        cfg.distill.student_batch = "fixed"
     return cfg
 
 

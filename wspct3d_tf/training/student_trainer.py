@@ -228,8 +228,8 @@ def train_student(cfg: Config, out_dir: str | Path, teacher=None, data_root: str
 
     strat = resolve_strategy(strategy)
     with strat.scope():
+        resolve_for_xla(cfg)  # XLA: "gather" crops (no CropAndResize kernel in XLA), a fixed student batch
         if student is None:
-            resolve_for_xla(cfg)  # XLA: "gather" crops (no CropAndResize kernel in XLA)
             with student_policy(cfg.performance.precision):  # dtype policy before the student is built
                 student = student_builder() if student_builder is not None else build_student_model(cfg)
         set_cue_statistics(student, dataset, cache, cfg, module)
