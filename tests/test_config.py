@@ -176,7 +176,6 @@ def test_demo_config_carries_the_demo_sizes_into_the_student_config(tmp_path):
     assert demo_config(5, DemoSize(teacher_flip=False), tmp_path / "e").distill.teacher_flip is False
     assert load_config("variant5").distill.teacher_flip is False  # the configs keep VS3D's one look
     assert demo_config(5, DemoSize(), tmp_path / "d").distill.rotation_weight == DemoSize().student_rotation_weight
-    assert demo_config(5, DemoSize(), tmp_path / "d").student.map_filters == [16, 32, 64]  # the demo's map branch
     assert demo_config(5, DemoSize(student_rotation_weight=5.0), tmp_path / "f").distill.rotation_weight == 5.0
     assert load_config("variant5").distill.rotation_weight == 5.0  # the configs keep VS3D's 1 / 5 / 2
     for key in ("distill.rotation_weight", "distill.class_weight", "distill.mask_weight"):

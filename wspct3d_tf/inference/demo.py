@@ -115,10 +115,6 @@ class DemoSize:
     student_crop: int = 32       # per-proposal XYZ crop (paper 128; 32 keeps ResNet50 fast on a CPU)
     mask_size: int = 16
     sa_grid: int = 8
-    # The light map branch (student.map_filters, ours; configs: 32 / 64 / 128) runs over the whole 64 x 512 map
-    # every step whatever the crops: at 32 / 64 / 128 it is about a third of the demo's step compute. Halved
-    # (thirty-eighth session, docs/results.md issue 13): 890 / 899 -> 759 / 773 ms a step.
-    map_filters: tuple = (16, 32, 64)
     max_anchors: int = 256       # training anchors kept per frame (VS3D 1024)
     # Detection yaw: the paper's method (the student's own yaw, VS3D); the table adds `snapped`,
     # `geometric` and `proposal` as diagnostic rows.
@@ -137,8 +133,7 @@ def demo_config(variant: int, size: DemoSize, out: Path, overrides: dict | None 
     cfg = load_config(f"variant{int(variant)}", {
         "data.root": str(out / "data"), "data.cache_dir": str(out / "cache"),
         "student.crop_size": size.student_crop, "student.mask_size": size.mask_size,
-        "student.sa_grid": size.sa_grid, "student.map_filters": list(size.map_filters),
-        "distill.max_anchors": size.max_anchors,
+        "student.sa_grid": size.sa_grid, "distill.max_anchors": size.max_anchors,
         "distill.steps_per_epoch": max(1, size.student_steps // 4), "distill.eval_every_epochs": 0,
         "teacher.epochs": size.teacher_epochs, "teacher.architecture": size.teacher_architecture,
         "teacher.learning_rate": size.teacher_lr, "teacher.dropout": size.teacher_dropout,
