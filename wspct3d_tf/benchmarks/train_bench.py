@@ -12,8 +12,11 @@
     run_gpu_suite        the prepared GPU check (module `gpu_suite` docstring).
 
 Synthetic frames come from `train_step_worker.synthetic_train_example`: random maps and
-boxes of the right shapes, teacher scores uniform in [0, 1]. Speed does not depend on
-the values (fixed shapes), only on sizes.
+boxes of the right shapes, teacher scores uniform in [0, 1]. Speed depends on the sizes and,
+with `distill.student_batch: compact` (the default), on how many anchors a step draws: a
+frame with few real anchors has fewer than P positives above 0.7, and only the drawn crops
+are computed. `--set distill.student_batch=fixed` times every slot, the work a step did
+before d8141e0 (what a comparison with an older commit should set).
 """
 
 from __future__ import annotations

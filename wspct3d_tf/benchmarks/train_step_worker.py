@@ -56,12 +56,15 @@ def demo_size_config(variant: int, out: Path, samples: int = 64):
 
     `samples` positives and as many negatives a step, pinned (64 + 64, VS3D's) so that a
     baseline commit and this checkout time the same work whatever their demo defaults
-    (the demo samples 32 + 32 since 1972912).
+    (the demo samples 32 + 32 since 1972912). Every slot is computed (`student_batch: fixed`
+    where the checkout has the key, d8141e0 on): a compact batch's work depends on the draw.
     """
     from wspct3d_tf.inference.demo import DemoSize, demo_config
 
     cfg = demo_config(variant, DemoSize(), out)
     cfg.distill.num_positives = cfg.distill.num_negatives = int(samples)
+    if hasattr(cfg.distill, "student_batch"):
+        cfg.distill.student_batch = "fixed"
     return cfg
 
 
