@@ -174,10 +174,9 @@ def compact_slots(selected, frames, slots_per_frame: int):
     sel = ops.cast(selected, "float32")
     drawn = ops.cast(tf.reshape(tf.where(sel > 0), (-1,)), "int32")
     anchor0 = ops.arange(frames, dtype="int32") * slots_per_frame
-    none = ops.equal(ops.shape(drawn)[0], 0)
-    source = tf.cond(none, lambda: anchor0, lambda: drawn)
-    first = tf.cond(none, lambda: ops.zeros_like(anchor0, "float32"), lambda: ops.ones_like(drawn, "float32"))
-    return source, first
+    return tf.cond(ops.equal(ops.shape(drawn)[0], 0),
+                   lambda: (anchor0, ops.zeros_like(anchor0, "float32")),
+                   lambda: (drawn, ops.ones_like(drawn, "float32")))
 
 
 def snap_to_axis(local, axis_ry, boxes):
