@@ -301,6 +301,37 @@ def test_train_interrupt_and_resume(tmp_path):
     assert res["metrics"]["full_accuracy"] == pytest.approx(float((full[car] == idx.full[car]).mean()))
 
 
+class _WeightsAtEpochEnd(keras.callbacks.Callback):
+    def __init__(self):
+        super().__init__()
+        self.weights = []
+
+    def on_epoch_end(self, epoch, logs=None):
+        self.weights.append([np.array(w) for w in self.model.get_weights()])
+
+
+def test_first_epoch_does_not_depend_on_the_planned_epoch_count(tmp_path):
+    """The demo trains its teacher 1 epoch because the best-validation teacher of its 2-epoch runs was
+    always epoch 1's: that saving holds only if epoch 1's weights are the same whatever `epochs` says
+    (constant learning rate, the same seeded shuffle), which this checks to the bit."""
+    from wspct3d_tf.training.teacher_trainer import train_teacher
+
+    crops = _crop_folder(tmp_path / "crops")
+    runs = {}
+    for epochs in (1, 2):
+        rec = _WeightsAtEpochEnd()
+        res = train_teacher(_tiny_cfg(epochs=epochs), crops, tmp_path / f"run{epochs}", val_crops=crops, seed=3,
+                            callbacks=[rec], verbose=0)
+        assert res["epochs"] == list(range(epochs))
+        runs[epochs] = rec.weights
+    one, two = runs[1][0], runs[2][0]
+    assert len(one) == len(two) and all(np.array_equal(a, b) for a, b in zip(one, two))
+    # the second epoch moved the weights: the comparison can tell epochs apart
+    assert not all(np.array_equal(a, b) for a, b in zip(two, runs[2][1]))
+    saved = load_teacher(tmp_path / "run1" / "teacher.keras").get_weights()
+    assert all(np.array_equal(a, b) for a, b in zip(saved, one))
+
+
 def test_vs3d_viewpoint_loss_hand_value_and_training(tmp_path):
     """VS3D's viewpoint loss: the mean element-wise BCE over the bins, averaged over the car rows only.
     Hand case, 4 bins: car row t = (0.2, 0.8, 0, 0), p = (0.1, 0.7, 0.1, 0.1); a background row (t = 0)
