@@ -58,7 +58,7 @@ class DemoSize:
     # teacher gave a near-constant viewpoint on proposals), 1e-4 (1e-3 on the small set learned no
     # viewpoint). Measured (docs/results.md, issue 13): precision above 0.7 / viewpoint median on
     # the train proposals 92% / 13 deg after 1 epoch, 87% / 10 deg after 2, 89% / 10 deg after 5.
-    # 1 epoch (was 2; thirty-ninth session): the teacher kept is the best-validation epoch, and in all 15
+    # 1 epoch (was 2; thirty-ninth session): the teacher kept is the best-validation epoch, and in all 14
     # demo teachers of the thirty-fifth to thirty-eighth sessions (seeds 0 / 1 / 2) that was epoch 1, so the
     # second epoch (about 70 s on 2 cores) was computed and thrown away. One epoch gives the same teacher to
     # the bit (seed 0, checked; tests/test_teacher.py::test_first_epoch_does_not_depend_on_the_planned_epoch_count).
